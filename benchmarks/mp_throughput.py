@@ -9,8 +9,10 @@ Both sides run with PyTorch's ``THP_MEM_ALLOC_ENABLE=1`` (transparent huge pages
 tensors) unless ``--no-thp``: without it, page-faulting the fresh 2 GB covariance dominates (b)
 for both libraries.
 
-Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp]``.
+Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp] [--baseline DIR]``.
 mp_pytorch is optional (``pip install -e .[bench]``); without it only erl's numbers print.
+``--baseline DIR`` also runs erl from another checkout (e.g. ``git worktree add /tmp/base HEAD``)
+and prints its time / ours, to measure a change against the code before it.
 """
 
 from __future__ import annotations
@@ -115,8 +117,10 @@ def _child(case: str, batch: int, repeats: int) -> None:
     print(json.dumps({"ms": 1000 * min(times), "peak_mb": peak}))
 
 
-def _run_case(case: str, batch: int, repeats: int, thp: bool) -> dict | None:
+def _run_case(case: str, batch: int, repeats: int, thp: bool, root: str | None = None) -> dict | None:
     env = dict(os.environ, THP_MEM_ALLOC_ENABLE="1" if thp else "0")
+    if root is not None:  # import erl's packages from this checkout instead of the installed one
+        env["PYTHONPATH"] = os.pathsep.join([os.path.abspath(root), env.get("PYTHONPATH", "")])
     proc = subprocess.run([sys.executable, __file__, "--child", case, "--batch", str(batch), "--repeats", str(repeats)],
                           capture_output=True, text=True, env=env)
     if proc.returncode != 0:
@@ -130,6 +134,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-thp", action="store_true", help="do not enable THP_MEM_ALLOC_ENABLE")
+    parser.add_argument("--baseline", default=None, help="another erl checkout to time side by side")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -144,13 +149,20 @@ def main() -> None:
         print("mp_pytorch not installed: printing erl's numbers only (pip install -e .[bench])")
     print(f"batch {args.batch} x {DOF} DoF x {BASIS} basis x {T} steps, float32, {torch.get_num_threads()} threads, "
           f"THP_MEM_ALLOC_ENABLE={0 if args.no_thp else 1}, load average {os.getloadavg()[0]:.2f}")
+    if args.baseline and not os.path.isdir(os.path.join(args.baseline, "mp")):
+        parser.error(f"--baseline {args.baseline!r} is not an erl checkout (no mp/ folder in it)")
     header = f"{'mp':7s} {'op':5s} {'erl ms':>9s} {'erl MB':>8s} {'mpp ms':>9s} {'mpp MB':>8s} {'mpp/erl':>8s}"
+    if args.baseline:
+        header += f" {'base ms':>9s} {'base MB':>8s} {'base/erl':>9s}"
     print(header)
     print("-" * len(header))
     results = {}
     for kind in ("bmp", "promp", "prodmp"):
         for op in ("mean", "cov", "pairs"):
             ours = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
+            base = None
+            if args.baseline:
+                base = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp, args.baseline)
             theirs = None
             if have_mpp and kind != "bmp" and op != "pairs":
                 theirs = _run_case(f"mpp:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
@@ -163,6 +175,12 @@ def main() -> None:
                 line += f" {theirs['ms']:9.2f} {theirs['peak_mb']:8.1f} {theirs['ms'] / ours['ms']:8.2f}x"
             elif theirs:
                 line += f"  mp_pytorch error: {theirs['error']}"
+            elif args.baseline:
+                line += " " * 37
+            if base and "error" not in base:
+                line += f" {base['ms']:9.2f} {base['peak_mb']:8.1f} {base['ms'] / ours['ms']:8.2f}x"
+            elif base:
+                line += f"  baseline error: {base['error']}"
             print(line)
     print()
     for kind in ("bmp", "promp", "prodmp"):
