@@ -36,6 +36,7 @@ from erl.checkpoint import CHECKPOINT_NAME, config_diff, load_checkpoint, save_c
 from erl.execution import EpisodeRunner, boundary_values
 from erl.metrics import MetricsLogger
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
+from erl.paths import conf_dir
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.trust_region import TrustRegion
 
@@ -312,7 +313,7 @@ def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times) -> None:
                             dt=env.dt)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point (``erl-train``); returns the last success rate (for sweepers)."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)

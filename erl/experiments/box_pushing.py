@@ -36,12 +36,13 @@ import numpy as np
 import torch
 
 from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
+from erl.paths import conf_dir
 
 __all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "learning_curves",
            "velocity_profiles", "make_train_mp", "main"]
 
 NAME = "box_pushing"
-TRAIN_CONF = REPO_ROOT / "conf"
+TRAIN_CONF = conf_dir()
 
 
 def check_trainer() -> None:

@@ -15,11 +15,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from erl.paths import conf_dir
+
 __all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "save_json", "save_figure", "report"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-#: absolute path of ``conf/experiments`` (Hydra's ``config_path``)
-CONF_DIR = str(REPO_ROOT / "conf" / "experiments")
+#: absolute path of ``conf/experiments`` (Hydra's ``config_path``; ``erl/conf`` in a wheel)
+CONF_DIR = str(conf_dir() / "experiments")
 _SIZES = ("short", "full")
 
 
