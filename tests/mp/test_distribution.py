@@ -231,3 +231,24 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="not positive definite"):
         zero_noise.marginal(torch.tensor([[0, 1]]))  # t = 0 is fixed by the start condition
     assert math.isfinite(d.marginal(torch.tensor([[0, 1]])).log_prob(torch.zeros(1, 1, 4)).item())
+
+
+@pytest.mark.parametrize("bad", [[math.nan], [math.inf], [-math.inf], [math.inf, -math.inf]])
+def test_non_finite_weights_raise_and_huge_finite_ones_do_not(bad):
+    mp = BMP(2, 6, 3, duration=1.0, start="pos", end="none")
+    P = mp.num_params
+    times = torch.linspace(0, 1, 5)
+    y0 = torch.zeros(3, 2)
+    eye = torch.eye(P).expand(3, P, P)
+    mean = torch.zeros(3, P)
+    mean[1, : len(bad)] = torch.tensor(bad)
+    with pytest.raises(ValueError, match=f"mean contains {len(bad)} NaN/inf"):
+        mp.distribution(mean, eye, times, init_pos=y0)
+    tril = eye.clone()
+    tril[2, -1, : len(bad)] = torch.tensor(bad)
+    with pytest.raises(ValueError, match="scale_tril contains"):
+        mp.distribution(torch.zeros(3, P), tril, times, init_pos=y0)
+    # finite float32 values whose sum overflows to inf are valid input
+    huge = torch.full((3, P), 3e38)
+    assert torch.isinf(huge.sum())
+    mp.distribution(huge, eye, times, init_pos=y0)
