@@ -9,6 +9,10 @@ Both sides run with PyTorch's ``THP_MEM_ALLOC_ENABLE=1`` (transparent huge pages
 tensors) unless ``--no-thp``: without it, page-faulting the fresh 2 GB covariance dominates (b)
 for both libraries.
 
+It also prints two floors measured the same way: filling a fresh tensor of the full
+covariance's size (no MP can write (b) faster) and the LAPACK float64 Cholesky of the
+24 × batch pair covariances that (c) must factor; their ratio bounds the (b)/(c) ratio.
+
 Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp] [--baseline DIR]``.
 mp_pytorch is optional (``pip install -e .[bench]``); without it only erl's numbers print.
 ``--baseline DIR`` also runs erl from another checkout (e.g. ``git worktree add /tmp/base HEAD``)
@@ -96,10 +100,25 @@ def _case_mpp(kind: str, op: str, batch: int):
     return run
 
 
+def _case_floor(kind: str, op: str, batch: int):
+    """What the machine needs at least, with nothing MP-specific in it:
+    ``write``: allocate and fill a fresh tensor of the full covariance's size (the (b) output);
+    ``chol64``: LAPACK Cholesky of the 24 × batch float64 14 × 14 pair covariances (what (c)
+    factors; float64 because ProDMP's pair covariances are too ill-conditioned for float32)."""
+    n_pair = 2 * DOF
+    if op == "write":
+        n = DOF * T
+        return lambda: torch.empty(batch, n, n).fill_(1.0)
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(batch * 24, n_pair, 4 * n_pair, generator=g, dtype=torch.float64)
+    spd = a @ a.transpose(-1, -2) + torch.eye(n_pair, dtype=torch.float64)
+    return lambda: torch.linalg.cholesky_ex(spd)
+
+
 def _child(case: str, batch: int, repeats: int) -> None:
     impl, kind, op = case.split(":")
     torch.set_num_threads(torch.get_num_threads())
-    make = _case_erl if impl == "erl" else _case_mpp
+    make = {"erl": _case_erl, "mpp": _case_mpp, "floor": _case_floor}[impl]
     with torch.no_grad():  # warm up on a tiny batch so that lazily loaded kernels are not counted
         make(kind, op, 4)()
     run = make(kind, op, batch)
@@ -182,6 +201,12 @@ def main() -> None:
             elif base:
                 line += f"  baseline error: {base['error']}"
             print(line)
+    floors = {op: _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp) for op in ("write", "chol64")}
+    if all("error" not in f for f in floors.values()):
+        w, c = floors["write"]["ms"], floors["chol64"]["ms"]
+        print(f"floors: fresh {args.batch}x{DOF * T}x{DOF * T} float32 tensor filled {w:.1f} ms (bounds (b)); "
+              f"LAPACK float64 Cholesky of {24 * args.batch} 14x14 matrices {c:.1f} ms (bounds (c)); "
+              f"so (b)/(c) <= {w / c:.1f}x unless (b) does more than write its output")
     print()
     for kind in ("bmp", "promp", "prodmp"):
         cov, pairs = results.get((kind, "cov")), results.get((kind, "pairs"))
