@@ -89,6 +89,7 @@ class BMPConfig(MPConfig):
     end: str = "vel"
     baseline: str = "auto"
     goal: str = "learned"
+    weights_scale: float = 1.0
 
 
 @dataclass

@@ -48,6 +48,9 @@ class BMP(MovementPrimitive):
             ``"none"``, or ``"auto"`` (``"init"`` when ``init_pos`` is needed, else ``"none"``).
         goal: for ``baseline="line"``: ``"learned"`` (one extra weight per DoF, the goal
             position) or ``"given"`` (pass ``goal=`` as a boundary value).
+        weights_scale: control-point residual per unit weight (the learned goal is not
+            scaled), like ProDMP's ``weights_scale``: it sets the exploration of a policy whose
+            weights start at unit variance.
         t0: start time in s.
         clamp_times: clamp times outside ``[t0, t0 + T]`` instead of raising.
 
@@ -74,10 +77,13 @@ class BMP(MovementPrimitive):
         end: str = "none",
         baseline: str = "auto",
         goal: str = "learned",
+        weights_scale: float = 1.0,
         t0: float = 0.0,
         clamp_times: bool = False,
     ):
         super().__init__(num_dof, duration, t0, clamp_times)
+        if not (isinstance(weights_scale, (int, float)) and 0 < weights_scale < float("inf")):
+            raise ValueError(f"weights_scale must be a positive finite number, got {weights_scale!r}")
         if not isinstance(degree, int) or degree < 1:
             raise ValueError(f"degree must be an int >= 1, got {degree!r}")
         if not isinstance(num_basis, int) or num_basis <= degree:
@@ -90,7 +96,7 @@ class BMP(MovementPrimitive):
                 raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
         if baseline == "auto":
             baseline = "init" if "pos" in start else "none"
-        self.num_basis, self.degree = num_basis, degree
+        self.num_basis, self.degree, self.weights_scale = num_basis, degree, float(weights_scale)
         self.start, self.end, self.baseline, self.goal = start, end, baseline, goal
         n, p = num_basis, degree
         self.knots = clamped_uniform_knots(n, p)  # u_0..u_m, float64
@@ -142,7 +148,7 @@ class BMP(MovementPrimitive):
             elif self.baseline == "line":
                 coef[i, col["init_pos"]] = 1.0 - greville[i]
                 coef[i, goal_col] = greville[i]
-            coef[i, j] += 1.0
+            coef[i, j] += self.weights_scale
         span = self.delta / p * self.duration  # Δ/p, times T for time velocities
         if "pos" in self.start:
             coef[0] = 0.0
@@ -224,4 +230,4 @@ class BMP(MovementPrimitive):
     def extra_repr(self) -> str:
         return (f"num_dof={self.num_dof}, num_basis={self.num_basis}, degree={self.degree}, "
                 f"duration={self.duration}, start={self.start!r}, end={self.end!r}, "
-                f"baseline={self.baseline!r}, num_weights={self.num_weights}")
+                f"baseline={self.baseline!r}, weights_scale={self.weights_scale}, num_weights={self.num_weights}")

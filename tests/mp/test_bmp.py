@@ -61,6 +61,30 @@ def test_time_derivatives_scale_with_duration():
     np.testing.assert_allclose(traj.acc[0, :, 0].numpy(), s.derivative(2)(u) / T**2, atol=1e-10)
 
 
+def test_weights_scale_scales_the_residual_control_points():
+    """Start pos+vel, end vel, constant baseline: free control points c_i = y0 + s·w_i, then
+    c_0 = y0, c_1 = y0 + Δ/p·T·ẏ0, c_{n-2} = c_{n-1} − Δ/p·T·ẏe, built by hand for scipy."""
+    n, p, T, s = 9, 3, 2.0, 0.4
+    bmp = BMP(1, n, p, duration=T, start="pos+vel", end="vel", weights_scale=s)
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=bmp.num_weights)
+    y0, v0, ve = 0.3, -0.5, 0.2
+    span = (1.0 / (n - p)) / p * T
+    c = np.empty(n)
+    c[0], c[1] = y0, y0 + span * v0
+    c[[*range(2, n - 2), n - 1]] = y0 + s * w  # the free points: all but 0, 1 and n-2
+    c[n - 2] = c[n - 1] - span * ve
+    u = np.linspace(0, 1, 51)
+    vals = {k: torch.tensor([[v]], dtype=torch.float64) for k, v in (("init_pos", y0), ("init_vel", v0), ("end_vel", ve))}
+    traj = bmp.trajectory(torch.tensor(w).unsqueeze(0), torch.tensor(T * u), **vals)
+    spline = BSpline(bmp.knots.numpy(), c, p)
+    np.testing.assert_allclose(traj.pos[0, :, 0].numpy(), spline(u), atol=1e-12)
+    np.testing.assert_allclose(traj.vel[0, :, 0].numpy(), spline.derivative(1)(u) / T, atol=1e-11)
+    np.testing.assert_allclose(bmp.control_points(torch.tensor(w).unsqueeze(0), **vals)[0, :, 0].numpy(), c, atol=1e-12)
+    with pytest.raises(ValueError, match="weights_scale must be a positive"):
+        BMP(1, n, p, weights_scale=0.0)
+
+
 CONDITIONS = ["none", "pos", "pos+vel", "vel"]
 
 
