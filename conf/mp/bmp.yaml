@@ -6,3 +6,7 @@ num_basis: 9
 degree: 3
 start: pos+vel
 end: vel
+# control points move 0.5 rad per unit weight: with the policy's initial std 1 this starts box
+# pushing where ProDMP (weights_scale 0.3) starts. Over 152 prior episodes: return -296 vs
+# -305 for ProDMP, energy 79 vs 68; weights_scale 1.0 gave -652 (mostly joint-velocity penalties)
+weights_scale: 0.5
