@@ -11,7 +11,7 @@ for both libraries.
 
 It also prints two floors measured the same way: filling a fresh tensor of the full
 covariance's size (no MP can write (b) faster) and the LAPACK float64 Cholesky of the
-24 × batch pair covariances that (c) must factor; their ratio bounds the (b)/(c) ratio.
+24 × batch pair covariances that (c) must factor; (b) over the latter bounds (b)/(c).
 
 Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp] [--baseline DIR]``.
 mp_pytorch is optional (``pip install -e .[bench]``); without it only erl's numbers print.
@@ -202,18 +202,19 @@ def main() -> None:
                 line += f"  baseline error: {base['error']}"
             print(line)
     floors = {op: _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp) for op in ("write", "chol64")}
+    chol = None
     if all("error" not in f for f in floors.values()):
-        w, c = floors["write"]["ms"], floors["chol64"]["ms"]
-        print(f"floors: fresh {args.batch}x{DOF * T}x{DOF * T} float32 tensor filled {w:.1f} ms (bounds (b)); "
-              f"LAPACK float64 Cholesky of {24 * args.batch} 14x14 matrices {c:.1f} ms (bounds (c)); "
-              f"so (b)/(c) <= {w / c:.1f}x unless (b) does more than write its output")
+        chol = floors["chol64"]["ms"]
+        print(f"floors: filling a fresh {args.batch}x{DOF * T}x{DOF * T} float32 tensor {floors['write']['ms']:.1f} ms "
+              f"(no (b) is faster); LAPACK float64 Cholesky of {24 * args.batch} 14x14 matrices {chol:.1f} ms "
+              "(no float64 (c) is faster)")
     print()
     for kind in ("bmp", "promp", "prodmp"):
         cov, pairs = results.get((kind, "cov")), results.get((kind, "pairs"))
         if cov and pairs and "error" not in cov and "error" not in pairs:
+            bound = f"; at most {cov['ms'] / chol:.1f}x with float64 pair factors" if chol else ""
             print(f"{kind}: (b) full covariance / (c) pair marginals = {cov['ms'] / pairs['ms']:.1f}x "
-                  f"(target >= 20x); (c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
-
+                  f"(target >= 20x{bound}); (c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
 
 if __name__ == "__main__":
     main()
