@@ -72,10 +72,7 @@ class BBRLLoss:
         self, batch: TensorDict, policy, trust_region, step: int, mp=None, times=None, shared_cov: bool = False
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """``−J(θ)`` on (a minibatch of) prepared episodes; returns the loss and detached stats."""
-        td = policy(TensorDict({"context": batch["context"]}, batch_size=batch.batch_size))
-        mean, tril = td[MEAN_KEY], td[SCALE_TRIL_KEY]
-        old_mean, old_tril = batch[MEAN_KEY], batch[SCALE_TRIL_KEY]
-        mean_p, tril_p = trust_region.project(mean, tril, old_mean, old_tril, step, shared_cov)
+        mean, tril, mean_p, tril_p = trust_region.project_policy(policy, batch, step, shared_cov)
         new = MultivariateNormal(mean_p, scale_tril=tril_p)
         log_ratio = new.log_prob(batch[WEIGHTS_KEY]) - batch["old_log_prob"]  # whole weight vectors
         objective, stats = trust_region.surrogate(log_ratio, batch["advantage"])

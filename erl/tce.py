@@ -203,9 +203,7 @@ class TCELoss:
         self, batch: TensorDict, policy, trust_region, step: int, mp=None, times=None, shared_cov: bool = False
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """``−mean_{i,k}(ratio_ik · A_ik)`` + trust-region regression loss on (a minibatch of) episodes."""
-        td = policy(TensorDict({"context": batch["context"]}, batch_size=batch.batch_size))
-        mean, tril = td[MEAN_KEY], td[SCALE_TRIL_KEY]
-        mean_p, tril_p = trust_region.project(mean, tril, batch[MEAN_KEY], batch[SCALE_TRIL_KEY], step, shared_cov)
+        mean, tril, mean_p, tril_p = trust_region.project_policy(policy, batch, step, shared_cov)
         dist = self.distribution(mp, mean_p, tril_p, times, batch)
         log_prob = segment_log_prob(dist, batch["pos_des"], self._index(batch))  # [N, K]
         log_ratio = (log_prob - batch["old_log_prob"]).to(mean.dtype)  # segment-wise ratio [1]
