@@ -21,6 +21,10 @@ References:
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import cached_property, lru_cache
+
 import torch
 from torch import Tensor
 from torch.distributions import LowRankMultivariateNormal, MultivariateNormal
@@ -37,7 +41,9 @@ def check_scale_tril(scale_tril: Tensor, size: int, name: str = "scale_tril") ->
     if scale_tril.dim() < 2 or scale_tril.shape[-2:] != (size, size):
         raise ValueError(f"{name} must have shape [*B, {size}, {size}], got {tuple(scale_tril.shape)}")
     check_finite(name, scale_tril)
-    upper = torch.triu(scale_tril, diagonal=1)
+    # gathering the strict upper part reads half the matrix and allocates half of it,
+    # ~1.5x faster than torch.triu (which writes a full copy) on a [1024, 56, 56] factor
+    upper = scale_tril.flatten(-2).index_select(-1, _upper_flat_index(size, scale_tril.device))
     if upper.any():
         worst = upper.abs().max().item()
         raise ValueError(f"{name} must be lower triangular; its strict upper part has |value| up to {worst:.3g}")
@@ -47,6 +53,13 @@ def check_scale_tril(scale_tril: Tensor, size: int, name: str = "scale_tril") ->
             f"{name} must have a positive diagonal (a Cholesky factor of a positive-definite "
             f"covariance), got a diagonal entry {diag_min.item():.3g}"
         )
+
+
+@lru_cache(maxsize=32)
+def _upper_flat_index(size: int, device: torch.device) -> Tensor:
+    """Flat indices ``i * size + j`` of the strict upper triangle (``j > i``)."""
+    rows, cols = torch.triu_indices(size, size, offset=1, device=device)
+    return rows * size + cols
 
 
 class TrajectoryDistribution:
@@ -99,10 +112,19 @@ class TrajectoryDistribution:
             ) from err
         self.weight_mean = mean
         self.weight_scale_tril = scale_tril
+        mp.check_times(times)  # here, not at the first (lazy) use of the basis
         self.times = times
         self.noise_std = float(noise_std)
-        self._psi = tuple(_flush_subnormal(b) for b in mp.basis(times))  # 3 × [*Bt, T, W]
-        self._off = mp.offset(times, self.values)  # 3 × [*Bv, T, D]
+
+    # basis and offsets on the grid are computed on first use: marginals at a few points
+    # evaluate the MP only there (see :meth:`_marginal_factor`)
+    @cached_property
+    def _psi(self) -> tuple[Tensor, Tensor, Tensor]:
+        return _basis(self.mp, self.times)  # 3 × [*Bt, T, W]
+
+    @cached_property
+    def _off(self) -> tuple[Tensor, Tensor, Tensor]:
+        return self.mp.offset(self.times, self.values)  # 3 × [*Bv, T, D]
 
     # ------------------------------------------------------------------ basics
     @property
@@ -143,20 +165,39 @@ class TrajectoryDistribution:
         cov = L @ L.transpose(-1, -2)
         return cov.reshape(*cov.shape[:-2], D, W, D, W)
 
-    def _rows(self, kind: str) -> tuple[Tensor, Tensor]:
-        """Basis rows ``[*Bt, T, Q, W]`` and offsets ``[*B, T, Q, D]`` for ``kind`` (Q = 1 or 2)."""
-        if kind not in _KINDS:
-            raise ValueError(f"kind must be one of {list(_KINDS)}, got {kind!r}")
-        orders = {"pos": [0], "vel": [1], "pos+vel": [0, 1]}[kind]
-        rows = torch.stack([self._psi[o] for o in orders], dim=-2)
-        loc = torch.stack([self._mean_of(o) for o in orders], dim=-2)
-        return rows, loc
+    def _rows(self, kind: str) -> Tensor:
+        """Basis rows ``[*Bt, T, Q, W]`` on the grid for ``kind`` (Q = 1 or 2)."""
+        return torch.stack([self._psi[o] for o in _orders(kind)], dim=-2)
+
+    def _at_points(self, index: Tensor, kind: str) -> tuple[Tensor, Tensor, Tensor]:
+        """The MP evaluated only at the grid points that ``index`` ``[*Bi, S, K]`` selects.
+
+        Returns basis rows ``[*, U, Q, W]``, means ``[*B, U, Q, D]`` at ``U`` points and
+        ``inv`` ``[S, K]`` into them: the distinct points when ``index`` is shared across the
+        batch (TCE's consecutive pairs share every inner point), else all ``S·K`` of each element.
+        """
+        orders = _orders(kind)
+        if index.dim() == 2:
+            uniq, inv = torch.unique(index, return_inverse=True)
+            times = self.times[..., uniq]  # [*Bt, U]
+        else:
+            S, K = index.shape[-2:]
+            batch = torch.broadcast_shapes(self.times.shape[:-1], index.shape[:-2])
+            flat = index.expand(*batch, S, K).reshape(*batch, S * K)
+            times = torch.gather(self.times.expand(*batch, self.num_times), -1, flat)
+            inv = torch.arange(S * K, device=index.device).reshape(S, K)
+        psi = _basis(self.mp, times)
+        off = self.mp.offset(times, self.values)
+        w = self._w(self.weight_mean)
+        rows = torch.stack([psi[o] for o in orders], dim=-2)
+        loc = torch.stack([torch.einsum("...tk,...dk->...td", psi[o], w) + off[o] for o in orders], dim=-2)
+        return rows, loc, inv
 
     def covariance(self, kind: str = "pos") -> Tensor:
         """Full trajectory covariance ``[*B, D·Q·T, D·Q·T]``, DoF-major (Q = 2 for ``"pos+vel"``:
         per DoF all positions, then all velocities). Allocates the full matrix: prefer
         :meth:`marginal` for a few time points."""
-        rows, _ = self._rows(kind)  # [*Bt, T, Q, W]
+        rows = self._rows(kind)  # [*Bt, T, Q, W]
         T, Q, W = rows.shape[-3:]
         D = self.mp.num_dof
         rows = rows.transpose(-2, -3).reshape(*rows.shape[:-3], Q * T, W)  # (q, t) order
@@ -261,31 +302,33 @@ class TrajectoryDistribution:
         return MultivariateNormal(loc, scale_tril=tril, validate_args=False)
 
     #: batch elements per block in :meth:`_marginal_factor` (bounds its temporary memory)
-    chunk_size: int = 64
+    chunk_size: int = 16
 
     def _marginal_factor(self, index: Tensor, kind: str) -> tuple[Tensor, Tensor]:
         """Mean ``[*B, S, n]`` and Cholesky factor ``[*B, S, n, n]`` of the grouped marginals.
 
-        The covariance blocks are contracted and factored in float64, in blocks of
-        :attr:`chunk_size` batch elements: nearly collinear points (ProDMP near its goal, or
+        The MP is evaluated only at the selected points. The covariance blocks are contracted
+        and factored in float64, in blocks of :attr:`chunk_size` batch elements spread over
+        ``torch.get_num_threads()`` threads: nearly collinear points (ProDMP near its goal, or
         right after a start fixed by boundary conditions) make float32 Gram products
-        indefinite, and the blocks keep the temporaries small.
+        indefinite, the blocks keep the temporaries small, and the threads matter because
+        LAPACK factors a batch of small matrices one after another on one core.
         """
         if index.dtype not in (torch.int32, torch.int64) or index.dim() < 2:
             raise ValueError(f"index must be an integer tensor [*B, S, K], got {index.dtype} {tuple(index.shape)}")
         T = self.num_times
         if (index < 0).any() or (index >= T).any():
             raise ValueError(f"index values must lie in [0, {T - 1}], got [{index.min().item()}, {index.max().item()}]")
-        rows, loc = self._rows(kind)  # [*Bt, T, Q, W], [*B, T, Q, D]
+        rows, loc, inv = self._at_points(index.long(), kind)  # [*, U, Q, W], [*B, U, Q, D], [S, K]
         dtype = loc.dtype
         D, W = self.mp.num_dof, self.mp.num_weights
         S, K = index.shape[-2:]
         Q = rows.shape[-2]
         n = K * Q * D
         batch = torch.broadcast_shapes(self.batch_shape, index.shape[:-2])
-        sel_rows = _gather_time(rows, index).transpose(-2, -3)  # [*, S, Q, K, W]
+        sel_rows = rows[..., inv, :, :].transpose(-2, -3)  # [*, S, Q, K, W]
         sel_rows = sel_rows.reshape(*sel_rows.shape[:-3], Q * K, W).double()
-        sel_loc = _points_flat(_gather_time(loc, index)).expand(*batch, S, n)  # [*B, S, D·Q·K]
+        sel_loc = _points_flat(loc[..., inv, :, :]).expand(*batch, S, n)  # [*B, S, D·Q·K]
         # C[s, d, a, e, b] = Σ_kl Σ[d, k, e, l] Ψ_a[k] Ψ_b[l]: outer products of basis rows
         # contracted with Σ_de in one matmul; the (D·T)² covariance is never formed.
         outer = torch.einsum("...sak,...sbl->...sabkl", sel_rows, sel_rows)  # [*, S, QK, QK, W, W]
@@ -293,31 +336,42 @@ class TrajectoryDistribution:
         num = int(torch.Size(batch).numel())
         L = L.expand(*batch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
         shared = outer.dim() == 5
-        if not shared:
-            outer = outer.expand(*batch, *outer.shape[-5:]).reshape(num, *outer.shape[-5:])
-        trils = []
-        for lo in range(0, num, self.chunk_size):
-            Lc = L[lo : lo + self.chunk_size].double()
-            sig = (Lc @ Lc.transpose(-1, -2)).reshape(-1, D, W, D, W)
-            oc = outer if shared else outer[lo : lo + self.chunk_size]
-            sig = sig.permute(0, 1, 3, 2, 4).reshape(-1, W * W)  # [(c, d, e), (k, l)]
-            if shared:
-                cov = sig @ oc.reshape(-1, W * W).T  # [(c, d, e), (s, a, b)]
-                cov = cov.reshape(-1, D, D, S, Q * K, Q * K).permute(0, 3, 1, 4, 2, 5)
-            else:
-                cov = sig.reshape(-1, D * D, W * W) @ oc.reshape(oc.shape[0], -1, W * W).transpose(-1, -2)
-                cov = cov.reshape(-1, D, D, S, Q * K, Q * K).permute(0, 3, 1, 4, 2, 5)
-            cov = cov.reshape(-1, S, n, n)
-            if self.noise_std > 0:
-                cov.diagonal(dim1=-2, dim2=-1).add_(self.noise_std**2)
-            tril, info = torch.linalg.cholesky_ex(cov)
-            if (info > 0).any():
-                raise ValueError(
-                    "the marginal covariance is not positive definite (points with zero variance, "
-                    "e.g. a start fixed by boundary conditions, or repeated indices); raise noise_std"
-                )
-            trils.append(tril.to(dtype))
-        tril = torch.cat(trils).reshape(*batch, S, n, n)
+        if shared:
+            outer = outer.reshape(-1, W * W).T.contiguous()  # [(k, l), (s, a, b)]
+        else:
+            outer = outer.expand(*batch, *outer.shape[-5:]).reshape(num, -1, W * W).transpose(-1, -2)
+        var = self.noise_std**2
+        # with autograd the blocks are joined by cat; without, each thread writes its rows
+        # of one preallocated factor (no second 19 MB pass at the benchmark sizes)
+        grad = torch.is_grad_enabled() and L.requires_grad
+        out = None if grad else torch.empty(num, S, n, n, dtype=dtype, device=L.device)
+
+        def factor(lo: int) -> Tensor | None:
+            with torch.set_grad_enabled(grad):  # grad mode is per thread
+                Lc = L[lo : lo + self.chunk_size].double()
+                sig = (Lc @ Lc.transpose(-1, -2)).reshape(-1, D, W, D, W)
+                sig = sig.permute(0, 1, 3, 2, 4).reshape(-1, D * D, W * W)  # [c, (d, e), (k, l)]
+                cov = sig @ (outer if shared else outer[lo : lo + self.chunk_size])  # [c, (d, e), (s, a, b)]
+                cov = cov.reshape(-1, D, D, S, Q * K, Q * K).permute(0, 3, 1, 4, 2, 5).reshape(-1, S, n, n)
+                if var > 0:
+                    cov.diagonal(dim1=-2, dim2=-1).add_(var)
+                tril, info = torch.linalg.cholesky_ex(cov)
+                if (info > 0).any():
+                    raise ValueError(
+                        "the marginal covariance is not positive definite (points with zero variance, "
+                        "e.g. a start fixed by boundary conditions, or repeated indices); raise noise_std"
+                    )
+                if out is None:
+                    return tril.to(dtype)
+                out[lo : lo + self.chunk_size].copy_(tril)
+                return None
+
+        starts = range(0, num, self.chunk_size)
+        if L.device.type == "cpu" and len(starts) > 1 and torch.get_num_threads() > 1:
+            trils = list(_pool(torch.get_num_threads()).map(factor, starts))
+        else:
+            trils = [factor(lo) for lo in starts]
+        tril = (torch.cat(trils) if out is None else out).reshape(*batch, S, n, n)
         return sel_loc, tril
 
     def marginal_log_prob(self, index: Tensor, pos: Tensor, kind: str = "pos", vel: Tensor | None = None) -> Tensor:
@@ -428,6 +482,32 @@ class TrajectoryDistribution:
             self.mp, new_mean.to(dtype), tril.to(dtype), self.times, noise_std=self.noise_std,
             validate_args=False, **values
         )
+
+
+def _orders(kind: str) -> list[int]:
+    """Derivative orders of ``kind``: ``"pos"`` → [0], ``"vel"`` → [1], ``"pos+vel"`` → [0, 1]."""
+    if kind not in _KINDS:
+        raise ValueError(f"kind must be one of {list(_KINDS)}, got {kind!r}")
+    return {"pos": [0], "vel": [1], "pos+vel": [0, 1]}[kind]
+
+
+def _basis(mp: MovementPrimitive, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``mp.basis(times)`` with subnormals flushed (see :func:`_flush_subnormal`)."""
+    return tuple(_flush_subnormal(b) for b in mp.basis(times))
+
+
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A thread pool of ``workers`` threads for this process (a forked child makes its own).
+
+    Torch ops release the GIL, so blocks of small LAPACK calls run in parallel in it.
+    """
+    key = (os.getpid(), workers)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="mp-marginal")
+    return _POOLS[key]
 
 
 def _flush_subnormal(x: Tensor) -> Tensor:

@@ -252,3 +252,46 @@ def test_non_finite_weights_raise_and_huge_finite_ones_do_not(bad):
     huge = torch.full((3, P), 3e38)
     assert torch.isinf(huge.sum())
     mp.distribution(huge, eye, times, init_pos=y0)
+
+
+@pytest.mark.parametrize("name, mp", MPS)
+def test_marginals_in_threaded_blocks_match_hand_built_mvn_and_its_gradient(name, mp):
+    """Batches larger than a block run in the thread pool; values and gradients must not change."""
+    from mp.distribution import TrajectoryDistribution
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        B = 2 * TrajectoryDistribution.chunk_size + 5  # three blocks
+        mean, tril, times, vals = _setup(mp, B=B, seed=4)
+        tril = tril.clone().requires_grad_()
+        noise = 0.01
+        dist = mp.distribution(mean, tril, times, noise_std=noise, **vals)
+        H, off = _design(mp, times, vals)
+        cov = H @ tril @ tril.transpose(-1, -2) @ H.T + noise**2 * torch.eye(H.shape[0], dtype=F64)
+        loc = (H @ mean.unsqueeze(-1)).squeeze(-1) + off
+        D, T = mp.num_dof, 100
+        pts = torch.arange(1, 98, 4)[:25]
+        index = torch.stack([pts[:-1], pts[1:]], -1)
+        flat = (torch.arange(D).view(1, D, 1) * T + index.unsqueeze(1)).reshape(24, 2 * D)
+        ref = MultivariateNormal(loc[:, flat], cov[:, flat.unsqueeze(-1), flat.unsqueeze(-2)])
+        y = dist.sample().pos + noise * torch.randn(B, T, D, dtype=F64, generator=torch.Generator().manual_seed(5))
+        lp = dist.marginal_log_prob(index, y)
+        lp_ref = ref.log_prob(_flat(y)[:, flat])
+        torch.testing.assert_close(lp, lp_ref)
+        (grad,) = torch.autograd.grad(lp.sum(), tril)
+        (grad_ref,) = torch.autograd.grad(lp_ref.sum(), tril)
+        torch.testing.assert_close(grad, grad_ref)
+        with torch.no_grad():  # the path that writes one preallocated factor
+            torch.testing.assert_close(dist.marginal_log_prob(index, y), lp.detach(), rtol=0, atol=1e-12)
+        # per-element indices, shifted by the element's number modulo 3
+        shift = (torch.arange(B) % 3).view(B, 1, 1)
+        marg = dist.marginal(index + shift)
+        for b in (0, 1, B - 1):
+            fb = flat + shift[b, 0]
+            torch.testing.assert_close(marg.loc[b].detach(), loc[b, fb].detach())
+            torch.testing.assert_close(
+                marg.covariance_matrix[b].detach(), cov[b][fb.unsqueeze(-1), fb.unsqueeze(-2)].detach()
+            )
+    finally:
+        torch.set_num_threads(threads)
