@@ -21,14 +21,14 @@ References:
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property, lru_cache
 
 import torch
 from torch import Tensor
 from torch.distributions import LowRankMultivariateNormal, MultivariateNormal
 
+from mp import _pair_kernel
+from mp._pair_kernel import thread_pool
 from mp.base import MovementPrimitive, Trajectory, check_finite
 
 __all__ = ["TrajectoryDistribution", "check_scale_tril"]
@@ -40,18 +40,25 @@ def check_scale_tril(scale_tril: Tensor, size: int, name: str = "scale_tril") ->
     """Raise ValueError unless ``scale_tril`` is ``[*B, size, size]``, lower triangular, diag > 0."""
     if scale_tril.dim() < 2 or scale_tril.shape[-2:] != (size, size):
         raise ValueError(f"{name} must have shape [*B, {size}, {size}], got {tuple(scale_tril.shape)}")
-    check_finite(name, scale_tril)
-    # gathering the strict upper part reads half the matrix and allocates half of it,
-    # ~1.5x faster than torch.triu (which writes a full copy) on a [1024, 56, 56] factor
-    upper = scale_tril.flatten(-2).index_select(-1, _upper_flat_index(size, scale_tril.device))
-    if upper.any():
-        worst = upper.abs().max().item()
+    fast = _pair_kernel.check_tril(scale_tril)  # one pass in C where it was built
+    if fast is not None:
+        nonfinite, worst, diag_min = fast
+    else:
+        check_finite(name, scale_tril)
+        # gathering the strict upper part reads half the matrix and allocates half of it,
+        # ~1.5x faster than torch.triu (which writes a full copy) on a [1024, 56, 56] factor
+        upper = scale_tril.flatten(-2).index_select(-1, _upper_flat_index(size, scale_tril.device))
+        nonfinite = 0
+        worst = upper.abs().max().item() if upper.any() else 0.0
+        diag_min = torch.diagonal(scale_tril, dim1=-2, dim2=-1).min().item()
+    if nonfinite:
+        raise ValueError(f"{name} contains {nonfinite} NaN/inf value(s); all inputs must be finite")
+    if worst > 0:
         raise ValueError(f"{name} must be lower triangular; its strict upper part has |value| up to {worst:.3g}")
-    diag_min = torch.diagonal(scale_tril, dim1=-2, dim2=-1).min()
     if diag_min <= 0:
         raise ValueError(
             f"{name} must have a positive diagonal (a Cholesky factor of a positive-definite "
-            f"covariance), got a diagonal entry {diag_min.item():.3g}"
+            f"covariance), got a diagonal entry {diag_min:.3g}"
         )
 
 
@@ -301,18 +308,23 @@ class TrajectoryDistribution:
         # validated above; torch's own check of the factor would cost as much as the Cholesky
         return MultivariateNormal(loc, scale_tril=tril, validate_args=False)
 
-    #: batch elements per block in :meth:`_marginal_factor` (bounds its temporary memory)
+    #: batch elements per block of the PyTorch path of :meth:`_marginal_factor` (bounds its
+    #: temporary memory)
     chunk_size: int = 16
+    #: factor marginals on the CPU with the compiled kernel ``mp._cpairs`` when it was built;
+    #: False forces the PyTorch path (same values to rounding, same gradients)
+    use_kernel: bool = True
 
     def _marginal_factor(self, index: Tensor, kind: str) -> tuple[Tensor, Tensor]:
         """Mean ``[*B, S, n]`` and Cholesky factor ``[*B, S, n, n]`` of the grouped marginals.
 
-        The MP is evaluated only at the selected points. The covariance blocks are contracted
-        and factored in float64, in blocks of :attr:`chunk_size` batch elements spread over
-        ``torch.get_num_threads()`` threads: nearly collinear points (ProDMP near its goal, or
-        right after a start fixed by boundary conditions) make float32 Gram products
-        indefinite, the blocks keep the temporaries small, and the threads matter because
-        LAPACK factors a batch of small matrices one after another on one core.
+        The MP is evaluated only at the selected points, and the covariance blocks are
+        contracted and factored in float64: nearly collinear points (ProDMP near its goal,
+        or right after a start fixed by boundary conditions) make float32 Gram products
+        indefinite. On the CPU the compiled kernel (``mp/_cpairs.c``) does both in one pass
+        per batch element; otherwise PyTorch does, in blocks of :attr:`chunk_size` elements
+        spread over ``torch.get_num_threads()`` threads (LAPACK factors a batch of small
+        matrices one after another on one core). Gradients always come from the PyTorch path.
         """
         if index.dtype not in (torch.int32, torch.int64) or index.dim() < 2:
             raise ValueError(f"index must be an integer tensor [*B, S, K], got {index.dtype} {tuple(index.shape)}")
@@ -326,29 +338,59 @@ class TrajectoryDistribution:
         Q = rows.shape[-2]
         n = K * Q * D
         batch = torch.broadcast_shapes(self.batch_shape, index.shape[:-2])
-        sel_rows = rows[..., inv, :, :].transpose(-2, -3)  # [*, S, Q, K, W]
-        sel_rows = sel_rows.reshape(*sel_rows.shape[:-3], Q * K, W).double()
         sel_loc = _points_flat(loc[..., inv, :, :]).expand(*batch, S, n)  # [*B, S, D·Q·K]
-        # C[s, d, a, e, b] = Σ_kl Σ[d, k, e, l] Ψ_a[k] Ψ_b[l]: outer products of basis rows
-        # contracted with Σ_de in one matmul; the (D·T)² covariance is never formed.
-        outer = torch.einsum("...sak,...sbl->...sabkl", sel_rows, sel_rows)  # [*, S, QK, QK, W, W]
         L = self.weight_scale_tril
         num = int(torch.Size(batch).numel())
         L = L.expand(*batch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
+        var = self.noise_std**2
+
+        def reference(L: Tensor) -> Tensor:
+            return self._factor_torch(L, rows, inv, var, dtype, batch)
+
+        f32_64 = (torch.float32, torch.float64)
+        if (
+            self.use_kernel
+            and _pair_kernel.available()
+            and L.device.type == "cpu"
+            and L.dtype in f32_64
+            and dtype in f32_64
+            and not rows.requires_grad
+        ):
+            krows = rows.reshape(*rows.shape[:-3], -1, W)  # [*, U·Q, W], row u·Q + q
+            if krows.dim() > 2:
+                krows = krows.expand(*batch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
+            tril = _pair_kernel.PairFactor.apply(L, krows, inv, Q, var, dtype, reference)
+        else:
+            tril = reference(L)
+        return sel_loc, tril.reshape(*batch, S, n, n)
+
+    def _factor_torch(
+        self, L: Tensor, rows: Tensor, inv: Tensor, var: float, dtype: torch.dtype, batch: torch.Size
+    ) -> Tensor:
+        """PyTorch path of :meth:`_marginal_factor`: factors ``[num, S, n, n]`` from ``L`` ``[num, P, P]``."""
+        D, W = self.mp.num_dof, self.mp.num_weights
+        S, K = inv.shape
+        Q = rows.shape[-2]
+        n = K * Q * D
+        num = L.shape[0]
+        sel_rows = rows[..., inv, :, :].transpose(-2, -3)  # [*, S, Q, K, W]
+        sel_rows = sel_rows.reshape(*sel_rows.shape[:-3], Q * K, W).double()
+        # C[s, d, a, e, b] = Σ_kl Σ[d, k, e, l] Ψ_a[k] Ψ_b[l]: outer products of basis rows
+        # contracted with Σ_de in one matmul; the (D·T)² covariance is never formed.
+        outer = torch.einsum("...sak,...sbl->...sabkl", sel_rows, sel_rows)  # [*, S, QK, QK, W, W]
         shared = outer.dim() == 5
         if shared:
             outer = outer.reshape(-1, W * W).T.contiguous()  # [(k, l), (s, a, b)]
         else:
             outer = outer.expand(*batch, *outer.shape[-5:]).reshape(num, -1, W * W).transpose(-1, -2)
-        var = self.noise_std**2
         # with autograd the blocks are joined by cat; without, each thread writes its rows
-        # of one preallocated factor (no second 19 MB pass at the benchmark sizes)
+        # of one preallocated factor (no second pass over it)
         grad = torch.is_grad_enabled() and L.requires_grad
         out = None if grad else torch.empty(num, S, n, n, dtype=dtype, device=L.device)
 
         def factor(lo: int) -> Tensor | None:
             with torch.set_grad_enabled(grad):  # grad mode is per thread
-                Lc = L[lo : lo + self.chunk_size].double()
+                Lc = L[lo : lo + self.chunk_size].double().tril()
                 sig = (Lc @ Lc.transpose(-1, -2)).reshape(-1, D, W, D, W)
                 sig = sig.permute(0, 1, 3, 2, 4).reshape(-1, D * D, W * W)  # [c, (d, e), (k, l)]
                 cov = sig @ (outer if shared else outer[lo : lo + self.chunk_size])  # [c, (d, e), (s, a, b)]
@@ -368,11 +410,10 @@ class TrajectoryDistribution:
 
         starts = range(0, num, self.chunk_size)
         if L.device.type == "cpu" and len(starts) > 1 and torch.get_num_threads() > 1:
-            trils = list(_pool(torch.get_num_threads()).map(factor, starts))
+            trils = list(thread_pool(torch.get_num_threads()).map(factor, starts))
         else:
             trils = [factor(lo) for lo in starts]
-        tril = (torch.cat(trils) if out is None else out).reshape(*batch, S, n, n)
-        return sel_loc, tril
+        return torch.cat(trils) if out is None else out
 
     def marginal_log_prob(self, index: Tensor, pos: Tensor, kind: str = "pos", vel: Tensor | None = None) -> Tensor:
         """Log-density of trajectories ``[..., *B, T, D]`` at the grouped points ``index``.
@@ -494,20 +535,6 @@ def _orders(kind: str) -> list[int]:
 def _basis(mp: MovementPrimitive, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``mp.basis(times)`` with subnormals flushed (see :func:`_flush_subnormal`)."""
     return tuple(_flush_subnormal(b) for b in mp.basis(times))
-
-
-_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """A thread pool of ``workers`` threads for this process (a forked child makes its own).
-
-    Torch ops release the GIL, so blocks of small LAPACK calls run in parallel in it.
-    """
-    key = (os.getpid(), workers)
-    if key not in _POOLS:
-        _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="mp-marginal")
-    return _POOLS[key]
 
 
 def _flush_subnormal(x: Tensor) -> Tensor:

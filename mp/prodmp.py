@@ -288,17 +288,25 @@ class ProDMP(MovementPrimitive):
             xi1 = (1.0 + 0.5 * a * s) * decay
             dxi1 = -0.25 * a * a * s * decay
             ddxi1 = -0.25 * a * a * (1.0 - 0.5 * a * s) * decay
-        y0, v0 = values.init_pos.unsqueeze(-2), values.init_vel.unsqueeze(-2)  # [*B, 1, D]
-        col = lambda c: c.unsqueeze(-1)  # noqa: E731, [*B, T, 1]
+        # [ξ_1, τ y2] per order and time, times [y0; ẏ0]: one GEMM for all three orders
+        # (12 elementwise ops over [*B, T, D] cost ~5x more at TCE's sizes)
+        funcs = torch.stack(
+            [torch.stack(f, dim=-1) for f in ((xi1, tau * y2), (dxi1 / tau, dy2), (ddxi1 / tau**2, ddy2 / tau))],
+            dim=-3,
+        )  # [*Bt, 3, T, 2]
+        y0v0 = torch.stack(torch.broadcast_tensors(values.init_pos, values.init_vel), dim=-1).to(funcs.dtype)
+        T = funcs.shape[-2]
         try:
-            pos = y0 * col(xi1) + (tau * v0) * col(y2)
-            vel = y0 * col(dxi1 / tau) + v0 * col(dy2)
-            acc = y0 * col(ddxi1 / tau**2) + v0 * col(ddy2 / tau)
+            if funcs.dim() == 3:  # shared times: [*B·D, 2] @ [2, 3T], batch folded into the rows
+                out = (y0v0 @ funcs.reshape(3 * T, 2).T).reshape(*y0v0.shape[:-1], 3, T).movedim(-3, -1)
+            else:
+                out = torch.einsum("...otk,...dk->...otd", funcs, y0v0)
         except RuntimeError as err:
             raise ValueError(
                 f"batch shapes do not broadcast: times {tuple(s.shape)}, init_pos {tuple(values.init_pos.shape)}, "
                 f"init_vel {tuple(values.init_vel.shape)}"
             ) from err
+        pos, vel, acc = out.unbind(-3)
         return pos, vel, acc
 
     def extra_repr(self) -> str:

@@ -20,7 +20,7 @@ def wheel(tmp_path_factory) -> Path:
     # build from a copy: setuptools reuses a build/ folder in the source tree, whose stale
     # files would hide what the current pyproject.toml leaves out
     src = tmp_path_factory.mktemp("src") / "erl"
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "build", "logs", "*.egg-info", "__pycache__"))
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "build", "logs", "*.egg-info", "__pycache__", "*.so"))
     out = tmp_path_factory.mktemp("wheel")
     proc = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(src)],
@@ -44,6 +44,8 @@ def test_wheel_holds_every_module_asset_and_config(wheel):
     assert assets and assets <= names
     configs = {"erl/" + c for c in _tracked("conf/**/*.yaml")}
     assert len(configs) > 10 and configs <= names, f"configs missing from the wheel: {sorted(configs - names)}"
+    if shutil.which("cc") or shutil.which("gcc"):  # the optional C kernel of mp.distribution.marginal
+        assert any(n.startswith("mp/_cpairs") and n.endswith(".so") for n in names), "mp._cpairs not in the wheel"
 
 
 def test_unpacked_wheel_composes_its_own_configs(wheel, tmp_path):

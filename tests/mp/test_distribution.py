@@ -281,7 +281,9 @@ def test_marginals_in_threaded_blocks_match_hand_built_mvn_and_its_gradient(name
         torch.testing.assert_close(lp, lp_ref)
         (grad,) = torch.autograd.grad(lp.sum(), tril)
         (grad_ref,) = torch.autograd.grad(lp_ref.sum(), tril)
-        torch.testing.assert_close(grad, grad_ref)
+        # scale_tril's strict upper triangle is not read (as in torch's MultivariateNormal)
+        torch.testing.assert_close(grad, grad_ref.tril())
+        assert not grad.triu(1).any()
         with torch.no_grad():  # the path that writes one preallocated factor
             torch.testing.assert_close(dist.marginal_log_prob(index, y), lp.detach(), rtol=0, atol=1e-12)
         # per-element indices, shifted by the element's number modulo 3

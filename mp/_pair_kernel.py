@@ -1,0 +1,159 @@
+"""Python side of the C kernel ``mp._cpairs``: block plan, threads, autograd.
+
+The kernel computes the Cholesky factors of grouped trajectory marginals (see the comment at
+the top of ``mp/_cpairs.c``). Its gradient is that of the PyTorch implementation it replaces,
+recomputed in the backward pass, so the two paths cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+try:  # built from mp/_cpairs.c by setup.py; optional, as the build skips it without a compiler
+    from mp import _cpairs
+except ImportError:  # pragma: no cover - depends on the build
+    _cpairs = None
+
+__all__ = ["PairFactor", "available", "block_plan", "check_tril", "pair_factors", "thread_pool"]
+
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def thread_pool(workers: int) -> ThreadPoolExecutor:
+    """A pool of ``workers`` threads for this process (a forked child makes its own).
+
+    The kernel and PyTorch's ops release the GIL, so work split over it runs in parallel.
+    """
+    key = (os.getpid(), workers)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="mp-marginal")
+    return _POOLS[key]
+
+
+def available() -> bool:
+    """Whether the compiled kernel was built and imported."""
+    return _cpairs is not None
+
+
+def _split(N: int) -> list[tuple[int, int]]:
+    """``[lo, hi)`` ranges of ``N`` elements, one per thread of ``torch.get_num_threads()``."""
+    workers = max(1, min(torch.get_num_threads(), N))
+    return [(N * i // workers, N * (i + 1) // workers) for i in range(workers)]
+
+
+def _run(fn: Callable, args: tuple, N: int) -> list:
+    """``fn(*args, lo, hi)`` over the ranges of :func:`_split`, in the thread pool when several."""
+    bounds = _split(N)
+    if len(bounds) == 1:
+        return [fn(*args, *bounds[0])]
+    return list(thread_pool(len(bounds)).map(lambda r: fn(*args, *r), bounds))
+
+
+def check_tril(L: Tensor) -> tuple[int, float, float] | None:
+    """One pass over a contiguous CPU ``[*B, P, P]`` factor: (NaN/inf count, max |strict upper|,
+    min diagonal); None where the kernel does not apply (then check with PyTorch)."""
+    if (
+        _cpairs is None or L.device.type != "cpu" or L.dtype not in (torch.float32, torch.float64)
+        or not L.is_contiguous() or L.numel() == 0
+    ):
+        return None
+    P = L.shape[-1]
+    N = L.numel() // (P * P)
+    parts = _run(_cpairs.check_tril, (L.data_ptr(), L.dtype == torch.float64, P), N)
+    return sum(p[0] for p in parts), max(p[1] for p in parts), min(p[2] for p in parts)
+
+
+def block_plan(inv: Tensor, Q: int, UQ: int) -> tuple[Tensor, Tensor]:
+    """Gram blocks each batch element needs, and where each covariance entry finds its block.
+
+    Row ``a = q·K + k`` of group ``s`` is basis row ``inv[s, k]·Q + q``. The entry
+    ``((d, a), (e, c))`` is ``G_xy[d, e]`` with ``x, y`` the rows of ``a, c``; only blocks with
+    ``x >= y`` are computed (``G_yx = G_xyᵀ``), so each pair of points shared by several
+    groups (TCE's consecutive pairs share every inner point) is contracted once.
+
+    Returns:
+        ``pairs`` ``[NP, 2]`` (x, y) and ``lut`` ``[S, QK, QK]`` = ``2·block + transposed``.
+    """
+    S, K = inv.shape
+    q = torch.arange(Q, device=inv.device).view(Q, 1)
+    rowid = (inv.unsqueeze(-2) * Q + q).reshape(S, Q * K)  # [S, QK], a = q K + k
+    ra = rowid.unsqueeze(-1).expand(S, Q * K, Q * K)
+    rc = rowid.unsqueeze(-2).expand(S, Q * K, Q * K)
+    flip = ra < rc
+    key = torch.maximum(ra, rc) * UQ + torch.minimum(ra, rc)
+    uniq, block = torch.unique(key, return_inverse=True)
+    pairs = torch.stack([uniq // UQ, uniq % UQ], dim=-1).contiguous()
+    lut = (2 * block + flip.long()).contiguous()
+    return pairs, lut
+
+
+def pair_factors(L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype: torch.dtype) -> Tensor:
+    """Cholesky factors ``[N, S, n, n]`` (``dtype``, ``n = D·Q·K``) of grouped marginal covariances.
+
+    Args:
+        L: ``[N, P, P]`` weight-covariance factor (float32 or float64, CPU); its strict upper
+            triangle is not read.
+        rows: ``[UQ, W]`` or ``[N, UQ, W]`` float64 basis rows of the distinct points, row
+            ``u·Q + q`` for point ``u`` and derivative order ``q``.
+        inv: ``[S, K]`` index of each group's points into the distinct ones.
+        Q: derivative orders per point (1, or 2 for positions and velocities).
+        var: observation-noise variance added to the diagonal.
+        dtype: float32 or float64, the factor's dtype.
+
+    Raises:
+        ValueError: if a covariance is not positive definite (or holds NaN).
+    """
+    if _cpairs is None:
+        raise RuntimeError("mp._cpairs was not built (no C compiler at install time)")
+    N, P, _ = L.shape
+    S, K = inv.shape
+    UQ, W = rows.shape[-2:]
+    D = P // W
+    if D * W != P or L.dtype not in (torch.float32, torch.float64) or dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"pair_factors: P = {P} with W = {W}, L {L.dtype}, out {dtype}")
+    L = L.detach().contiguous()
+    rows = rows.detach().to(torch.float64).contiguous()
+    pairs, lut = block_plan(inv.to(torch.int64), Q, UQ)
+    n = D * Q * K
+    out = torch.empty(N, S, n, n, dtype=dtype)
+    args = (
+        L.data_ptr(), L.dtype == torch.float64, rows.data_ptr(), rows.dim() == 3, pairs.data_ptr(),
+        lut.data_ptr(), float(var), out.data_ptr(), dtype == torch.float64, D, W, UQ, S, Q * K, pairs.shape[0],
+    )
+    bad = sum(_run(_cpairs.pair_factors, args, N))
+    if bad:
+        raise ValueError(
+            f"the marginal covariance is not positive definite ({bad} non-positive pivots: points with zero "
+            "variance, e.g. a start fixed by boundary conditions, or repeated indices); raise noise_std"
+        )
+    return out
+
+
+class PairFactor(torch.autograd.Function):
+    """:func:`pair_factors` with the gradient of ``reference``, the PyTorch path it replaces.
+
+    ``reference(L)`` must compute the same factors differentiably; the backward pass runs it
+    again and differentiates it (first order only).
+    """
+
+    @staticmethod
+    def forward(ctx, L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype: torch.dtype,
+                reference: Callable[[Tensor], Tensor]) -> Tensor:
+        ctx.save_for_backward(L)
+        ctx.reference = reference
+        return pair_factors(L, rows, inv, Q, var, dtype)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):
+        (L,) = ctx.saved_tensors
+        with torch.enable_grad():
+            Lg = L.detach().requires_grad_()
+            (grad_L,) = torch.autograd.grad(ctx.reference(Lg), Lg, grad)
+        return grad_L, None, None, None, None, None, None
