@@ -2,16 +2,18 @@
 
 Batch 1024 × 7 DoF × 8 basis (+ goal for ProDMP) × 100 time steps over 2 s, float32, CPU.
 Times per call for (a) mean position + velocity, (b) full position covariance, (c) the 24
-consecutive point-pair marginals TCE uses (MultivariateNormal incl. Cholesky), and the peak
-memory each call adds. Every case runs in its own subprocess so that peak RSS is per case.
+consecutive point-pair marginals TCE uses (MultivariateNormal incl. Cholesky; ``pairs`` with the
+C kernel mp/_cpairs.c, ``pairs-pt`` with the PyTorch path that serves gradients and machines
+without a C compiler), and the peak memory each call adds. Every case runs in its own
+subprocess so that peak RSS is per case.
 
 Both sides run with PyTorch's ``THP_MEM_ALLOC_ENABLE=1`` (transparent huge pages for large CPU
 tensors) unless ``--no-thp``: without it, page-faulting the fresh 2 GB covariance dominates (b)
 for both libraries.
 
-It also prints two floors measured the same way: filling a fresh tensor of the full
-covariance's size (no MP can write (b) faster) and the LAPACK float64 Cholesky of the
-24 × batch pair covariances that (c) must factor; (b) over the latter bounds (b)/(c).
+It also prints floors measured the same way: filling a fresh tensor of the full covariance's
+size (no MP can write (b) faster), filling a fresh tensor of (c)'s factors (no (c) is faster),
+and, for scale, PyTorch's LAPACK float64 Cholesky of the 24 × batch pair covariances alone.
 
 Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp] [--baseline DIR]``.
 mp_pytorch is optional (``pip install -e .[bench]``); without it only erl's numbers print.
@@ -58,6 +60,10 @@ def _inputs(num_params: int, batch: int):
 
 
 def _case_erl(kind: str, op: str, batch: int):
+    if op == "pairs-pt":
+        from mp.distribution import TrajectoryDistribution
+
+        TrajectoryDistribution.use_kernel = False
     mp = _erl_mp(kind)
     times = torch.linspace(DURATION / T, DURATION, T)
     mean, tril = _inputs(mp.num_params, batch)
@@ -103,12 +109,15 @@ def _case_mpp(kind: str, op: str, batch: int):
 def _case_floor(kind: str, op: str, batch: int):
     """What the machine needs at least, with nothing MP-specific in it:
     ``write``: allocate and fill a fresh tensor of the full covariance's size (the (b) output);
-    ``chol64``: LAPACK Cholesky of the 24 × batch float64 14 × 14 pair covariances (what (c)
-    factors; float64 because ProDMP's pair covariances are too ill-conditioned for float32)."""
+    ``write-pairs``: the same for the 24 × batch 14 × 14 float32 factors (the (c) output);
+    ``chol64``: PyTorch's LAPACK Cholesky of the 24 × batch float64 14 × 14 pair covariances
+    (float64 because ProDMP's pair covariances are too ill-conditioned for float32)."""
     n_pair = 2 * DOF
     if op == "write":
         n = DOF * T
         return lambda: torch.empty(batch, n, n).fill_(1.0)
+    if op == "write-pairs":
+        return lambda: torch.empty(batch, 24, n_pair, n_pair).fill_(1.0)
     g = torch.Generator().manual_seed(0)
     a = torch.randn(batch * 24, n_pair, 4 * n_pair, generator=g, dtype=torch.float64)
     spd = a @ a.transpose(-1, -2) + torch.eye(n_pair, dtype=torch.float64)
@@ -170,26 +179,26 @@ def main() -> None:
           f"THP_MEM_ALLOC_ENABLE={0 if args.no_thp else 1}, load average {os.getloadavg()[0]:.2f}")
     if args.baseline and not os.path.isdir(os.path.join(args.baseline, "mp")):
         parser.error(f"--baseline {args.baseline!r} is not an erl checkout (no mp/ folder in it)")
-    header = f"{'mp':7s} {'op':5s} {'erl ms':>9s} {'erl MB':>8s} {'mpp ms':>9s} {'mpp MB':>8s} {'mpp/erl':>8s}"
+    header = f"{'mp':7s} {'op':8s} {'erl ms':>9s} {'erl MB':>8s} {'mpp ms':>9s} {'mpp MB':>8s} {'mpp/erl':>8s}"
     if args.baseline:
         header += f" {'base ms':>9s} {'base MB':>8s} {'base/erl':>9s}"
     print(header)
     print("-" * len(header))
     results = {}
     for kind in ("bmp", "promp", "prodmp"):
-        for op in ("mean", "cov", "pairs"):
+        for op in ("mean", "cov", "pairs", "pairs-pt"):
             ours = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
             base = None
             if args.baseline:
                 base = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp, args.baseline)
             theirs = None
-            if have_mpp and kind != "bmp" and op != "pairs":
+            if have_mpp and kind != "bmp" and op in ("mean", "cov"):
                 theirs = _run_case(f"mpp:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
             results[(kind, op)] = ours
             if "error" in ours:
-                print(f"{kind:7s} {op:5s} error: {ours['error']}")
+                print(f"{kind:7s} {op:8s} error: {ours['error']}")
                 continue
-            line = f"{kind:7s} {op:5s} {ours['ms']:9.2f} {ours['peak_mb']:8.1f}"
+            line = f"{kind:7s} {op:8s} {ours['ms']:9.2f} {ours['peak_mb']:8.1f}"
             if theirs and "error" not in theirs:
                 line += f" {theirs['ms']:9.2f} {theirs['peak_mb']:8.1f} {theirs['ms'] / ours['ms']:8.2f}x"
             elif theirs:
@@ -201,20 +210,21 @@ def main() -> None:
             elif base:
                 line += f"  baseline error: {base['error']}"
             print(line)
-    floors = {op: _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp) for op in ("write", "chol64")}
-    chol = None
+    floors = {op: _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp)
+              for op in ("write", "write-pairs", "chol64")}
     if all("error" not in f for f in floors.values()):
-        chol = floors["chol64"]["ms"]
         print(f"floors: filling a fresh {args.batch}x{DOF * T}x{DOF * T} float32 tensor {floors['write']['ms']:.1f} ms "
-              f"(no (b) is faster); LAPACK float64 Cholesky of {24 * args.batch} 14x14 matrices {chol:.1f} ms "
-              "(no float64 (c) is faster)")
+              f"(no (b) is faster); a fresh {args.batch}x24x14x14 one {floors['write-pairs']['ms']:.1f} ms (no (c) is "
+              f"faster); PyTorch's LAPACK float64 Cholesky of {24 * args.batch} 14x14 matrices alone "
+              f"{floors['chol64']['ms']:.1f} ms")
     print()
     for kind in ("bmp", "promp", "prodmp"):
-        cov, pairs = results.get((kind, "cov")), results.get((kind, "pairs"))
+        cov, pairs, pt = (results.get((kind, op)) for op in ("cov", "pairs", "pairs-pt"))
         if cov and pairs and "error" not in cov and "error" not in pairs:
-            bound = f"; at most {cov['ms'] / chol:.1f}x with float64 pair factors" if chol else ""
-            print(f"{kind}: (b) full covariance / (c) pair marginals = {cov['ms'] / pairs['ms']:.1f}x "
-                  f"(target >= 20x{bound}); (c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
+            torch_path = f"; PyTorch path {cov['ms'] / pt['ms']:.1f}x" if pt and "error" not in pt else ""
+            print(f"{kind}: (b) full covariance / (c) pair marginals = {cov['ms'] / pairs['ms']:.1f}x (target >= 20x"
+                  f"{torch_path}); (c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
+
 
 if __name__ == "__main__":
     main()

@@ -100,15 +100,15 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                 const double *rb = rows + (rows_per_elem ? el[v] * UQ * W : 0);
                 for (int64_t x = 0; x < UQ * W; ++x) ((double *)(R + x))[v] = rb[x];
             }
-        /* 2. M[uq][d][p] for p < (d+1)W (L[dW + k][p] = 0 beyond); four p at a time keep
-         *    four FMA chains in flight */
-        for (int64_t uq = 0; uq < UQ; ++uq) {
-            const v8 *r = R + uq * W;
-            for (int64_t d = 0; d < D; ++d) {
-                const int64_t pe = (d + 1) * W;
-                v8 *m = M + (uq * D + d) * P;
-                int64_t p = 0;
-                for (; p + 4 <= pe; p += 4) {
+        /* 2. M[uq][d][p] for p < (d+1)W (L[dW + k][p] = 0 beyond). The points are the inner
+         *    loop, so the W x 4 block of L they all mix stays in L1; four p at a time keep four
+         *    FMA chains in flight. */
+        for (int64_t d = 0; d < D; ++d) {
+            const int64_t pe = (d + 1) * W;
+            int64_t p = 0;
+            for (; p + 4 <= pe; p += 4)
+                for (int64_t uq = 0; uq < UQ; ++uq) {
+                    const v8 *r = R + uq * W;
                     v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
                     for (int64_t k = 0; k < W; ++k) {
                         const v8 *l = Lv + (d * W + k) * P + p;
@@ -117,40 +117,79 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                         a2 += r[k] * l[2];
                         a3 += r[k] * l[3];
                     }
-                    m[p] = a0;
-                    m[p + 1] = a1;
-                    m[p + 2] = a2;
-                    m[p + 3] = a3;
+                    v8 *m = M + (uq * D + d) * P + p;
+                    m[0] = a0;
+                    m[1] = a1;
+                    m[2] = a2;
+                    m[3] = a3;
                 }
-                for (; p < pe; ++p) {
+            for (; p < pe; ++p)
+                for (int64_t uq = 0; uq < UQ; ++uq) {
+                    const v8 *r = R + uq * W;
                     v8 a0 = {0};
                     for (int64_t k = 0; k < W; ++k) a0 += r[k] * Lv[(d * W + k) * P + p];
-                    m[p] = a0;
+                    M[(uq * D + d) * P + p] = a0;
                 }
-            }
         }
-        /* 3. G_xy[d][e] = sum_{p < (min(d, e) + 1) W} M[x][d][p] M[y][e][p] */
+        /* 3. G_xy[d][e] = sum_{p < (min(d, e) + 1) W} M[x][d][p] M[y][e][p], four e per pass
+         *    over M[x][d] (one load of x for four FMAs). For x == y only e <= d (symmetric). */
         for (int64_t blk = 0; blk < NP; ++blk) {
             const v8 *Mx = M + pairs[2 * blk] * D * P;
             const v8 *My = M + pairs[2 * blk + 1] * D * P;
             v8 *g = G + blk * D * D;
-            const int sym = pairs[2 * blk] == pairs[2 * blk + 1];  /* G_xx is symmetric */
-            for (int64_t d = 0; d < D; ++d)
-                for (int64_t e = 0; e < (sym ? d + 1 : D); ++e) {
-                    const v8 *x = Mx + d * P, *y = My + e * P;
-                    const int64_t pe = ((d < e ? d : e) + 1) * W;
+            const int sym = pairs[2 * blk] == pairs[2 * blk + 1];
+            for (int64_t d = 0; d < D; ++d) {
+                const v8 *x = Mx + d * P;
+                const int64_t eend = sym ? d + 1 : D;
+                int64_t e = 0;
+                for (; e + 4 <= eend; e += 4) {  /* p < (e + 1) W for each; M is zero beyond */
+                    const v8 *y0 = My + e * P, *y1 = y0 + P, *y2 = y1 + P, *y3 = y2 + P;
+                    const int64_t pd = (d + 1) * W;
                     v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+                    const int64_t p0 = (e + 1) * W < pd ? (e + 1) * W : pd;
+                    const int64_t p1 = (e + 2) * W < pd ? (e + 2) * W : pd;
+                    const int64_t p2 = (e + 3) * W < pd ? (e + 3) * W : pd;
+                    const int64_t p3 = (e + 4) * W < pd ? (e + 4) * W : pd;
                     int64_t p = 0;
-                    for (; p + 4 <= pe; p += 4) {
+                    for (; p < p0; ++p) {
+                        const v8 xp = x[p];
+                        a0 += xp * y0[p];
+                        a1 += xp * y1[p];
+                        a2 += xp * y2[p];
+                        a3 += xp * y3[p];
+                    }
+                    for (; p < p1; ++p) {
+                        const v8 xp = x[p];
+                        a1 += xp * y1[p];
+                        a2 += xp * y2[p];
+                        a3 += xp * y3[p];
+                    }
+                    for (; p < p2; ++p) {
+                        const v8 xp = x[p];
+                        a2 += xp * y2[p];
+                        a3 += xp * y3[p];
+                    }
+                    for (; p < p3; ++p) a3 += x[p] * y3[p];
+                    g[d * D + e] = a0;
+                    g[d * D + e + 1] = a1;
+                    g[d * D + e + 2] = a2;
+                    g[d * D + e + 3] = a3;
+                }
+                for (; e < eend; ++e) {
+                    const v8 *y = My + e * P;
+                    const int64_t pe = ((d < e ? d : e) + 1) * W;
+                    v8 a0 = {0}, a1 = {0};
+                    int64_t p = 0;
+                    for (; p + 2 <= pe; p += 2) {
                         a0 += x[p] * y[p];
                         a1 += x[p + 1] * y[p + 1];
-                        a2 += x[p + 2] * y[p + 2];
-                        a3 += x[p + 3] * y[p + 3];
                     }
                     for (; p < pe; ++p) a0 += x[p] * y[p];
-                    g[d * D + e] = (a0 + a1) + (a2 + a3);
-                    if (sym) g[e * D + d] = g[d * D + e];
+                    g[d * D + e] = a0 + a1;
                 }
+                if (sym)
+                    for (int64_t e2 = 0; e2 < d; ++e2) g[e2 * D + d] = g[d * D + e2];
+            }
         }
         for (int64_t s = 0; s < S; ++s) {
             /* 4. C[i][j] for j <= i, i = d QK + a, j = e QK + c */
@@ -193,6 +232,22 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                     for (int64_t j = 0; j < n; ++j) {
                         const v8 c = j <= i ? C[i * n + j] : (v8){0};
                         for (int64_t v = 0; v < lanes; ++v) o[v][i * n + j] = c[v];
+                    }
+            } else if (lanes == 8) {
+                float *o = (float *)out + (b0 * S + s) * n * n;
+                const int64_t st = S * n * n;  /* from one element's factor to the next's */
+                for (int64_t i = 0; i < n; ++i)
+                    for (int64_t j = 0; j < n; ++j) {
+                        const v8f c = j <= i ? __builtin_convertvector(C[i * n + j], v8f) : (v8f){0};
+                        float *q = o + i * n + j;
+                        q[0] = c[0];
+                        q[st] = c[1];
+                        q[2 * st] = c[2];
+                        q[3 * st] = c[3];
+                        q[4 * st] = c[4];
+                        q[5 * st] = c[5];
+                        q[6 * st] = c[6];
+                        q[7 * st] = c[7];
                     }
             } else {
                 float *o[8];

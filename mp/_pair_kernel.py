@@ -11,6 +11,7 @@ import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
@@ -48,11 +49,12 @@ def _split(N: int) -> list[tuple[int, int]]:
 
 
 def _run(fn: Callable, args: tuple, N: int) -> list:
-    """``fn(*args, lo, hi)`` over the ranges of :func:`_split`, in the thread pool when several."""
+    """``fn(*args, lo, hi)`` over the ranges of :func:`_split`: the first on this thread, the
+    others in the thread pool."""
     bounds = _split(N)
-    if len(bounds) == 1:
-        return [fn(*args, *bounds[0])]
-    return list(thread_pool(len(bounds)).map(lambda r: fn(*args, *r), bounds))
+    rest = [thread_pool(len(bounds) - 1).submit(fn, *args, *r) for r in bounds[1:]] if len(bounds) > 1 else []
+    first = fn(*args, *bounds[0])
+    return [first] + [f.result() for f in rest]
 
 
 def check_tril(L: Tensor) -> tuple[int, float, float] | None:
@@ -121,7 +123,10 @@ def pair_factors(L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype
     rows = rows.detach().to(torch.float64).contiguous()
     pairs, lut = block_plan(inv.to(torch.int64), Q, UQ)
     n = D * Q * K
-    out = torch.empty(N, S, n, n, dtype=dtype)
+    # allocated by NumPy (plain malloc): with THP_MEM_ALLOC_ENABLE=1, which the full covariance
+    # wants, torch.empty gives every large tensor fresh huge-page-advised memory, and faulting
+    # it in cost 3-12 ms per call for the 19 MB of TCE's factors; malloc reuses freed memory
+    out = torch.from_numpy(np.empty((N, S, n, n), dtype=np.float64 if dtype == torch.float64 else np.float32))
     args = (
         L.data_ptr(), L.dtype == torch.float64, rows.data_ptr(), rows.dim() == 3, pairs.data_ptr(),
         lut.data_ptr(), float(var), out.data_ptr(), dtype == torch.float64, D, W, UQ, S, Q * K, pairs.shape[0],

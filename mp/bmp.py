@@ -166,7 +166,23 @@ class BMP(MovementPrimitive):
 
     # ------------------------------------------------------------------ basis
     def _spline_bases(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Position, velocity and acceleration bases over all ``n`` control points."""
+        """Position, velocity and acceleration bases over all ``n`` control points.
+
+        The last result is kept for the same (unchanged, grad-free) ``times`` tensor:
+        :meth:`basis` and :meth:`offset` are usually called on the same times one after the
+        other, and the Cox–de Boor recursion costs more than both products.
+        """
+        last = self._last_bases
+        if last is not None and last[0] is times and last[1] == times._version:
+            return last[2]
+        bases = self._spline_bases_uncached(times)
+        if not times.requires_grad:
+            self._last_bases = (times, times._version, bases)  # holds times: its id stays unique
+        return bases
+
+    _last_bases: tuple | None = None
+
+    def _spline_bases_uncached(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         u = self.phase(times)
         dtype, device = times.dtype, times.device
         T = self.duration

@@ -176,3 +176,22 @@ def test_pytorch_path_without_the_kernel(monkeypatch):
     got = mp.distribution(mean, tril, times, noise_std=0.01, **vals).marginal(index).scale_tril
     ref = _reference_factor(mp, mean, tril, times, vals, index, "pos", 0.01)
     torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-10)
+
+
+@needs_kernel
+@pytest.mark.parametrize("make", [
+    lambda: BMP(7, 11, 3, duration=2.0, start="pos+vel", end="vel"),
+    lambda: ProMP(7, 8, duration=2.0),
+    lambda: ProDMP(7, 8, duration=2.0),
+    lambda: ProMP(9, 5, duration=2.0),  # D = 9: a Gram row block of four plus a rest of one
+])
+def test_kernel_at_benchmark_sizes(make):
+    """7 DoF (Gram rows in blocks of four, then the rest), TCE's 24 consecutive pairs."""
+    mp = make()
+    mean, tril, times, vals = _inputs(mp, 10, F64, seed=5)
+    pts = torch.arange(0, 40, 1)[:25]
+    index = torch.stack([pts[:-1], pts[1:]], -1)
+    for kind in ("pos", "pos+vel"):
+        got = mp.distribution(mean, tril, times, noise_std=1e-3, **vals).marginal(index, kind=kind).scale_tril
+        ref = _reference_factor(mp, mean, tril, times, vals, index, kind, 1e-3)
+        torch.testing.assert_close(got, ref, rtol=1e-8, atol=1e-9)
