@@ -15,8 +15,8 @@
  * this). Here the groups of one element are the SIMD lanes of the factorisation, and the
  * basis-mixed rows M stay in cache for all the groups that share a point.
  *
- * The Python side (mp/_pair_kernel.py) checks shapes, dtypes and contiguity, and splits the
- * batch over threads; this function releases the GIL.
+ * The Python side (mp/_pair_kernel.py) checks shapes, dtypes and contiguity and hands over
+ * PyTorch's OpenMP runtime; the entry points release the GIL.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -318,18 +318,92 @@ static int check_tril(const void *L, int l64, int64_t P, int64_t lo, int64_t hi,
     return 0;
 }
 
+/* ------------------------------------------------------------------ threads
+ * Work is split over the threads of the OpenMP runtime PyTorch already loaded (libgomp's
+ * GOMP_parallel ABI, looked up by mp/_pair_kernel.py), so that it runs on PyTorch's own
+ * intra-op threads: a second pool of threads would compete for the cores with PyTorch's,
+ * which spin for milliseconds after every parallel op (1.5x slower here). Without a
+ * runtime (set_openmp not called) the Python side splits the work over its own threads. */
+typedef void (*gomp_parallel_fn)(void (*)(void *), void *, unsigned, unsigned);
+typedef int (*omp_int_fn)(void);
+static gomp_parallel_fn gomp_parallel = NULL;
+static omp_int_fn omp_thread_num = NULL, omp_num_threads = NULL;
+
+static PyObject *py_set_openmp(PyObject *self, PyObject *args)
+{
+    unsigned long long par, num, tid;
+    if (!PyArg_ParseTuple(args, "KKK", &par, &num, &tid)) return NULL;
+    gomp_parallel = (gomp_parallel_fn)(uintptr_t)par;
+    omp_num_threads = (omp_int_fn)(uintptr_t)num;
+    omp_thread_num = (omp_int_fn)(uintptr_t)tid;
+    Py_RETURN_NONE;
+}
+
+#define MAX_THREADS 256
+
+struct pair_job {
+    const void *L; int l64; const double *rows; int rows_per_elem; const int64_t *pairs, *lut; double var;
+    void *out; int o64; int64_t D, W, UQ, S, QK, NP, lo, hi;
+    int64_t bad[MAX_THREADS];
+    int used;
+};
+
+static void pair_worker(void *p)
+{
+    struct pair_job *j = p;
+    const int64_t t = omp_thread_num(), nt = omp_num_threads();
+    if (t == 0) j->used = (int)nt;
+    const int64_t groups = (j->hi - j->lo + 7) / 8;  /* whole lane groups per thread */
+    const int64_t lo = j->lo + 8 * (groups * t / nt), hi = j->lo + 8 * (groups * (t + 1) / nt);
+    j->bad[t] = pair_factors(j->L, j->l64, j->rows, j->rows_per_elem, j->pairs, j->lut, j->var, j->out, j->o64,
+                             j->D, j->W, j->UQ, j->S, j->QK, j->NP, lo, hi < j->hi ? hi : j->hi);
+}
+
+struct check_job {
+    const void *L; int l64; int64_t P, lo, hi;
+    int64_t nonfinite[MAX_THREADS]; double upper[MAX_THREADS], diag[MAX_THREADS]; int err[MAX_THREADS];
+    int used;
+};
+
+static void check_worker(void *p)
+{
+    struct check_job *j = p;
+    const int64_t t = omp_thread_num(), nt = omp_num_threads();
+    if (t == 0) j->used = (int)nt;
+    const int64_t n = j->hi - j->lo;
+    j->err[t] = check_tril(j->L, j->l64, j->P, j->lo + n * t / nt, j->lo + n * (t + 1) / nt, &j->nonfinite[t],
+                           &j->upper[t], &j->diag[t]);
+}
+
 static PyObject *py_check_tril(PyObject *self, PyObject *args)
 {
     unsigned long long L;
-    int l64;
+    int l64, threads;
     long long P, lo, hi;
-    if (!PyArg_ParseTuple(args, "KpLLL", &L, &l64, &P, &lo, &hi)) return NULL;
-    int64_t nonfinite;
-    double upper, diag;
-    int err;
-    Py_BEGIN_ALLOW_THREADS
-    err = check_tril((const void *)(uintptr_t)L, l64, P, lo, hi, &nonfinite, &upper, &diag);
-    Py_END_ALLOW_THREADS
+    if (!PyArg_ParseTuple(args, "KpLLLi", &L, &l64, &P, &lo, &hi, &threads)) return NULL;
+    int64_t nonfinite = 0;
+    double upper = 0.0, diag = INFINITY;
+    int err = 0;
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (gomp_parallel && threads > 1) {
+        struct check_job *j = calloc(1, sizeof(struct check_job));
+        if (!j) return PyErr_NoMemory();
+        j->L = (const void *)(uintptr_t)L; j->l64 = l64; j->P = P; j->lo = lo; j->hi = hi;
+        Py_BEGIN_ALLOW_THREADS
+        gomp_parallel(check_worker, j, (unsigned)threads, 0);
+        Py_END_ALLOW_THREADS
+        for (int t = 0; t < j->used; ++t) {
+            nonfinite += j->nonfinite[t];
+            if (j->upper[t] > upper) upper = j->upper[t];
+            if (j->diag[t] < diag) diag = j->diag[t];
+            err |= j->err[t];
+        }
+        free(j);
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        err = check_tril((const void *)(uintptr_t)L, l64, P, lo, hi, &nonfinite, &upper, &diag);
+        Py_END_ALLOW_THREADS
+    }
     if (err) return PyErr_NoMemory();
     return Py_BuildValue("Ldd", (long long)nonfinite, upper, diag);
 }
@@ -337,27 +411,46 @@ static PyObject *py_check_tril(PyObject *self, PyObject *args)
 static PyObject *py_pair_factors(PyObject *self, PyObject *args)
 {
     unsigned long long L, rows, pairs, lut, out;
-    int l64, rows_per_elem, o64;
+    int l64, rows_per_elem, o64, threads;
     double var;
     long long D, W, UQ, S, QK, NP, lo, hi;
-    if (!PyArg_ParseTuple(args, "KpKpKKdKpLLLLLLLL", &L, &l64, &rows, &rows_per_elem, &pairs, &lut, &var, &out,
-                          &o64, &D, &W, &UQ, &S, &QK, &NP, &lo, &hi))
+    if (!PyArg_ParseTuple(args, "KpKpKKdKpLLLLLLLLi", &L, &l64, &rows, &rows_per_elem, &pairs, &lut, &var, &out,
+                          &o64, &D, &W, &UQ, &S, &QK, &NP, &lo, &hi, &threads))
         return NULL;
-    int64_t bad;
-    Py_BEGIN_ALLOW_THREADS
-    bad = pair_factors((const void *)(uintptr_t)L, l64, (const double *)(uintptr_t)rows, rows_per_elem,
-                       (const int64_t *)(uintptr_t)pairs, (const int64_t *)(uintptr_t)lut, var,
-                       (void *)(uintptr_t)out, o64, D, W, UQ, S, QK, NP, lo, hi);
-    Py_END_ALLOW_THREADS
+    int64_t bad = 0;
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (gomp_parallel && threads > 1 && hi - lo > 8) {
+        struct pair_job *j = calloc(1, sizeof(struct pair_job));
+        if (!j) return PyErr_NoMemory();
+        *j = (struct pair_job){(const void *)(uintptr_t)L, l64, (const double *)(uintptr_t)rows, rows_per_elem,
+                               (const int64_t *)(uintptr_t)pairs, (const int64_t *)(uintptr_t)lut, var,
+                               (void *)(uintptr_t)out, o64, D, W, UQ, S, QK, NP, lo, hi, {0}, 0};
+        Py_BEGIN_ALLOW_THREADS
+        gomp_parallel(pair_worker, j, (unsigned)threads, 0);
+        Py_END_ALLOW_THREADS
+        for (int t = 0; t < j->used; ++t) {
+            if (j->bad[t] < 0) bad = -1;
+            if (bad >= 0) bad += j->bad[t];
+        }
+        free(j);
+    } else {
+        Py_BEGIN_ALLOW_THREADS
+        bad = pair_factors((const void *)(uintptr_t)L, l64, (const double *)(uintptr_t)rows, rows_per_elem,
+                           (const int64_t *)(uintptr_t)pairs, (const int64_t *)(uintptr_t)lut, var,
+                           (void *)(uintptr_t)out, o64, D, W, UQ, S, QK, NP, lo, hi);
+        Py_END_ALLOW_THREADS
+    }
     if (bad < 0) return PyErr_NoMemory();
     return PyLong_FromLongLong(bad);
 }
 
 static PyMethodDef methods[] = {
+    {"set_openmp", py_set_openmp, METH_VARARGS,
+     "set_openmp(GOMP_parallel, omp_get_num_threads, omp_get_thread_num): addresses in the loaded runtime."},
     {"check_tril", py_check_tril, METH_VARARGS,
-     "check_tril(L, l64, P, lo, hi) -> (NaN/inf count, max |strict upper|, min diagonal)."},
+     "check_tril(L, l64, P, lo, hi, threads) -> (NaN/inf count, max |strict upper|, min diagonal)."},
     {"pair_factors", py_pair_factors, METH_VARARGS,
-     "pair_factors(L, l64, rows, rows_per_elem, pairs, lut, var, out, o64, D, W, UQ, S, QK, NP, lo, hi) -> "
+     "pair_factors(L, l64, rows, rows_per_elem, pairs, lut, var, out, o64, D, W, UQ, S, QK, NP, lo, hi, threads) -> "
      "number of non-positive pivots. Raw pointers; see mp/_pair_kernel.py."},
     {NULL, NULL, 0, NULL},
 };

@@ -7,6 +7,7 @@ recomputed in the backward pass, so the two paths cannot drift apart.
 
 from __future__ import annotations
 
+import ctypes
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -20,6 +21,35 @@ try:  # built from mp/_cpairs.c by setup.py; optional, as the build skips it wit
     from mp import _cpairs
 except ImportError:  # pragma: no cover - depends on the build
     _cpairs = None
+
+
+def _torch_openmp() -> ctypes.CDLL | None:
+    """The OpenMP runtime PyTorch loaded (libgomp, or a runtime with its GOMP_* entry points,
+    such as LLVM's libomp or Intel's libiomp5), found among the mapped libraries; None if there
+    is none or the platform has no /proc/self/maps."""
+    if "OpenMP" not in torch.__config__.parallel_info():
+        return None
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if line.rstrip().endswith((".so", ".so.1", ".so.5"))}
+    except OSError:
+        return None
+    for path in sorted(paths):
+        name = os.path.basename(path)
+        if name.startswith(("libgomp", "libomp", "libiomp5")):
+            try:
+                lib = ctypes.CDLL(path)  # already loaded: the same instance
+                lib.GOMP_parallel, lib.omp_get_num_threads, lib.omp_get_thread_num  # noqa: B018
+                return lib
+            except (OSError, AttributeError):
+                continue
+    return None
+
+
+_OPENMP = _torch_openmp() if _cpairs is not None else None
+if _OPENMP is not None:
+    _cpairs.set_openmp(*(ctypes.cast(getattr(_OPENMP, f), ctypes.c_void_p).value
+                         for f in ("GOMP_parallel", "omp_get_num_threads", "omp_get_thread_num")))
 
 __all__ = ["PairFactor", "available", "block_plan", "check_tril", "pair_factors", "thread_pool"]
 
@@ -49,11 +79,14 @@ def _split(N: int) -> list[tuple[int, int]]:
 
 
 def _run(fn: Callable, args: tuple, N: int) -> list:
-    """``fn(*args, lo, hi)`` over the ranges of :func:`_split`: the first on this thread, the
-    others in the thread pool."""
+    """``fn(*args, lo, hi, threads)`` on ``torch.get_num_threads()`` threads: PyTorch's own
+    OpenMP threads when its runtime was found (one call), else this thread and the pool (one
+    call per range of :func:`_split`)."""
+    if _OPENMP is not None:
+        return [fn(*args, 0, N, torch.get_num_threads())]
     bounds = _split(N)
-    rest = [thread_pool(len(bounds) - 1).submit(fn, *args, *r) for r in bounds[1:]] if len(bounds) > 1 else []
-    first = fn(*args, *bounds[0])
+    rest = [thread_pool(len(bounds) - 1).submit(fn, *args, *r, 1) for r in bounds[1:]] if len(bounds) > 1 else []
+    first = fn(*args, *bounds[0], 1)
     return [first] + [f.result() for f in rest]
 
 

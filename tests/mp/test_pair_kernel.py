@@ -195,3 +195,31 @@ def test_kernel_at_benchmark_sizes(make):
         got = mp.distribution(mean, tril, times, noise_std=1e-3, **vals).marginal(index, kind=kind).scale_tril
         ref = _reference_factor(mp, mean, tril, times, vals, index, kind, 1e-3)
         torch.testing.assert_close(got, ref, rtol=1e-8, atol=1e-9)
+
+
+@needs_kernel
+@pytest.mark.parametrize("threads", [1, 2, 3])
+@pytest.mark.parametrize("openmp", [True, False])
+def test_kernel_thread_splits(threads, openmp, monkeypatch):
+    """On PyTorch's OpenMP threads (whole groups of eight per thread) or on Python threads."""
+    if openmp and _pair_kernel._OPENMP is None:
+        pytest.skip("PyTorch's OpenMP runtime was not found")
+    if not openmp:
+        monkeypatch.setattr(_pair_kernel, "_OPENMP", None)
+    mp = MPS["promp"]()
+    mean, tril, times, vals = _inputs(mp, 21, F64, seed=6)
+    pts = torch.arange(0, 40, 5)
+    index = torch.stack([pts[:-1], pts[1:]], -1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        d = mp.distribution(mean, tril, times, noise_std=0.01, **vals)
+        got = d.marginal(index).scale_tril
+        bad = tril.clone()
+        bad[19, 0, 3] = 1.0  # found whichever thread checks element 19
+        with pytest.raises(ValueError, match="strict upper part"):
+            mp.distribution(mean, bad, times, **vals)
+    finally:
+        torch.set_num_threads(before)
+    ref = _reference_factor(mp, mean, tril, times, vals, index, "pos", 0.01)
+    torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-10)
