@@ -124,6 +124,9 @@ class ProMP(MovementPrimitive):
     def offset(self, times: Tensor, values: BoundaryValues) -> tuple[Tensor, Tensor, Tensor]:
         """Constant offset ``init_pos`` (``start_offset=True``) or zero, each ``[*B, T, D]``.
 
+        The results are broadcast views (read-only): materialising three constant
+        ``[*B, T, D]`` tensors cost more than the mean itself.
+
         Args:
             times: ``[T]`` or ``[*B, T]`` in s.
             values: boundary values; only ``init_pos`` ``[*B, D]`` is used.
@@ -141,11 +144,12 @@ class ProMP(MovementPrimitive):
                 raise ValueError(
                     f"batch shapes do not broadcast: times {tuple(times.shape)}, init_pos {tuple(y0.shape)}"
                 ) from err
-            off = y0.unsqueeze(-2).expand(*batch, num_times, self.num_dof).contiguous()
-            return off, torch.zeros_like(off), torch.zeros_like(off)
+            shape = (*batch, num_times, self.num_dof)
+            zero = torch.zeros((), dtype=y0.dtype, device=y0.device).expand(shape)
+            return y0.unsqueeze(-2).expand(shape), zero, zero
         shape = (*times.shape[:-1], num_times, self.num_dof)
-        zero = torch.zeros(shape, dtype=times.dtype, device=times.device)
-        return zero, zero.clone(), zero.clone()
+        zero = torch.zeros((), dtype=times.dtype, device=times.device).expand(shape)
+        return zero, zero, zero
 
     def extra_repr(self) -> str:
         return (
