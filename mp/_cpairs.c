@@ -131,52 +131,37 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                     M[(uq * D + d) * P + p] = a0;
                 }
         }
-        /* 3. G_xy[d][e] = sum_{p < (min(d, e) + 1) W} M[x][d][p] M[y][e][p], four e per pass
-         *    over M[x][d] (one load of x for four FMAs). For x == y only e <= d (symmetric). */
+        /* 3. G_xy[d][e] = sum_{p < (min(d, e) + 1) W} M[x][d][p] M[y][e][p]. Blocks come sorted
+         *    by x, so M[x] (D P vectors) stays in L1 across them; for each row e of M[y], four
+         *    rows d of M[x] at a time (one load of y for four FMAs; a block of four runs to the
+         *    longest of its four ranges, over zeros beyond the shorter ones). x == y: d >= e
+         *    only, mirrored. */
         for (int64_t blk = 0; blk < NP; ++blk) {
             const v8 *Mx = M + pairs[2 * blk] * D * P;
             const v8 *My = M + pairs[2 * blk + 1] * D * P;
             v8 *g = G + blk * D * D;
             const int sym = pairs[2 * blk] == pairs[2 * blk + 1];
-            for (int64_t d = 0; d < D; ++d) {
-                const v8 *x = Mx + d * P;
-                const int64_t eend = sym ? d + 1 : D;
-                int64_t e = 0;
-                for (; e + 4 <= eend; e += 4) {  /* p < (e + 1) W for each; M is zero beyond */
-                    const v8 *y0 = My + e * P, *y1 = y0 + P, *y2 = y1 + P, *y3 = y2 + P;
-                    const int64_t pd = (d + 1) * W;
+            for (int64_t e = 0; e < D; ++e) {
+                const v8 *y = My + e * P;
+                int64_t d = sym ? e : 0;
+                for (; d + 4 <= D; d += 4) {
+                    const int64_t pe = ((d + 3 < e ? d + 3 : e) + 1) * W;
+                    const v8 *x0 = Mx + d * P, *x1 = x0 + P, *x2 = x1 + P, *x3 = x2 + P;
                     v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
-                    const int64_t p0 = (e + 1) * W < pd ? (e + 1) * W : pd;
-                    const int64_t p1 = (e + 2) * W < pd ? (e + 2) * W : pd;
-                    const int64_t p2 = (e + 3) * W < pd ? (e + 3) * W : pd;
-                    const int64_t p3 = (e + 4) * W < pd ? (e + 4) * W : pd;
-                    int64_t p = 0;
-                    for (; p < p0; ++p) {
-                        const v8 xp = x[p];
-                        a0 += xp * y0[p];
-                        a1 += xp * y1[p];
-                        a2 += xp * y2[p];
-                        a3 += xp * y3[p];
+                    for (int64_t p = 0; p < pe; ++p) {
+                        const v8 yp = y[p];
+                        a0 += x0[p] * yp;
+                        a1 += x1[p] * yp;
+                        a2 += x2[p] * yp;
+                        a3 += x3[p] * yp;
                     }
-                    for (; p < p1; ++p) {
-                        const v8 xp = x[p];
-                        a1 += xp * y1[p];
-                        a2 += xp * y2[p];
-                        a3 += xp * y3[p];
-                    }
-                    for (; p < p2; ++p) {
-                        const v8 xp = x[p];
-                        a2 += xp * y2[p];
-                        a3 += xp * y3[p];
-                    }
-                    for (; p < p3; ++p) a3 += x[p] * y3[p];
                     g[d * D + e] = a0;
-                    g[d * D + e + 1] = a1;
-                    g[d * D + e + 2] = a2;
-                    g[d * D + e + 3] = a3;
+                    g[(d + 1) * D + e] = a1;
+                    g[(d + 2) * D + e] = a2;
+                    g[(d + 3) * D + e] = a3;
                 }
-                for (; e < eend; ++e) {
-                    const v8 *y = My + e * P;
+                for (; d < D; ++d) {
+                    const v8 *x = Mx + d * P;
                     const int64_t pe = ((d < e ? d : e) + 1) * W;
                     v8 a0 = {0}, a1 = {0};
                     int64_t p = 0;
@@ -187,9 +172,10 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                     for (; p < pe; ++p) a0 += x[p] * y[p];
                     g[d * D + e] = a0 + a1;
                 }
-                if (sym)
-                    for (int64_t e2 = 0; e2 < d; ++e2) g[e2 * D + d] = g[d * D + e2];
             }
+            if (sym)
+                for (int64_t d = 0; d < D; ++d)
+                    for (int64_t e = d + 1; e < D; ++e) g[d * D + e] = g[e * D + d];
         }
         for (int64_t s = 0; s < S; ++s) {
             /* 4. C[i][j] for j <= i, i = d QK + a, j = e QK + c */
@@ -236,9 +222,10 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
             } else if (lanes == 8) {
                 float *o = (float *)out + (b0 * S + s) * n * n;
                 const int64_t st = S * n * n;  /* from one element's factor to the next's */
+                for (int64_t v = 0; v < 8; ++v) memset(o + v * st, 0, sizeof(float) * n * n);
                 for (int64_t i = 0; i < n; ++i)
-                    for (int64_t j = 0; j < n; ++j) {
-                        const v8f c = j <= i ? __builtin_convertvector(C[i * n + j], v8f) : (v8f){0};
+                    for (int64_t j = 0; j <= i; ++j) {
+                        const v8f c = __builtin_convertvector(C[i * n + j], v8f);
                         float *q = o + i * n + j;
                         q[0] = c[0];
                         q[st] = c[1];
