@@ -34,7 +34,9 @@ def _torch_openmp() -> ctypes.CDLL | None:
             paths = {line.split()[-1] for line in maps if line.rstrip().endswith((".so", ".so.1", ".so.5"))}
     except OSError:
         return None
-    for path in sorted(paths):
+    torch_dir = os.path.dirname(torch.__file__)
+    # PyTorch's own copy first (another package may have mapped a second runtime)
+    for path in sorted(paths, key=lambda p: (not p.startswith(torch_dir), p)):
         name = os.path.basename(path)
         if name.startswith(("libgomp", "libomp", "libiomp5")):
             try:
