@@ -66,9 +66,10 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                             int64_t lo, int64_t hi)
 {
     const int64_t P = D * W, n = D * QK;
-    v8 *Lv = zalloc(sizeof(v8) * P * P);        /* [i][j], lower triangle of L, zero above */
+    const int64_t PP = (P + 3) / 4 * 4;         /* rows of Lv and M padded with zeros to whole blocks of 4 */
+    v8 *Lv = zalloc(sizeof(v8) * P * PP);       /* [i][j], lower triangle of L, zero above */
     v8 *R = zalloc(sizeof(v8) * UQ * W);        /* [uq][k] basis rows per lane */
-    v8 *M = zalloc(sizeof(v8) * UQ * D * P);    /* [uq][d][p] = sum_k r[uq][k] L[dW + k][p] */
+    v8 *M = zalloc(sizeof(v8) * UQ * D * PP);   /* [uq][d][p] = sum_k r[uq][k] L[dW + k][p] */
     v8 *G = zalloc(sizeof(v8) * NP * D * D);    /* [block][d][e] = M[x][d] . M[y][e] */
     v8 *C = zalloc(sizeof(v8) * n * n);         /* [i][j] one group's covariance, then factor */
     int64_t bad = 0;
@@ -82,7 +83,7 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
         int64_t el[8];
         for (int64_t v = 0; v < 8; ++v) el[v] = b0 + (v < lanes ? v : lanes - 1);
         for (int64_t i = 0; i < P; ++i) {
-            v8 *dst = Lv + i * P;
+            v8 *dst = Lv + i * PP;
             if (l64) {
                 const double *src[8];
                 for (int64_t v = 0; v < 8; ++v) src[v] = (const double *)L + (el[v] * P + i) * P;
@@ -100,35 +101,27 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                 const double *rb = rows + (rows_per_elem ? el[v] * UQ * W : 0);
                 for (int64_t x = 0; x < UQ * W; ++x) ((double *)(R + x))[v] = rb[x];
             }
-        /* 2. M[uq][d][p] for p < (d+1)W (L[dW + k][p] = 0 beyond). The points are the inner
-         *    loop, so the W x 4 block of L they all mix stays in L1; four p at a time keep four
-         *    FMA chains in flight. */
+        /* 2. M[uq][d][p] for p < (d+1)W (L[dW + k][p] = 0 beyond, so rounding the range up to
+         *    a block of four computes zeros). The points are the inner loop, so the W x 4 block
+         *    of L they all mix stays in L1; four p at a time keep four FMA chains in flight. */
         for (int64_t d = 0; d < D; ++d) {
-            const int64_t pe = (d + 1) * W;
-            int64_t p = 0;
-            for (; p + 4 <= pe; p += 4)
+            const int64_t pe = ((d + 1) * W + 3) / 4 * 4;
+            for (int64_t p = 0; p < pe; p += 4)
                 for (int64_t uq = 0; uq < UQ; ++uq) {
                     const v8 *r = R + uq * W;
                     v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
                     for (int64_t k = 0; k < W; ++k) {
-                        const v8 *l = Lv + (d * W + k) * P + p;
+                        const v8 *l = Lv + (d * W + k) * PP + p;
                         a0 += r[k] * l[0];
                         a1 += r[k] * l[1];
                         a2 += r[k] * l[2];
                         a3 += r[k] * l[3];
                     }
-                    v8 *m = M + (uq * D + d) * P + p;
+                    v8 *m = M + (uq * D + d) * PP + p;
                     m[0] = a0;
                     m[1] = a1;
                     m[2] = a2;
                     m[3] = a3;
-                }
-            for (; p < pe; ++p)
-                for (int64_t uq = 0; uq < UQ; ++uq) {
-                    const v8 *r = R + uq * W;
-                    v8 a0 = {0};
-                    for (int64_t k = 0; k < W; ++k) a0 += r[k] * Lv[(d * W + k) * P + p];
-                    M[(uq * D + d) * P + p] = a0;
                 }
         }
         /* 3. G_xy[d][e] = sum_{p < (min(d, e) + 1) W} M[x][d][p] M[y][e][p]. Blocks come sorted
@@ -137,16 +130,16 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
          *    longest of its four ranges, over zeros beyond the shorter ones). x == y: d >= e
          *    only, mirrored. */
         for (int64_t blk = 0; blk < NP; ++blk) {
-            const v8 *Mx = M + pairs[2 * blk] * D * P;
-            const v8 *My = M + pairs[2 * blk + 1] * D * P;
+            const v8 *Mx = M + pairs[2 * blk] * D * PP;
+            const v8 *My = M + pairs[2 * blk + 1] * D * PP;
             v8 *g = G + blk * D * D;
             const int sym = pairs[2 * blk] == pairs[2 * blk + 1];
             for (int64_t e = 0; e < D; ++e) {
-                const v8 *y = My + e * P;
+                const v8 *y = My + e * PP;
                 int64_t d = sym ? e : 0;
                 for (; d + 4 <= D; d += 4) {
                     const int64_t pe = ((d + 3 < e ? d + 3 : e) + 1) * W;
-                    const v8 *x0 = Mx + d * P, *x1 = x0 + P, *x2 = x1 + P, *x3 = x2 + P;
+                    const v8 *x0 = Mx + d * PP, *x1 = x0 + PP, *x2 = x1 + PP, *x3 = x2 + PP;
                     v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
                     for (int64_t p = 0; p < pe; ++p) {
                         const v8 yp = y[p];
@@ -161,7 +154,7 @@ static int64_t pair_factors(const void *L, int l64, const double *rows, int rows
                     g[(d + 3) * D + e] = a3;
                 }
                 for (; d < D; ++d) {
-                    const v8 *x = Mx + d * P;
+                    const v8 *x = Mx + d * PP;
                     const int64_t pe = ((d < e ? d : e) + 1) * W;
                     v8 a0 = {0}, a1 = {0};
                     int64_t p = 0;
