@@ -15,7 +15,10 @@ It also prints floors measured the same way: filling a fresh tensor of the full 
 size (no MP can write (b) faster), filling a fresh tensor of (c)'s factors (no (c) is faster),
 and, for scale, PyTorch's LAPACK float64 Cholesky of the 24 × batch pair covariances alone.
 
-Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--no-thp] [--baseline DIR]``.
+Each case is measured ``--rounds`` times (default 2), all cases of one MP once per round, and
+its fastest call counts: a drift of this machine's speed then hits both sides of a ratio alike.
+
+Run: ``python benchmarks/mp_throughput.py [--batch 1024] [--repeats 5] [--rounds 2] [--no-thp] [--baseline DIR]``.
 mp_pytorch is optional (``pip install -e .[bench]``); without it only erl's numbers print.
 ``--baseline DIR`` also runs erl from another checkout (e.g. ``git worktree add /tmp/base HEAD``)
 and prints its time / ours, to measure a change against the code before it.
@@ -160,7 +163,8 @@ def _run_case(case: str, batch: int, repeats: int, thp: bool, root: str | None =
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=1024)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=5, help="calls per measurement (the fastest counts)")
+    parser.add_argument("--rounds", type=int, default=2, help="measurements per case, interleaved with the others")
     parser.add_argument("--no-thp", action="store_true", help="do not enable THP_MEM_ALLOC_ENABLE")
     parser.add_argument("--baseline", default=None, help="another erl checkout to time side by side")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -185,15 +189,31 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     results = {}
+    ops = ("mean", "cov", "pairs", "pairs-pt")
+
+    def best(a: dict | None, b: dict | None) -> dict | None:
+        """The faster of two measurements of one case (an error only if both failed)."""
+        if a is None or "error" in a:
+            return b if b is not None else a
+        if b is None or "error" in b:
+            return a
+        return {"ms": min(a["ms"], b["ms"]), "peak_mb": max(a["peak_mb"], b["peak_mb"])}
+
     for kind in ("bmp", "promp", "prodmp"):
-        for op in ("mean", "cov", "pairs", "pairs-pt"):
-            ours = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
-            base = None
-            if args.baseline:
-                base = _run_case(f"erl:{kind}:{op}", args.batch, args.repeats, not args.no_thp, args.baseline)
-            theirs = None
-            if have_mpp and kind != "bmp" and op in ("mean", "cov"):
-                theirs = _run_case(f"mpp:{kind}:{op}", args.batch, args.repeats, not args.no_thp)
+        # every case of this MP once per round, rounds one after the other: a drift of the
+        # machine's speed then hits both sides of each ratio alike
+        got: dict[tuple[str, str], dict | None] = {}
+        for _ in range(args.rounds):
+            for op in ops:
+                cases = [("erl", f"erl:{kind}:{op}", None)]
+                if args.baseline:
+                    cases.append(("base", f"erl:{kind}:{op}", args.baseline))
+                if have_mpp and kind != "bmp" and op in ("mean", "cov"):
+                    cases.append(("mpp", f"mpp:{kind}:{op}", None))
+                for who, case, root in cases:
+                    got[(who, op)] = best(got.get((who, op)), _run_case(case, args.batch, args.repeats, not args.no_thp, root))
+        for op in ops:
+            ours, base, theirs = got[("erl", op)], got.get(("base", op)), got.get(("mpp", op))
             results[(kind, op)] = ours
             if "error" in ours:
                 print(f"{kind:7s} {op:8s} error: {ours['error']}")
@@ -210,8 +230,10 @@ def main() -> None:
             elif base:
                 line += f"  baseline error: {base['error']}"
             print(line)
-    floors = {op: _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp)
-              for op in ("write", "write-pairs", "chol64")}
+    floors: dict[str, dict | None] = {}
+    for _ in range(args.rounds):
+        for op in ("write", "write-pairs", "chol64"):
+            floors[op] = best(floors.get(op), _run_case(f"floor:-:{op}", args.batch, args.repeats, not args.no_thp))
     if all("error" not in f for f in floors.values()):
         print(f"floors: filling a fresh {args.batch}x{DOF * T}x{DOF * T} float32 tensor {floors['write']['ms']:.1f} ms "
               f"(no (b) is faster); a fresh {args.batch}x24x14x14 one {floors['write-pairs']['ms']:.1f} ms (no (c) is "
