@@ -53,7 +53,8 @@ if _OPENMP is not None:
     _cpairs.set_openmp(*(ctypes.cast(getattr(_OPENMP, f), ctypes.c_void_p).value
                          for f in ("GOMP_parallel", "omp_get_num_threads", "omp_get_thread_num")))
 
-__all__ = ["PairFactor", "available", "block_plan", "check_tril", "pair_factors", "thread_pool"]
+__all__ = ["PairFactor", "available", "block_plan", "check_tril", "not_positive_definite", "pair_factors",
+           "supports", "thread_pool"]
 
 _POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
@@ -72,6 +73,22 @@ def thread_pool(workers: int) -> ThreadPoolExecutor:
 def available() -> bool:
     """Whether the compiled kernel was built and imported."""
     return _cpairs is not None
+
+
+_DTYPES = (torch.float32, torch.float64)
+
+
+def supports(*tensors: Tensor) -> bool:
+    """Whether the kernel was built and can read these tensors (CPU, float32 or float64)."""
+    return _cpairs is not None and all(t.device.type == "cpu" and t.dtype in _DTYPES for t in tensors)
+
+
+def not_positive_definite(detail: str = "") -> ValueError:
+    """The error of both paths when a grouped marginal covariance cannot be factored."""
+    return ValueError(
+        f"the marginal covariance is not positive definite{detail} (points with zero variance, e.g. a start "
+        "fixed by boundary conditions, or repeated indices); raise noise_std"
+    )
 
 
 def _split(N: int) -> list[tuple[int, int]]:
@@ -95,10 +112,7 @@ def _run(fn: Callable, args: tuple, N: int) -> list:
 def check_tril(L: Tensor) -> tuple[int, float, float] | None:
     """One pass over a contiguous CPU ``[*B, P, P]`` factor: (NaN/inf count, max |strict upper|,
     min diagonal); None where the kernel does not apply (then check with PyTorch)."""
-    if (
-        _cpairs is None or L.device.type != "cpu" or L.dtype not in (torch.float32, torch.float64)
-        or not L.is_contiguous() or L.numel() == 0
-    ):
+    if not supports(L) or not L.is_contiguous() or L.numel() == 0:
         return None
     P = L.shape[-1]
     N = L.numel() // (P * P)
@@ -152,7 +166,7 @@ def pair_factors(L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype
     S, K = inv.shape
     UQ, W = rows.shape[-2:]
     D = P // W
-    if D * W != P or L.dtype not in (torch.float32, torch.float64) or dtype not in (torch.float32, torch.float64):
+    if D * W != P or L.dtype not in _DTYPES or dtype not in _DTYPES:
         raise ValueError(f"pair_factors: P = {P} with W = {W}, L {L.dtype}, out {dtype}")
     L = L.detach().contiguous()
     rows = rows.detach().to(torch.float64).contiguous()
@@ -168,10 +182,7 @@ def pair_factors(L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype
     )
     bad = sum(_run(_cpairs.pair_factors, args, N))
     if bad:
-        raise ValueError(
-            f"the marginal covariance is not positive definite ({bad} non-positive pivots: points with zero "
-            "variance, e.g. a start fixed by boundary conditions, or repeated indices); raise noise_std"
-        )
+        raise not_positive_definite(f" ({bad} non-positive pivots)")
     return out
 
 

@@ -347,15 +347,7 @@ class TrajectoryDistribution:
         def reference(L: Tensor) -> Tensor:
             return self._factor_torch(L, rows, inv, var, dtype, batch)
 
-        f32_64 = (torch.float32, torch.float64)
-        if (
-            self.use_kernel
-            and _pair_kernel.available()
-            and L.device.type == "cpu"
-            and L.dtype in f32_64
-            and dtype in f32_64
-            and not rows.requires_grad
-        ):
+        if self.use_kernel and _pair_kernel.supports(L, loc) and not rows.requires_grad:
             krows = rows.reshape(*rows.shape[:-3], -1, W)  # [*, U·Q, W], row u·Q + q
             if krows.dim() > 2:
                 krows = krows.expand(*batch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
@@ -399,10 +391,7 @@ class TrajectoryDistribution:
                     cov.diagonal(dim1=-2, dim2=-1).add_(var)
                 tril, info = torch.linalg.cholesky_ex(cov)
                 if (info > 0).any():
-                    raise ValueError(
-                        "the marginal covariance is not positive definite (points with zero variance, "
-                        "e.g. a start fixed by boundary conditions, or repeated indices); raise noise_std"
-                    )
+                    raise _pair_kernel.not_positive_definite()
                 if out is None:
                     return tril.to(dtype)
                 out[lo : lo + self.chunk_size].copy_(tril)
