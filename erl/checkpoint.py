@@ -4,26 +4,70 @@ Saved atomically (temp file + rename) as ``<run dir>/checkpoint.pt``, so a run k
 while saving keeps its previous checkpoint. Randomness needs no saved state: the
 trainer reseeds torch and the task from ``(seed, iteration)`` at the start of every
 iteration, so a resumed run repeats an uninterrupted one exactly.
+
+A checkpoint holds plain data only (tensors, numbers, strings, ``None``, lists, tuples and
+dicts of them), checked when it is saved, and it is read back with
+``torch.load(weights_only=True)``: a run directory that holds a crafted pickle cannot make
+``python -m erl.train`` (which resumes by default) run code. Such a file, like a truncated
+or foreign one, raises :class:`CheckpointError` naming the file.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "CHECKPOINT_NAME", "config_diff"]
+__all__ = ["save_checkpoint", "load_checkpoint", "clean_stale_files", "config_diff", "CheckpointError",
+           "CHECKPOINT_NAME", "CHECKPOINT_KEYS"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
+
+#: entries every erl checkpoint holds
+CHECKPOINT_KEYS = ("iteration", "interactions", "wall_time", "config", "policy", "critic", "trust_region",
+                   "policy_opt", "critic_opt", "policy_sched", "critic_sched")
 
 # keys that may differ between a run and its resumption
 RESUME_FREE_KEYS = ("resume", "iterations", "progress", "logger", "num_threads", "eval_every", "checkpoint_every")
 
+_PLAIN_LEAVES = (torch.Tensor, bool, int, float, str, bytes, type(None), torch.dtype, torch.device, torch.Size)
+
+
+class CheckpointError(ValueError):
+    """A ``checkpoint.pt`` that is not a loadable erl checkpoint; the message names the file."""
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """Raise if ``value`` holds anything ``torch.load(weights_only=True)`` would refuse."""
+    if isinstance(value, _PLAIN_LEAVES):
+        return
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, (str, int)):
+                raise TypeError(f"checkpoint key {where}[{key!r}] is a {type(key).__name__}; only str and int keys are stored")
+            _check_plain(item, f"{where}[{key!r}]")
+        return
+    if isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+        return
+    raise TypeError(
+        f"checkpoint entry {where} is a {type(value).__module__}.{type(value).__qualname__}; a checkpoint stores only "
+        "tensors, numbers, strings, None and lists/tuples/dicts of them (it is loaded with weights_only=True)"
+    )
+
 
 def save_checkpoint(run_dir: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` (``state_dict``s, counters, the config as a dict) to ``run_dir/checkpoint.pt``."""
+    """Write ``state`` (``state_dict``s, counters, the config as a dict) to ``run_dir/checkpoint.pt``.
+
+    Raises:
+        TypeError: ``state`` holds an object that is not plain data (it could not be loaded safely).
+    """
+    _check_plain(state, "state")
     path = Path(run_dir) / CHECKPOINT_NAME
     tmp = path.with_suffix(".pt.tmp")
     torch.save(state, tmp)
@@ -32,11 +76,60 @@ def save_checkpoint(run_dir: str | Path, state: dict[str, Any]) -> Path:
 
 
 def load_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
-    """The checkpoint of ``run_dir``, or None if it has none."""
+    """The checkpoint of ``run_dir``, or None if it has none.
+
+    Raises:
+        CheckpointError: the file is empty, truncated, not a torch file, holds objects other than plain
+            data (a pickle that would run code is refused, not executed), or lacks erl's entries.
+    """
     path = Path(run_dir) / CHECKPOINT_NAME
     if not path.exists():
         return None
-    return torch.load(path, map_location="cpu", weights_only=False)
+    advice = "pass resume=false to start the run over (this deletes it), or move the file away"
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes), not an erl checkpoint; {advice}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # weights_only=True refuses globals other than torch's own tensor types: nothing was executed
+        first = str(exc).strip().splitlines()
+        detail = next((line for line in first if "Unsupported" in line or "global" in line.lower()), first[0] if first else "")
+        raise CheckpointError(
+            f"{path} was refused: it holds objects other than tensors and plain data, which erl never writes "
+            f"({detail.strip()}); it was not executed. If you did not write it, do not trust this run directory; {advice}"
+        ) from None
+    except (EOFError, RuntimeError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is corrupt or truncated ({type(exc).__name__}: {exc}); {advice}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} holds a {type(state).__name__}, not an erl checkpoint (a dict); {advice}")
+    missing = [k for k in CHECKPOINT_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(f"{path} is not an erl checkpoint: it lacks {missing}; {advice}")
+    if not isinstance(state["config"], dict) or not isinstance(state["iteration"], int) or state["iteration"] < 0:
+        raise CheckpointError(
+            f"{path} is not an erl checkpoint: config must be a dict and iteration an int >= 0, got "
+            f"{type(state['config']).__name__} and {state['iteration']!r}; {advice}"
+        )
+    return state
+
+
+#: temp files of atomic writes (this module's and erl.metrics'); a kill between write and rename leaves them
+STALE_NAMES = (CHECKPOINT_NAME + ".tmp", "metrics.csv.tmp")
+
+
+def clean_stale_files(run_dir: str | Path) -> list[Path]:
+    """Remove the half-written temp files (:data:`STALE_NAMES`) a killed run left in ``run_dir``.
+
+    Returns:
+        The paths removed.
+    """
+    removed = []
+    for name in STALE_NAMES:
+        tmp = Path(run_dir) / name
+        if tmp.is_file():
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
 
 
 def config_diff(old: dict, new: dict, prefix: str = "", ignore: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:

@@ -32,7 +32,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 import erl.config  # noqa: F401  (registers the structured-config schemas)
-from erl.checkpoint import CHECKPOINT_NAME, config_diff, load_checkpoint, save_checkpoint
+from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.execution import EpisodeRunner, boundary_values
 from erl.metrics import MetricsLogger
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -152,6 +152,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     critic_sched = make_lr_schedule(critic_opt, cfg.iterations, algo.lr_decay)
 
     # ---------------------------------------------------------------- resume
+    for stale in clean_stale_files(run_dir):
+        log.info("removed %s, left half-written by an interrupted run", stale)
     ckpt = None if cfg.resume is False else load_checkpoint(run_dir)
     if cfg.resume is True and ckpt is None:
         raise FileNotFoundError(f"resume=true but {run_dir / CHECKPOINT_NAME} does not exist")
