@@ -123,8 +123,11 @@ class GaussianWeightPolicy(nn.Module):
     def forward(self, context: Tensor) -> tuple[Tensor, Tensor]:
         x = self.norm(context)
         mean = self.mean_net(x)
-        raw = self.cov_net(x) if self.contextual_cov else self.cov_param.expand(*x.shape[:-1], -1)
-        return mean, self.scale_tril(raw)
+        if self.contextual_cov:
+            return mean, self.scale_tril(self.cov_net(x))
+        # one context-free factor, expanded (a view): consumers factor or project it once
+        p = self.num_params
+        return mean, self.scale_tril(self.cov_param).expand(*x.shape[:-1], p, p)
 
     def distribution(self, context: Tensor) -> MultivariateNormal:
         """The weight Gaussian ``N(μ(c), L Lᵀ)`` as a torch distribution."""

@@ -35,6 +35,7 @@ from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.bbrl import normalize
+from mp.base import unexpand
 from erl.execution import boundary_values
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.value import VALUE_KEY
@@ -145,8 +146,9 @@ class TCELoss:
     def distribution(self, mp, mean: Tensor, tril: Tensor, times: Tensor, batch: TensorDict):
         """Trajectory distribution of ``N(mean, tril)`` with the episodes' start-state boundary values."""
         bv = boundary_values(mp, batch["init_pos"].to(self.dtype), batch["init_vel"].to(self.dtype))
+        # unexpand before the cast: a shared factor is cast, checked and factored once
         return mp.distribution(
-            mean.to(self.dtype), tril.to(self.dtype), times.to(self.dtype), noise_std=self.noise_std, **bv
+            mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), times.to(self.dtype), noise_std=self.noise_std, **bv
         )
 
     @staticmethod

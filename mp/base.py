@@ -25,7 +25,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-__all__ = ["BoundaryValues", "MovementPrimitive", "Trajectory"]
+__all__ = ["BoundaryValues", "MovementPrimitive", "Trajectory", "unexpand"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,16 @@ class BoundaryValues:
 
     def items(self):
         return [(f.name, getattr(self, f.name)) for f in fields(self) if getattr(self, f.name) is not None]
+
+
+def unexpand(x: Tensor, event_dims: int) -> Tensor:
+    """``x`` with every batch dim of stride 0 (an ``expand``ed dim, all entries one value)
+    narrowed to size 1: a view holding each distinct value once, which broadcasts back to
+    ``x``'s shape. Gradients stay exact: ``expand``'s backward sums over the dim."""
+    for dim in range(x.dim() - event_dims):
+        if x.shape[dim] > 1 and x.stride(dim) == 0:
+            x = x.narrow(dim, 0, 1)
+    return x
 
 
 def check_finite(name: str, value: Tensor) -> None:

@@ -29,7 +29,7 @@ from torch.distributions import LowRankMultivariateNormal, MultivariateNormal
 
 from mp import _pair_kernel
 from mp._pair_kernel import thread_pool
-from mp.base import MovementPrimitive, Trajectory, check_finite
+from mp.base import MovementPrimitive, Trajectory, check_finite, unexpand
 
 __all__ = ["TrajectoryDistribution", "check_scale_tril"]
 
@@ -104,7 +104,7 @@ class TrajectoryDistribution:
             raise ValueError(f"scale_tril must have shape [*B, {P}, {P}], got {tuple(scale_tril.shape)}")
         if validate_args:  # values checks; shapes are always checked
             check_finite("mean", mean)
-            check_scale_tril(scale_tril, P)
+            check_scale_tril(unexpand(scale_tril, 2), P)  # an expanded factor is checked once
         if not (noise_std >= 0):
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
         self.mp = mp
@@ -324,7 +324,9 @@ class TrajectoryDistribution:
         indefinite. On the CPU the compiled kernel (``mp/_cpairs.c``) does both in one pass
         per batch element; otherwise PyTorch does, in blocks of :attr:`chunk_size` elements
         spread over ``torch.get_num_threads()`` threads (LAPACK factors a batch of small
-        matrices one after another on one core). Gradients always come from the PyTorch path.
+        matrices one after another on one core). With autograd the PyTorch path runs.
+        With shared basis rows, a weight factor shared by the batch (``[1, P, P]`` or expanded)
+        is factored once: ``[S]`` factors instead of ``[N, S]``, returned with batch size 1.
         """
         if index.dtype not in (torch.int32, torch.int64) or index.dim() < 2:
             raise ValueError(f"index must be an integer tensor [*B, S, K], got {index.dtype} {tuple(index.shape)}")
@@ -340,21 +342,32 @@ class TrajectoryDistribution:
         batch = torch.broadcast_shapes(self.batch_shape, index.shape[:-2])
         sel_loc = _points_flat(loc[..., inv, :, :]).expand(*batch, S, n)  # [*B, S, D·Q·K]
         L = self.weight_scale_tril
-        num = int(torch.Size(batch).numel())
-        L = L.expand(*batch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
+        if rows.dim() == 3:
+            # shared basis rows (times [T], index [S, K]): the covariances differ only where L
+            # does, so each distinct factor is computed once; batch dims that L merely
+            # broadcasts (size 1, or stride 0 from .expand) stay size 1 in the result
+            L = unexpand(L, event_dims=2)
+            fbatch = L.shape[:-2]
+        else:
+            fbatch = batch
+        num = int(torch.Size(fbatch).numel())
+        L = L.expand(*fbatch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
         var = self.noise_std**2
 
         def reference(L: Tensor) -> Tensor:
-            return self._factor_torch(L, rows, inv, var, dtype, batch)
+            return self._factor_torch(L, rows, inv, var, dtype, fbatch)
 
-        if self.use_kernel and _pair_kernel.supports(L, loc) and not rows.requires_grad:
+        # with autograd the PyTorch path runs once, forward and backward; the kernel serves
+        # gradient-free calls (it would have to recompute the PyTorch path in backward)
+        grad = torch.is_grad_enabled() and (L.requires_grad or rows.requires_grad)
+        if self.use_kernel and not grad and _pair_kernel.supports(L, loc):
             krows = rows.reshape(*rows.shape[:-3], -1, W)  # [*, U·Q, W], row u·Q + q
             if krows.dim() > 2:
-                krows = krows.expand(*batch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
-            tril = _pair_kernel.PairFactor.apply(L, krows, inv, Q, var, dtype, reference)
+                krows = krows.expand(*fbatch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
+            tril = _pair_kernel.pair_factors(L, krows, inv, Q, var, dtype)
         else:
             tril = reference(L)
-        return sel_loc, tril.reshape(*batch, S, n, n)
+        return sel_loc, tril.reshape(*fbatch, S, n, n)
 
     def _factor_torch(
         self, L: Tensor, rows: Tensor, inv: Tensor, var: float, dtype: torch.dtype, batch: torch.Size

@@ -22,6 +22,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from mp.base import unexpand
+
 __all__ = [
     "BaseProjection",
     "NoProjection",
@@ -44,8 +46,15 @@ def mahalanobis_sq(mean: Tensor, old_mean: Tensor, old_scale_tril: Tensor) -> Te
     Returns:
         Tensor: shape ``[*B]``.
     """
-    diff = (mean - old_mean).unsqueeze(-1)
-    white = torch.linalg.solve_triangular(old_scale_tril, diff, upper=False)  # L_o⁻¹ (μ - μ_o)
+    diff = mean - old_mean
+    if old_scale_tril.shape[:-2].numel() == 1 and diff.dim() > 1:
+        # one factor for the whole batch: a single solve with the rows as right-hand sides
+        # (solve_triangular would broadcast the factor to every row)
+        P = diff.shape[-1]
+        cols = diff.reshape(-1, P).T  # [P, N]
+        white = torch.linalg.solve_triangular(old_scale_tril.reshape(P, P), cols, upper=False)
+        return white.square().sum(0).reshape(diff.shape[:-1])
+    white = torch.linalg.solve_triangular(old_scale_tril, diff.unsqueeze(-1), upper=False)  # L_o⁻¹ (μ - μ_o)
     return white.square().sum((-2, -1))
 
 
@@ -269,9 +278,10 @@ class BaseProjection(nn.Module):
         if beta is not None and not self.entropy_first:
             tril_p = _entropy_projection(tril_p, beta)
         num_dim = mean.shape[-1]
-        mean_p = mean_p.expand(*batch_shape, num_dim)
-        tril_p = tril_p.expand(*batch_shape, num_dim, num_dim)
-        return mean_p.to(out_dtype), tril_p.to(out_dtype)
+        # cast before expanding: a shared factor stays one matrix (an expanded view) downstream
+        mean_p = mean_p.to(out_dtype).expand(*batch_shape, num_dim)
+        tril_p = tril_p.to(out_dtype).expand(*batch_shape, num_dim, num_dim)
+        return mean_p, tril_p
 
     def distance(
         self, mean: Tensor, scale_tril: Tensor, old_mean: Tensor, old_scale_tril: Tensor
@@ -294,8 +304,7 @@ class BaseProjection(nn.Module):
         )
         mean_part = self._mean_part(mean, old_mean, old_scale_tril)
         cov_part = self._cov_part(*_broadcast_trils(scale_tril, old_scale_tril))
-        mean_part, cov_part = torch.broadcast_tensors(mean_part, cov_part)
-        return mean_part.to(out_dtype), cov_part.to(out_dtype)
+        return torch.broadcast_tensors(mean_part.to(out_dtype), cov_part.to(out_dtype))
 
     def trust_region_loss(
         self, mean: Tensor, scale_tril: Tensor, target_mean: Tensor, target_scale_tril: Tensor
@@ -455,7 +464,8 @@ class BaseProjection(nn.Module):
                         f"{name} must be finite with a positive diagonal, got min diagonal "
                         f"{diag.min().item():.3g}; apply softplus/exp (+ a minimal std) to the diagonal"
                     )
-        return mean, scale_tril, old_mean, old_scale_tril, batch_shape
+        # an expanded (stride-0) factor holds one matrix: every covariance operation runs on it once
+        return mean, unexpand(scale_tril, 2), old_mean, unexpand(old_scale_tril, 2), batch_shape
 
 
 class PrecisionScaledProjection(BaseProjection):

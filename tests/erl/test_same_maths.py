@@ -1,0 +1,62 @@
+"""Speed work must not change the algorithm: today's metrics equal those of a367dd0.
+
+The references (tests/data/reference_metrics/) were written by the trainer as it was before
+the shared-covariance path (one factor per distinct covariance instead of one per episode).
+Both compute the same quantities; only float32 summation orders differ.
+
+Tolerances: the first iteration of every run sees the same batch, so its losses, diagnostics
+and batch statistics agree to float32 rounding. Later box-pushing iterations collect with the
+updated policy, and contact physics amplifies a parameter difference of 1e-6 into return
+differences of ~1e-3 (measured between two float32 summation orders), so those rows are held
+to 1 %, and the jerk, a sum of squared third differences dominated by contact spikes, to 5 %.
+The via-point task is smooth: all of its rows are held tightly.
+"""
+
+import csv
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DATA = ROOT / "tests" / "data"
+
+
+def _load(path: Path) -> list[dict[str, float]]:
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items() if v != "" and not k.startswith("perf/")} for row in csv.DictReader(f)]
+
+
+def _compare(ref: dict, new: dict, rtol: float, atol: float) -> list[str]:
+    bad = []
+    assert set(ref) == set(new), set(ref) ^ set(new)
+    for key, a in ref.items():
+        b = new[key]
+        if not math.isclose(a, b, rel_tol=rtol, abs_tol=atol):
+            bad.append(f"{key}: reference {a!r}, now {b!r}")
+    return bad
+
+
+@pytest.mark.parametrize("case", ["via_point_tce_bmp", "via_point_bbrl_prodmp", "box_pushing_tce_bmp",
+                                  "box_pushing_tce_prodmp", "box_pushing_bbrl_bmp"])
+def test_metrics_equal_reference_of_a367dd0(tmp_path, case):
+    import sys
+
+    sys.path.insert(0, str(DATA))
+    try:
+        from make_reference_metrics import run
+    finally:
+        sys.path.remove(str(DATA))
+    ref = _load(DATA / "reference_metrics" / f"{case}.csv")
+    new = _load(run(ROOT, case, tmp_path))
+    assert len(new) == len(ref)
+    smooth = case.startswith("via_point")
+    for i, (r, n) in enumerate(zip(ref, new)):
+        if i == 0 or smooth:
+            # entropy differences are ~1e-4 nats and computed from float32 factors: absolute slack
+            bad = _compare(r, n, rtol=1e-4, atol=2e-6)
+        else:
+            bad = _compare(r, n, rtol=1e-2, atol=1e-4)
+            bad = [b for b in bad if "jerk" not in b] + _compare(
+                {k: v for k, v in r.items() if "jerk" in k}, {k: v for k, v in n.items() if "jerk" in k}, 5e-2, 0)
+        assert not bad, f"iteration {i}: " + "; ".join(bad)

@@ -1,0 +1,145 @@
+"""A context-free covariance is factored and projected once per batch, not once per episode.
+
+The shared path (the policy's factor as an expanded view, marginals and projections on the one
+matrix) must give the losses and gradients of the per-episode path (the same factor copied
+into every episode) to float64 rounding, for TCE's segment likelihoods and BBRL's weight
+likelihoods, and it must really factor one matrix per segment.
+"""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from erl.bbrl import BBRLLoss
+from erl.execution import boundary_values
+from erl.policy import make_policy
+from erl.tce import TCELoss
+from erl.trust_region import TrustRegion
+from erl.value import make_value_net
+from mp.bmp import BMP
+from mp.distribution import TrajectoryDistribution
+from mp.prodmp import ProDMP
+
+torch.set_num_threads(1)
+F64 = torch.float64
+N, C, D, T, O = 6, 3, 2, 30, 5
+DT = 0.02
+
+
+def _mp(kind):
+    if kind == "bmp":
+        return BMP(num_dof=D, num_basis=7, degree=3, duration=T * DT, start="pos+vel", end="vel")
+    return ProDMP(num_dof=D, num_basis=4, duration=T * DT, alpha=10.0, relative_goal=True, weights_scale=0.3,
+                  goal_scale=0.3, auto_scale_basis=True)
+
+
+class _Materialised(nn.Module):
+    """The same policy, its factor copied into every episode (no shared storage)."""
+
+    def __init__(self, inner: nn.Module):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, context):
+        mean, tril = self.inner(context)
+        return mean, tril.contiguous()
+
+
+def _setup(kind, algo, seed=0):
+    torch.manual_seed(seed)
+    mp = _mp(kind)
+    P = mp.num_params
+    policy = make_policy(C, P, hidden=(16, 16), init_std=0.3, output_gain=1.0).double()
+    policy_b = TensorDictModule(_Materialised(policy.module), in_keys=["context"],
+                                out_keys=["weight_mean", "weight_scale_tril"])
+    critic = (make_value_net(O + 1, in_key="observation", hidden=(16,)) if algo == "tce"
+              else make_value_net(C, in_key="context", hidden=(16,))).double()
+    context = torch.randn(N, C, dtype=F64)
+    with torch.no_grad():
+        mean, tril = policy.module(context)
+    assert tril.stride(0) == 0  # the policy hands out one factor
+    old_mean = mean + 0.05 * torch.randn(N, P, dtype=F64)
+    old_tril = tril * 1.05  # still one matrix per episode, materialised
+    weights = old_mean + (old_tril @ torch.randn(N, P, 1, dtype=F64)).squeeze(-1)
+    init_pos, init_vel = 0.3 * torch.randn(N, D, dtype=F64), 0.1 * torch.randn(N, D, dtype=F64)
+    times = DT * torch.arange(1, T + 1, dtype=F64)
+    pos_des = mp.trajectory(weights, times, **boundary_values(mp, init_pos, init_vel)).pos
+    done = torch.zeros(N, T, dtype=torch.bool)
+    done[:, -1] = True
+    batch = TensorDict(
+        {"context": context, "weight_mean": old_mean, "weight_scale_tril": old_tril, "weights": weights,
+         "init_pos": init_pos, "init_vel": init_vel, "pos_des": pos_des, "reward": torch.randn(N, T, dtype=F64),
+         "done": done, "observation": torch.randn(N, T + 1, O, dtype=F64), "episode_return": torch.randn(N, dtype=F64)},
+        batch_size=[N],
+    )
+    return mp, policy, policy_b, critic, batch, times
+
+
+def _loss_and_grads(loss_fn, batch, policy, params, mp, times, shared_cov):
+    tr = TrustRegion("kl", mean_bound=0.01, cov_bound=0.001)
+    for p in params:
+        p.grad = None
+    loss, _ = loss_fn.policy_loss(batch, policy, tr, 0, mp, times, shared_cov)
+    loss.backward()
+    return loss.detach(), [p.grad.clone() for p in params]
+
+
+@pytest.mark.parametrize("algo", ["tce", "bbrl"])
+@pytest.mark.parametrize("kind", ["bmp", "prodmp"])
+def test_shared_and_per_episode_paths_agree_to_float64_rounding(monkeypatch, algo, kind):
+    mp, policy, policy_b, critic, batch, times = _setup(kind, algo)
+    loss_fn = TCELoss(num_points=5, interval=4, noise_std=1e-3) if algo == "tce" else BBRLLoss()
+
+    factored = []  # batch sizes of the weight factors that the marginals factor
+    original = TrajectoryDistribution._factor_torch
+
+    def spy(self, L, *args):
+        factored.append(L.shape[0])
+        return original(self, L, *args)
+
+    monkeypatch.setattr(TrajectoryDistribution, "_factor_torch", spy)
+    monkeypatch.setattr(TrajectoryDistribution, "use_kernel", False)
+
+    shared = batch.clone()
+    shared["weight_scale_tril"] = batch["weight_scale_tril"][:1].expand(N, -1, -1)  # one behaviour factor
+    per_episode = batch.clone()
+    per_episode["weight_scale_tril"] = shared["weight_scale_tril"].contiguous()
+    gen = torch.Generator().manual_seed(3)
+    shared = loss_fn.prepare(shared, critic, mp, times, gen)
+    gen = torch.Generator().manual_seed(3)
+    per_episode = loss_fn.prepare(per_episode, critic, mp, times, gen)
+    torch.testing.assert_close(shared["old_log_prob"], per_episode["old_log_prob"], rtol=1e-12, atol=1e-10)
+
+    params = list(policy.parameters())
+    factored.clear()
+    loss_a, grads_a = _loss_and_grads(loss_fn, shared, policy, params, mp, times, shared_cov=True)
+    shared_sizes = list(factored)
+    factored.clear()
+    loss_b, grads_b = _loss_and_grads(loss_fn, per_episode, policy_b, params, mp, times, shared_cov=False)
+    torch.testing.assert_close(loss_a, loss_b, rtol=1e-12, atol=1e-12)
+    for p, ga, gb in zip(policy.named_parameters(), grads_a, grads_b):
+        torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-12, msg=lambda m, name=p[0]: f"{name}: {m}")
+    assert any(g.abs().sum() > 0 for g in grads_a)
+    if algo == "tce":
+        assert shared_sizes == [1] and factored == [N]  # one factor per segment vs one per episode and segment
+
+
+def test_contextual_covariance_keeps_the_per_episode_path():
+    torch.manual_seed(0)
+    mp = _mp("bmp")
+    policy = make_policy(C, mp.num_params, hidden=(8,), contextual_cov=True).double()
+    mean, tril = policy.module(torch.randn(N, C, dtype=F64))
+    assert tril.stride(0) != 0
+    times = DT * torch.arange(1, T + 1, dtype=F64)
+    vals = boundary_values(mp, torch.zeros(N, D, dtype=F64), torch.zeros(N, D, dtype=F64))
+    dist = mp.distribution(mean, tril, times, **vals)
+    index = torch.tensor([[3, 7], [7, 11]])
+    marg = dist.marginal(index)
+    assert marg._unbroadcasted_scale_tril.shape[:2] == (N, 2)
+    shared = mp.distribution(mean, tril[:1].expand(N, -1, -1), times, **vals).marginal(index)
+    assert shared._unbroadcasted_scale_tril.shape[:2] == (1, 2)
+    torch.testing.assert_close(shared.covariance_matrix[3],
+                               mp.distribution(mean, tril[:1].contiguous().expand(N, -1, -1).clone(), times,
+                                               **vals).marginal(index).covariance_matrix[3])
