@@ -11,19 +11,27 @@ Input: a run directory (its ``.mcap`` is preferred: it holds the full episodes; 
 :mod:`erl.logging.rerun_logger`) or an ``.rrd`` written by :class:`erl.logging.RerunLogger` (the selected
 entities are copied). Training curves are always included. Without ``--out`` a viewer is spawned.
 
-Exit codes: 0 ok, 1 nothing matches the selection, 2 unreadable input (:class:`erl.logging.LogFileError`).
+A spawned viewer listens on 127.0.0.1 only unless ``--bind`` says otherwise; it opens the replay as a
+finished file. On a machine without a display, asking for a viewer fails at once and suggests ``--out``.
+
+Exit codes: 0 ok, 1 nothing matches the selection, 2 unreadable input (:class:`erl.logging.LogFileError`)
+or no display for the viewer.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import shutil
+import subprocess
 import sys
+import tempfile
 import uuid
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["main", "replay"]
+__all__ = ["main", "replay", "has_display", "NoDisplayError", "DEFAULT_BIND"]
 
 
 def _input_file(path: Path) -> Path:
@@ -42,24 +50,54 @@ def _input_file(path: Path) -> Path:
     return path
 
 
-def _open_recording(out: Path | None, spawn: bool, application_id: str):
+#: where a spawned viewer listens unless ``--bind`` says otherwise: this machine only
+DEFAULT_BIND = "127.0.0.1"
+
+
+class NoDisplayError(RuntimeError):
+    """A viewer was asked for on a machine without a display."""
+
+
+def has_display() -> bool:
+    """Whether a window can open: always on macOS and Windows, on Linux with X11 or Wayland."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _check_display() -> None:
+    if not has_display():
+        raise NoDisplayError(
+            "no display here (DISPLAY and WAYLAND_DISPLAY are unset), so no viewer can open; write the episodes "
+            "to a file with --out replay.rrd and open it on a machine with a display (rerun replay.rrd)"
+        )
+
+
+def _open_recording(out: Path, application_id: str):
+    """A recording that writes ``out``; a viewer, if any, opens that file when it is complete
+    (:func:`_spawn_viewer`), so nothing waits on a network connection."""
     import rerun as rr
 
     rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
-    sinks = []
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(out)))
-    if spawn:
-        rec.spawn(connect=False)
-        sinks.append(rr.GrpcSink("rerun+http://127.0.0.1:9876/proxy"))
-    rec.set_sinks(*sinks)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec.set_sinks(rr.FileSink(str(out)))
     return rec
 
 
 def _close(rec) -> None:
     rec.flush(timeout_sec=30.0)
     rec.disconnect()
+
+
+def _spawn_viewer(path: Path, bind: str = DEFAULT_BIND, port: int = 9876) -> subprocess.Popen:
+    """Open ``path`` in a new rerun viewer whose server listens on ``bind:port`` only.
+
+    rerun's own ``spawn`` has no bind address and listens on all interfaces; its command
+    line has ``--bind``, so the viewer is started through that.
+    """
+    exe = shutil.which("rerun")
+    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
+    return subprocess.Popen([*cmd, "--bind", bind, "--port", str(port), str(path)], start_new_session=True)
 
 
 def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Path | None, spawn: bool,
@@ -82,7 +120,7 @@ def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Pa
         print(f"erl-replay: no logged episode matches --iteration {iteration} --episode {episode} in {path}; "
               f"logged iterations: {run.iteration_indices}", file=sys.stderr)
         return 1
-    rec = _open_recording(out, spawn, "erl-replay")
+    rec = _open_recording(out, "erl-replay")
     groups: dict[int, list] = {}
     for ep in selected:
         groups.setdefault(ep.iteration, []).append(ep)
@@ -151,7 +189,7 @@ def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Pat
         return episode is None or m.group(2) is None or int(m.group(2)) == episode
 
     chunks = [c for c in recording.chunks if keep(c.entity_path) and c.entity_path != "/__properties"]
-    rec = _open_recording(out, spawn, recording.application_id or "erl-replay")
+    rec = _open_recording(out, recording.application_id or "erl-replay")
     rec.send_chunks(chunks)
     last = iterations[-1]
     slots = sorted(found[last]) if episode is None else [episode]
@@ -165,7 +203,8 @@ def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Pat
 
 
 def replay(path: str | Path, iteration: int | None = None, episode: int | None = None,
-           out: str | Path | None = None, spawn: bool | None = None, list_only: bool = False) -> int:
+           out: str | Path | None = None, spawn: bool | None = None, list_only: bool = False,
+           bind: str = DEFAULT_BIND, port: int = 9876) -> int:
     """Replay logged episodes; returns the exit code (see the module docstring).
 
     Args:
@@ -175,20 +214,31 @@ def replay(path: str | Path, iteration: int | None = None, episode: int | None =
         out (path, optional): write a new ``.rrd`` there.
         spawn (bool, optional): open a viewer; default: when ``out`` is not given.
         list_only (bool): print the logged iterations and episodes and stop.
+        bind: address the spawned viewer listens on (default this machine only; ``0.0.0.0`` for all).
+        port: the spawned viewer's port.
 
     Raises:
         LogFileError: unreadable input.
+        NoDisplayError: a viewer was asked for on a machine without a display (raised before any work).
     """
     file = _input_file(Path(path))
     out = None if out is None else Path(out)
-    spawn = out is None if spawn is None else spawn
+    spawn = (out is None if spawn is None else spawn) and not list_only
+    if spawn:
+        _check_display()
+        if out is None:  # the viewer opens a finished file: no flush over a socket to wait on
+            out = Path(tempfile.mkdtemp(prefix="erl-replay-")) / f"{file.stem or 'replay'}.rrd"
     if out is not None and file.is_file() and out.resolve() == file.resolve():
         from erl.logging.reader import LogFileError
 
         raise LogFileError(f"{out}: --out would overwrite the input")
     is_mcap = file.is_dir() or file.suffix == ".mcap"
     fn = _replay_mcap if is_mcap else _replay_rrd
-    return fn(file, iteration, episode, out, spawn, list_only)
+    code = fn(file, iteration, episode, out, spawn, list_only)
+    if spawn and code == 0:
+        _spawn_viewer(out, bind, port)
+        print(f"opened {out} in a rerun viewer listening on {bind}:{port}")
+    return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -202,13 +252,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", "-o", type=Path, default=None, help="write a new .rrd instead of opening a viewer")
     parser.add_argument("--spawn", action="store_true", help="also open the viewer when --out is given")
     parser.add_argument("--list", action="store_true", help="list the logged iterations and episodes")
+    parser.add_argument("--bind", default=DEFAULT_BIND,
+                        help=f"address the viewer listens on (default {DEFAULT_BIND}, this machine only)")
+    parser.add_argument("--port", type=int, default=9876, help="the viewer's port")
     args = parser.parse_args(argv)
     from erl.logging.reader import LogFileError
 
     try:
         return replay(args.path, args.iteration, args.episode, args.out,
-                      spawn=True if args.spawn else None, list_only=args.list)
-    except LogFileError as exc:
+                      spawn=True if args.spawn else None, list_only=args.list, bind=args.bind, port=args.port)
+    except (LogFileError, NoDisplayError) as exc:
         print(f"erl-replay: error: {exc}", file=sys.stderr)
         return 2
 

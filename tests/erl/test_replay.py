@@ -110,3 +110,44 @@ def test_module_cli_without_display(run, tmp_path):
     verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(out)], capture_output=True,
                             text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
+
+
+def test_viewer_listens_on_localhost_and_opens_the_finished_file(run, monkeypatch, capsys):
+    import erl.replay as replay_mod
+
+    calls = []
+
+    class FakePopen:
+        def __init__(self, cmd, **kwargs):
+            calls.append(cmd)
+
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(replay_mod.subprocess, "Popen", FakePopen)
+    run_dir, _, _ = run
+    assert main([str(run_dir / "rollouts.mcap"), "--iteration", "-1", "--episode", "0"]) == 0
+    (cmd,) = calls
+    assert cmd[cmd.index("--bind") + 1] == "127.0.0.1" and cmd[cmd.index("--port") + 1] == "9876"
+    written = Path(cmd[-1])
+    assert written.suffix == ".rrd" and written.stat().st_size > 0  # complete before the viewer starts
+    assert _episode_entities(read_rrd(written)) == {rollout_path(10, 0)}
+    assert "listening on 127.0.0.1:9876" in capsys.readouterr().out
+    calls.clear()
+    assert main([str(run_dir / "rollouts.mcap"), "--iteration", "-1", "--bind", "0.0.0.0", "--port", "9999"]) == 0
+    assert calls[0][calls[0].index("--bind") + 1] == "0.0.0.0" and "9999" in calls[0]
+
+
+def test_no_display_fails_at_once_and_suggests_out(run, monkeypatch, capsys):
+    import time
+
+    import erl.replay as replay_mod
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(replay_mod.sys, "platform", "linux")
+    monkeypatch.setattr(replay_mod.subprocess, "Popen", lambda *a, **k: pytest.fail("a viewer was started"))
+    run_dir, _, _ = run
+    t0 = time.perf_counter()
+    assert main([str(run_dir / "rollouts.mcap")]) == 2
+    assert time.perf_counter() - t0 < 10
+    err = capsys.readouterr().err
+    assert "no display" in err and "--out" in err
