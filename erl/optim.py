@@ -31,8 +31,19 @@ def check_finite(name: str, value: Tensor | float) -> None:
 
 
 def check_module_finite(prefix: str, module: nn.Module, grads: bool = True) -> None:
-    """:func:`check_finite` on every parameter (and its gradient) of ``module``."""
-    for pname, p in module.named_parameters():
+    """:func:`check_finite` on every parameter (and its gradient) of ``module``.
+
+    One fused pass first (the sums of all tensors, one host sync): a NaN/inf entry makes its
+    tensor's sum non-finite. Only when a sum is not finite (a bad entry, or finite values whose
+    sum overflows) are the tensors checked one by one, which names the culprit or clears it.
+    """
+    named = list(module.named_parameters())
+    tensors = [p.detach() for _, p in named]
+    if grads:
+        tensors += [p.grad for _, p in named if p.grad is not None]
+    if not tensors or bool(torch.stack([t.sum(dtype=torch.float64) for t in tensors]).isfinite().all()):
+        return
+    for pname, p in named:
         check_finite(f"{prefix}.{pname}", p.detach())
         if grads and p.grad is not None:
             check_finite(f"grad/{prefix}.{pname}", p.grad)

@@ -450,6 +450,8 @@ class BaseProjection(nn.Module):
                 f"{tuple(mean.shape)}, {tuple(scale_tril.shape)}, "
                 f"{tuple(old_mean.shape)}, {tuple(old_scale_tril.shape)}"
             ) from err
+        # an expanded (stride-0) factor holds one matrix: check it and run every covariance operation on it once
+        scale_tril, old_scale_tril = unexpand(scale_tril, 2), unexpand(old_scale_tril, 2)
         if self.validate_args:
             for name, x in (("scale_tril", scale_tril), ("old_scale_tril", old_scale_tril)):
                 x = x.detach()
@@ -464,8 +466,7 @@ class BaseProjection(nn.Module):
                         f"{name} must be finite with a positive diagonal, got min diagonal "
                         f"{diag.min().item():.3g}; apply softplus/exp (+ a minimal std) to the diagonal"
                     )
-        # an expanded (stride-0) factor holds one matrix: every covariance operation runs on it once
-        return mean, unexpand(scale_tril, 2), old_mean, unexpand(old_scale_tril, 2), batch_shape
+        return mean, scale_tril, old_mean, old_scale_tril, batch_shape
 
 
 class PrecisionScaledProjection(BaseProjection):

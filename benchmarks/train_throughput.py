@@ -1,0 +1,270 @@
+"""One training iteration at ``budget=full``, part by part, against the floors it stands on.
+
+For each case (TCE and BBRL × BMP and ProDMP on dense box pushing, 38 envs × 4 episodes, the
+reference epochs) a worker process builds the run from the checkout's own ``conf/`` and times,
+per iteration, the four parts of :func:`erl.train.train`'s loop:
+
+- ``collect``: contexts → policy → MP → physics (``EpisodeRunner.collect``);
+- ``advantages``: normaliser updates and ``loss.prepare`` (critic values, old log-likelihoods);
+- ``policy``: the policy epochs (trust-region projection, likelihoods, backward, Adam);
+- ``critic``: the critic epochs;
+
+and, in the same process, the floors: (i) ``physics``: the batch's applied torques replayed
+open loop by a bare ``mj_step`` loop over the same threads (the same contacts); (ii)
+``critic-floor``: the same number of bare MLP + Adam steps of the critic's shape on the same
+rows; (iii) ``policy-floor``: the same for the policy network alone (its mean MLP and free
+covariance, loss = sum of outputs). ``train`` is the iteration time that :func:`erl.train.train`
+itself logs (``perf/iteration_s``) for the same configuration.
+
+Every number is the fastest over ``--iterations`` iterations (after one warm-up) and over
+``--rounds`` interleaved rounds: all cases, and both checkouts with ``--baseline``, once per
+round, so that a drift of this machine's speed hits both sides of a ratio.
+
+Run: ``python benchmarks/train_throughput.py [--cases tce:bmp,tce:prodmp,bbrl:bmp,bbrl:prodmp]
+[--iterations 2] [--rounds 2] [--threads 2] [--baseline DIR]``. ``--baseline DIR`` times another
+checkout of erl (``git worktree add /tmp/base <commit>``, built with
+``python setup.py build_ext --inplace`` where it has a C extension) side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PARTS = ("collect", "advantages", "policy", "critic")
+FLOORS = ("physics", "critic-floor", "policy-floor")
+
+
+# --------------------------------------------------------------------------- worker (one checkout)
+def _overrides(algo: str, mp: str, threads: int) -> list[str]:
+    return [f"algo={algo}", f"mp={mp}", "task=box_pushing_dense", "budget=full", "logger=none", "progress=false",
+            "eval_every=0", f"num_threads={threads}"]
+
+
+def _bare_physics(env, starts, torques, threads: int) -> float:
+    """Seconds for a bare ``mj_step`` replay of ``torques`` [N, T, 7] from ``starts`` over ``threads`` threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import mujoco
+    import numpy as np
+
+    from tasks.box_pushing.model import NUM_SUBSTEPS
+
+    spec = mujoco.mjtState.mjSTATE_PHYSICS
+
+    def replay(idx):
+        d = mujoco.MjData(env.model)
+        for i in idx:
+            mujoco.mj_setState(env.model, d, starts[i], spec)
+            for ctrl in torques[i]:
+                d.ctrl[:] = ctrl
+                mujoco.mj_step(env.model, d, nstep=NUM_SUBSTEPS)
+
+    chunks = [c for c in np.array_split(np.arange(len(starts)), threads) if c.size]
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(len(chunks)) as pool:
+        list(pool.map(replay, chunks))
+    return time.perf_counter() - t0
+
+
+def _bare_steps(net, params, x, steps: int, lr: float, weight_decay: float) -> float:
+    """Seconds for ``steps`` bare forward + backward + Adam steps of ``net`` on ``x`` (loss = mean output)."""
+    import torch
+
+    opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        opt.zero_grad(set_to_none=True)
+        net(x).mean().backward()
+        opt.step()
+    return time.perf_counter() - t0
+
+
+def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, float]:
+    """Times of the parts and floors in this process (erl imported from ``sys.path``)."""
+    import mujoco
+    import numpy as np
+    import torch
+    from hydra import compose, initialize_config_dir
+    from torch import nn
+
+    import erl.config  # noqa: F401
+    import erl.train as erl_train
+    from erl.execution import EpisodeRunner
+    from erl.optim import make_optimizer, minibatches
+
+    root = Path(erl.__file__).resolve().parents[1]
+    torch.set_num_threads(threads)
+    with initialize_config_dir(version_base="1.3", config_dir=str(root / "conf")):
+        cfg = compose("config", overrides=_overrides(algo, mp_name, threads))
+    torch.manual_seed(cfg.seed)
+    parts = erl_train.build(cfg)
+    env, mp, loss_fn, policy, critic, tr = (parts[k] for k in ("env", "mp", "loss_fn", "policy", "critic",
+                                                               "trust_region"))
+    a = cfg.algo
+    policy_net, critic_net = policy.module, critic.module
+    shared_cov = not policy_net.contextual_cov
+    times = env.control_times
+    runner = EpisodeRunner(env, mp, policy)
+    popt = make_optimizer(policy, a.policy_lr, a.weight_decay)
+    copt = make_optimizer(critic, a.critic_lr, a.weight_decay)
+    n = parts["num_episodes"]
+    best = {k: float("inf") for k in PARTS + FLOORS}
+    spec = mujoco.mjtState.mjSTATE_PHYSICS
+    for it in range(iterations + 1):  # the first iteration warms up
+        gen = torch.Generator().manual_seed(it)
+        env.set_seed(it)
+        t = {}
+        t0 = time.perf_counter()
+        start = runner.reset()
+        starts = np.stack([np.array(_state(mujoco, env.model, d, spec)) for d in env._datas])
+        policy_net.norm.update(start["context"])
+        batch = runner.collect(start)
+        t["collect"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        critic_net.norm.update(loss_fn.critic_inputs(batch))
+        batch = loss_fn.prepare(batch, critic, mp, times, gen)
+        t["advantages"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(a.policy_epochs):
+            for idx in minibatches(n, a.policy_minibatches, gen):
+                loss, _ = loss_fn.policy_loss(batch[idx], policy, tr, it, mp, times, shared_cov)
+                erl_train._gradient_step("policy", loss, popt, policy, policy_net, a.max_grad_norm)
+        t["policy"] = time.perf_counter() - t0
+        rows = loss_fn.critic_batch(batch)
+        t0 = time.perf_counter()
+        for _ in range(a.critic_epochs):
+            for idx in minibatches(rows.shape[0], min(a.critic_minibatches, rows.shape[0]), gen):
+                loss, _ = loss_fn.critic_loss(rows[idx], critic)
+                erl_train._gradient_step("critic", loss, copt, critic, critic_net, a.max_grad_norm)
+        t["critic"] = time.perf_counter() - t0
+
+        # floors on the same batch
+        t["physics"] = _bare_physics(env, starts, batch["action"].double().numpy(), env.num_threads)
+        x = (rows["observation"] if "observation" in rows.keys() else rows["context"]).detach().clone()
+        cnet = _mlp(x.shape[-1], 1, list(a.critic.hidden), nn)
+        steps = a.critic_epochs * min(a.critic_minibatches, rows.shape[0])
+        t["critic-floor"] = _bare_steps(cnet, cnet.parameters(), x, steps, a.critic_lr, a.weight_decay)
+        pnet = _PolicyFloor(batch["context"].shape[-1], mp.num_params, list(a.policy.hidden), nn)
+        steps = a.policy_epochs * a.policy_minibatches
+        t["policy-floor"] = _bare_steps(pnet, pnet.parameters(), batch["context"], steps, a.policy_lr, a.weight_decay)
+        if it > 0 or iterations == 0:
+            best = {k: min(best[k], t[k]) for k in best}
+    if hasattr(env, "close"):
+        env.close()
+
+    # what train() itself logs, same configuration
+    with tempfile.TemporaryDirectory() as run_dir:
+        with initialize_config_dir(version_base="1.3", config_dir=str(root / "conf")):
+            cfg = compose("config", overrides=_overrides(algo, mp_name, threads)
+                          + [f"iterations={iterations + 1}", "logger=csv"])
+        erl_train.train(cfg, run_dir)
+        from erl.metrics import read_metrics
+
+        rows = read_metrics(Path(run_dir) / "metrics.csv")
+        best["train"] = min(r["perf/iteration_s"] for r in rows[1:]) if len(rows) > 1 else rows[0]["perf/iteration_s"]
+    return best
+
+
+def _state(mujoco, model, data, spec):
+    import numpy as np
+
+    out = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, out, spec)
+    return out
+
+
+def _mlp(i: int, o: int, hidden: list[int], nn):
+    layers, d = [], i
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.LeakyReLU()]
+        d = h
+    return nn.Sequential(*layers, nn.Linear(d, o))
+
+
+def _PolicyFloor(context_dim: int, num_params: int, hidden: list[int], nn):  # noqa: N802 - a factory
+    """The policy network alone: mean MLP plus a free lower-triangular factor, no MP, no projection."""
+    import torch
+
+    class PolicyFloor(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.mean = _mlp(context_dim, num_params, hidden, nn)
+            self.tril = nn.Parameter(torch.zeros(num_params * (num_params + 1) // 2))
+            self.rows, self.cols = torch.tril_indices(num_params, num_params)
+
+        def forward(self, c):
+            tril = self.tril.new_zeros(num_params, num_params)
+            tril[self.rows, self.cols] = self.tril
+            return self.mean(c) + tril.sum()
+
+    return PolicyFloor()
+
+
+# --------------------------------------------------------------------------- driver
+def _run_worker(checkout: Path, algo: str, mp: str, iterations: int, threads: int) -> dict[str, float]:
+    env = {**os.environ, "PYTHONPATH": str(checkout), "OMP_NUM_THREADS": str(threads)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", f"{algo}:{mp}", "--iterations", str(iterations),
+           "--threads", str(threads)]
+    proc = subprocess.run(cmd, cwd=str(checkout), env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {algo}:{mp} in {checkout} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cases", default="tce:bmp,tce:prodmp,bbrl:bmp,bbrl:prodmp")
+    p.add_argument("--iterations", type=int, default=2, help="timed iterations per worker (after one warm-up)")
+    p.add_argument("--rounds", type=int, default=2, help="interleaved rounds; the fastest counts")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--baseline", type=Path, default=None, help="another erl checkout, timed side by side")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        algo, mp = args.worker.split(":")
+        print(json.dumps(worker(algo, mp, args.iterations, args.threads)))
+        return
+    cases = [tuple(c.split(":")) for c in args.cases.split(",")]
+    sides = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
+    best: dict[tuple, dict[str, float]] = {}
+    for r in range(args.rounds):
+        for case in cases:
+            for side, checkout in sides.items():
+                t = _run_worker(checkout, *case, args.iterations, args.threads)
+                key = (side, case)
+                best[key] = t if key not in best else {k: min(best[key][k], t[k]) for k in t}
+                print(f"round {r + 1}/{args.rounds} {side:8s} {case[0]}+{case[1]}: train {t['train']:.2f} s/iteration",
+                      file=sys.stderr, flush=True)
+    print(f"\nbudget=full, {args.threads} threads, fastest of {args.iterations} iterations x {args.rounds} rounds; "
+          f"load average {os.getloadavg()[0]:.2f}")
+    print("part over its floor: collect/physics, critic/critic-floor, policy/policy-floor; "
+          "iteration over the sum of the three floors")
+    head = f"{'case':14s} {'part':11s} {'this s':>8s} {'floor s':>8s} {'/floor':>7s}"
+    if args.baseline:
+        head += f" {'baseline s':>10s} {'speed-up':>8s}"
+    print(head)
+    floor_of = {"collect": "physics", "policy": "policy-floor", "critic": "critic-floor"}
+    for case in cases:
+        t = best[("this", case)]
+        b = best.get(("baseline", case))
+        floor_sum = sum(t[f] for f in FLOORS)
+        for part in PARTS + ("train",):
+            fl = floor_sum if part == "train" else t.get(floor_of.get(part, ""), float("nan"))
+            line = f"{case[0] + '+' + case[1]:14s} {part:11s} {t[part]:8.3f} {fl:8.3f} {t[part] / fl:7.2f}"
+            if b is not None:
+                line += f" {b[part]:10.3f} {b[part] / t[part]:8.2f}"
+            print(line)
+        print(f"{'':14s} {'floors':11s} physics {t['physics']:.3f}, critic {t['critic-floor']:.3f}, "
+              f"policy {t['policy-floor']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
