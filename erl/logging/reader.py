@@ -90,8 +90,10 @@ class McapRun:
 
     Attributes:
         paths (list[Path]): files read.
-        episodes (list[LoggedEpisode]): complete episodes in file order.
-        scalars (dict[str, tuple[np.ndarray, np.ndarray]]): name -> (iterations int64, values float64).
+        episodes (list[LoggedEpisode]): complete episodes by (iteration, episode), each once (the last
+            logged copy where a resumed run logged it again).
+        scalars (dict[str, tuple[np.ndarray, np.ndarray]]): name -> (iterations int64, values float64),
+            sorted by iteration, each iteration once (the last logged value).
         histograms (list[dict]): ``{"iteration", "name", "counts", "edges"}``.
         hparams (dict | None): the last ``log_hparams`` config.
         truncated (bool): a file ended early; only its complete chunks were read.
@@ -183,7 +185,10 @@ def read_mcap(path: str | Path) -> McapRun:
     """Read the episodes, scalars and config of a run from its ``.mcap`` file(s).
 
     A truncated file (a killed run) yields the episodes of its complete chunks and a
-    :class:`LogTruncatedWarning`.
+    :class:`LogTruncatedWarning`. In a run directory (one file per launch), a file that holds
+    nothing readable (0 bytes, cut inside its header or before its first chunk, no erl
+    messages) is skipped with the same warning, and episodes and scalars that a resumed run
+    logged again count once, with their last logged values.
 
     Args:
         path (str or Path): an ``.mcap`` file or a run directory (all its ``*.mcap`` files, in order).
@@ -193,17 +198,37 @@ def read_mcap(path: str | Path) -> McapRun:
 
     Raises:
         LogFileError: missing, empty or non-MCAP file, an MCAP file without erl channels, or one truncated
-            before its first complete chunk.
+            before its first complete chunk (for a run directory: when none of its files is readable).
     """
     files = find_log_file(path, ".mcap")
-    run = McapRun(paths=files)
+    run = McapRun(paths=[])
     scalars: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    skipped = []
     for file in files:
-        _read_one_mcap(file, run, scalars)
-    run.scalars = {
-        name: (np.array([i for i, _ in v], dtype=np.int64), np.array([x for _, x in v], dtype=np.float64))
-        for name, v in scalars.items()
-    }
+        if len(files) == 1:
+            _read_one_mcap(file, run, scalars)
+        else:  # a run directory: each relaunch opened its own file; one that holds nothing is skipped
+            try:
+                _read_one_mcap(file, run, scalars)
+            except LogFileError as exc:
+                skipped.append(str(exc))
+                continue
+        run.paths.append(file)
+    if skipped:
+        if not run.paths:
+            raise LogFileError(f"{path}: none of its {len(files)} .mcap files is readable: " + "; ".join(skipped))
+        run.problems += [f"skipped {msg}" for msg in skipped]
+        warnings.warn(f"{path}: skipped {len(skipped)} unreadable .mcap file(s) of {len(files)}: " + "; ".join(skipped),
+                      LogTruncatedWarning, stacklevel=2)
+    # a resumed run logs the iterations after its checkpoint again: the last record of each
+    # (iteration, episode) and of each (scalar, iteration) counts, as in metrics.csv
+    latest = {(ep.iteration, ep.episode): ep for ep in run.episodes}
+    run.episodes = sorted(latest.values(), key=lambda ep: (ep.iteration, ep.episode))
+    run.scalars = {}
+    for name, points in scalars.items():
+        last = dict(points)
+        its = sorted(last)
+        run.scalars[name] = (np.array(its, dtype=np.int64), np.array([last[i] for i in its], dtype=np.float64))
     return run
 
 

@@ -263,3 +263,34 @@ def test_real_box_pushing_episodes_round_trip(tmp_path):
     (it,) = read_mcap(tmp_path).iterations()
     _assert_equal_td(out, it.data)
     assert it.scene.body_names == list(env.body_names)
+
+
+def test_run_dir_across_relaunches_skips_empty_files_and_dedupes(tmp_path, scene_episodes):
+    """Launch 1 logs 0-2 and is killed; launch 2 (resumed at its checkpoint, 1) logs 1-3; launch 3
+    has nothing left to do; launch 4 is killed right after opening its file (0 bytes)."""
+    first, _ = _log_run(tmp_path, scene_episodes, iterations=(0, 1, 2))
+    first.close()
+    second, logged = _log_run(tmp_path, scene_episodes, iterations=(1, 2, 3))
+    second.log_scalar("train/success_rate", 0.9, step=2)  # the re-logged value counts
+    second.close()
+    McapLogger(tmp_path, log_every=1, num_episodes=N, dt=DT).close()  # nothing logged
+    (tmp_path / "rollouts-9.mcap").write_bytes(b"")  # killed before the header
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 4
+    with pytest.warns(LogTruncatedWarning, match="skipped 2 unreadable"):
+        run = read_mcap(tmp_path)
+    assert [(ep.iteration, ep.episode) for ep in run.episodes] == [(i, k) for i in range(4) for k in range(N)]
+    for ep in run.episodes:
+        if ep.iteration >= 1:  # the copy of the second launch
+            _assert_equal_td(logged[ep.iteration][ep.batch_index], ep.data)
+    its, values = run.scalars["train/success_rate"]
+    assert its.tolist() == [0, 1, 2, 3] and values.tolist() == [0.0, 0.25, 0.9, 0.75]
+    assert len(run.paths) == 2 and any("empty" in p for p in run.problems)
+
+
+def test_run_dir_of_only_empty_files_names_each(tmp_path):
+    (tmp_path / "rollouts.mcap").write_bytes(b"")
+    (tmp_path / "rollouts-1.mcap").write_bytes(b"\x89MC")
+    with pytest.raises(LogFileError, match="none of its 2 .mcap files") as err:
+        read_mcap(tmp_path)
+    assert "rollouts.mcap" in str(err.value) and "rollouts-1.mcap" in str(err.value)
