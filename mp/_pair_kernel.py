@@ -1,8 +1,8 @@
-"""Python side of the C kernel ``mp._cpairs``: block plan, threads, autograd.
+"""Python side of the C kernel ``mp._cpairs``: block plan and threads.
 
 The kernel computes the Cholesky factors of grouped trajectory marginals (see the comment at
-the top of ``mp/_cpairs.c``). Its gradient is that of the PyTorch implementation it replaces,
-recomputed in the backward pass, so the two paths cannot drift apart.
+the top of ``mp/_cpairs.c``) for gradient-free calls; with autograd,
+:class:`mp.distribution.TrajectoryDistribution` runs its PyTorch path instead.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
 try:  # built from mp/_cpairs.c by setup.py; optional, as the build skips it without a compiler
     from mp import _cpairs
@@ -53,7 +52,7 @@ if _OPENMP is not None:
     _cpairs.set_openmp(*(ctypes.cast(getattr(_OPENMP, f), ctypes.c_void_p).value
                          for f in ("GOMP_parallel", "omp_get_num_threads", "omp_get_thread_num")))
 
-__all__ = ["PairFactor", "available", "block_plan", "check_tril", "not_positive_definite", "pair_factors",
+__all__ = ["available", "block_plan", "check_tril", "not_positive_definite", "pair_factors",
            "supports", "thread_pool"]
 
 _POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
@@ -184,27 +183,3 @@ def pair_factors(L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype
     if bad:
         raise not_positive_definite(f" ({bad} non-positive pivots)")
     return out
-
-
-class PairFactor(torch.autograd.Function):
-    """:func:`pair_factors` with the gradient of ``reference``, the PyTorch path it replaces.
-
-    ``reference(L)`` must compute the same factors differentiably; the backward pass runs it
-    again and differentiates it (first order only).
-    """
-
-    @staticmethod
-    def forward(ctx, L: Tensor, rows: Tensor, inv: Tensor, Q: int, var: float, dtype: torch.dtype,
-                reference: Callable[[Tensor], Tensor]) -> Tensor:
-        ctx.save_for_backward(L)
-        ctx.reference = reference
-        return pair_factors(L, rows, inv, Q, var, dtype)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad: Tensor):
-        (L,) = ctx.saved_tensors
-        with torch.enable_grad():
-            Lg = L.detach().requires_grad_()
-            (grad_L,) = torch.autograd.grad(ctx.reference(Lg), Lg, grad)
-        return grad_L, None, None, None, None, None, None

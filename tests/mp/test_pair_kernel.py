@@ -107,22 +107,26 @@ def test_kernel_with_per_element_indices_and_times(name):
 
 
 @needs_kernel
-def test_kernel_and_pytorch_path_agree_and_share_gradients(monkeypatch):
+def test_kernel_values_match_the_pytorch_path_that_gradients_use(monkeypatch):
+    """With autograd the PyTorch path runs (one forward, one backward); without, the kernel:
+    old and new log-likelihoods of a training step must agree."""
     mp = MPS["prodmp"]()
     mean, tril, times, vals = _inputs(mp, 20, torch.float32, seed=2)
     tril = tril.clone().requires_grad_()
     pts = torch.arange(0, 40, 3)
     index = torch.stack([pts[:-1], pts[1:]], -1)
     y = torch.randn(20, 40, 3)
-    results = {}
-    for use in (True, False):
-        monkeypatch.setattr(TrajectoryDistribution, "use_kernel", use)
-        d = mp.distribution(mean, tril, times, noise_std=0.01, **vals)
-        lp = d.marginal_log_prob(index, y)
-        (g,) = torch.autograd.grad(lp.sum(), tril)
-        results[use] = (lp.detach(), g)
-    torch.testing.assert_close(results[True][0], results[False][0], rtol=1e-6, atol=1e-4)
-    torch.testing.assert_close(results[True][1], results[False][1], rtol=1e-5, atol=1e-4)
+    calls = []
+    original = _pair_kernel.pair_factors
+    monkeypatch.setattr(_pair_kernel, "pair_factors", lambda *a: calls.append(1) or original(*a))
+    d = mp.distribution(mean, tril, times, noise_std=0.01, **vals)
+    lp = d.marginal_log_prob(index, y)
+    (g,) = torch.autograd.grad(lp.sum(), tril)
+    assert not calls and g.abs().sum() > 0  # the gradient path never runs the kernel
+    with torch.no_grad():
+        lp_kernel = mp.distribution(mean, tril, times, noise_std=0.01, **vals).marginal_log_prob(index, y)
+    assert calls
+    torch.testing.assert_close(lp_kernel, lp.detach(), rtol=1e-6, atol=1e-4)
 
 
 @needs_kernel
