@@ -37,6 +37,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import mujoco
+import numpy as np
+import torch
+from torch import nn
+
+# erl (and tasks) are imported inside the worker, from the checkout on its PYTHONPATH
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("collect", "advantages", "policy", "critic")
 FLOORS = ("physics", "critic-floor", "policy-floor")
@@ -51,9 +57,6 @@ def _overrides(algo: str, mp: str, threads: int) -> list[str]:
 def _bare_physics(env, starts, torques, threads: int) -> float:
     """Seconds for a bare ``mj_step`` replay of ``torques`` [N, T, 7] from ``starts`` over ``threads`` threads."""
     from concurrent.futures import ThreadPoolExecutor
-
-    import mujoco
-    import numpy as np
 
     from tasks.box_pushing.model import NUM_SUBSTEPS
 
@@ -76,8 +79,6 @@ def _bare_physics(env, starts, torques, threads: int) -> float:
 
 def _bare_steps(net, params, x, steps: int, lr: float, weight_decay: float) -> float:
     """Seconds for ``steps`` bare forward + backward + Adam steps of ``net`` on ``x`` (loss = mean output)."""
-    import torch
-
     opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -89,11 +90,7 @@ def _bare_steps(net, params, x, steps: int, lr: float, weight_decay: float) -> f
 
 def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, float]:
     """Times of the parts and floors in this process (erl imported from ``sys.path``)."""
-    import mujoco
-    import numpy as np
-    import torch
     from hydra import compose, initialize_config_dir
-    from torch import nn
 
     import erl.config  # noqa: F401
     import erl.train as erl_train
@@ -124,7 +121,7 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         t = {}
         t0 = time.perf_counter()
         start = runner.reset()
-        starts = np.stack([np.array(_state(mujoco, env.model, d, spec)) for d in env._datas])
+        starts = np.stack([_state(env.model, d, spec) for d in env._datas])
         policy_net.norm.update(start["context"])
         batch = runner.collect(start)
         t["collect"] = time.perf_counter() - t0
@@ -149,10 +146,10 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         # floors on the same batch
         t["physics"] = _bare_physics(env, starts, batch["action"].double().numpy(), env.num_threads)
         x = (rows["observation"] if "observation" in rows.keys() else rows["context"]).detach().clone()
-        cnet = _mlp(x.shape[-1], 1, list(a.critic.hidden), nn)
+        cnet = _mlp(x.shape[-1], 1, list(a.critic.hidden))
         steps = a.critic_epochs * min(a.critic_minibatches, rows.shape[0])
         t["critic-floor"] = _bare_steps(cnet, cnet.parameters(), x, steps, a.critic_lr, a.weight_decay)
-        pnet = _PolicyFloor(batch["context"].shape[-1], mp.num_params, list(a.policy.hidden), nn)
+        pnet = _PolicyFloor(batch["context"].shape[-1], mp.num_params, list(a.policy.hidden))
         steps = a.policy_epochs * a.policy_minibatches
         t["policy-floor"] = _bare_steps(pnet, pnet.parameters(), batch["context"], steps, a.policy_lr, a.weight_decay)
         if it > 0 or iterations == 0:
@@ -173,15 +170,13 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
     return best
 
 
-def _state(mujoco, model, data, spec):
-    import numpy as np
-
+def _state(model, data, spec) -> np.ndarray:
     out = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, out, spec)
     return out
 
 
-def _mlp(i: int, o: int, hidden: list[int], nn):
+def _mlp(i: int, o: int, hidden: list[int]) -> nn.Sequential:
     layers, d = [], i
     for h in hidden:
         layers += [nn.Linear(d, h), nn.LeakyReLU()]
@@ -189,23 +184,20 @@ def _mlp(i: int, o: int, hidden: list[int], nn):
     return nn.Sequential(*layers, nn.Linear(d, o))
 
 
-def _PolicyFloor(context_dim: int, num_params: int, hidden: list[int], nn):  # noqa: N802 - a factory
+class _PolicyFloor(nn.Module):
     """The policy network alone: mean MLP plus a free lower-triangular factor, no MP, no projection."""
-    import torch
 
-    class PolicyFloor(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.mean = _mlp(context_dim, num_params, hidden, nn)
-            self.tril = nn.Parameter(torch.zeros(num_params * (num_params + 1) // 2))
-            self.rows, self.cols = torch.tril_indices(num_params, num_params)
+    def __init__(self, context_dim: int, num_params: int, hidden: list[int]):
+        super().__init__()
+        self.mean = _mlp(context_dim, num_params, hidden)
+        self.tril = nn.Parameter(torch.zeros(num_params * (num_params + 1) // 2))
+        self.num_params = num_params
+        self.rows, self.cols = torch.tril_indices(num_params, num_params)
 
-        def forward(self, c):
-            tril = self.tril.new_zeros(num_params, num_params)
-            tril[self.rows, self.cols] = self.tril
-            return self.mean(c) + tril.sum()
-
-    return PolicyFloor()
+    def forward(self, c: torch.Tensor) -> torch.Tensor:
+        tril = self.tril.new_zeros(self.num_params, self.num_params)
+        tril[self.rows, self.cols] = self.tril
+        return self.mean(c) + tril.sum()
 
 
 # --------------------------------------------------------------------------- driver

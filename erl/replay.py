@@ -100,7 +100,7 @@ def _spawn_viewer(path: Path, bind: str = DEFAULT_BIND, port: int = 9876) -> sub
     return subprocess.Popen([*cmd, "--bind", bind, "--port", str(port), str(path)], start_new_session=True)
 
 
-def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Path | None, spawn: bool,
+def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Path | None,
                  list_only: bool) -> int:
     import rerun as rr
     import torch
@@ -140,15 +140,14 @@ def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Pa
     rec.send_blueprint(make_blueprint(last_it, [e.episode for e in last], int(last[0].data["pos"].shape[-1])),
                        make_active=True, make_default=True)
     _close(rec)
-    print(f"replayed {len(selected)} episode(s) of iteration(s) {sorted(groups)} from {path}"
-          + (f" to {out}" if out else " in the viewer"))
+    print(f"replayed {len(selected)} episode(s) of iteration(s) {sorted(groups)} from {path} to {out}")
     return 0
 
 
 _ITER = re.compile(r"^/rollouts/iter_(\d+)(?:/ep_(\d+))?")
 
 
-def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Path | None, spawn: bool,
+def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Path | None,
                 list_only: bool) -> int:
     from erl.logging.reader import read_rrd
     from erl.logging.rerun_logger import make_blueprint
@@ -198,7 +197,7 @@ def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Pat
     rec.send_blueprint(make_blueprint(last, slots, num_dof), make_active=True, make_default=True)
     _close(rec)
     n = sum(len(found[i]) if episode is None else 1 for i in iterations)
-    print(f"replayed {n} episode(s) of iteration(s) {iterations} from {path}" + (f" to {out}" if out else " in the viewer"))
+    print(f"replayed {n} episode(s) of iteration(s) {iterations} from {path} to {out}")
     return 0
 
 
@@ -234,7 +233,7 @@ def replay(path: str | Path, iteration: int | None = None, episode: int | None =
         raise LogFileError(f"{out}: --out would overwrite the input")
     is_mcap = file.is_dir() or file.suffix == ".mcap"
     fn = _replay_mcap if is_mcap else _replay_rrd
-    code = fn(file, iteration, episode, out, spawn, list_only)
+    code = fn(file, iteration, episode, out, list_only)
     if spawn and code == 0:
         _spawn_viewer(out, bind, port)
         print(f"opened {out} in a rerun viewer listening on {bind}:{port}")

@@ -35,10 +35,10 @@ from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.bbrl import normalize
-from mp.base import unexpand
 from erl.execution import boundary_values
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.value import VALUE_KEY
+from mp.base import unexpand
 
 __all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob"]
 

@@ -353,10 +353,6 @@ class TrajectoryDistribution:
         num = int(torch.Size(fbatch).numel())
         L = L.expand(*fbatch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
         var = self.noise_std**2
-
-        def reference(L: Tensor) -> Tensor:
-            return self._factor_torch(L, rows, inv, var, dtype, fbatch)
-
         # with autograd the PyTorch path runs once, forward and backward; the kernel serves
         # gradient-free calls (it would have to recompute the PyTorch path in backward)
         grad = torch.is_grad_enabled() and (L.requires_grad or rows.requires_grad)
@@ -366,7 +362,7 @@ class TrajectoryDistribution:
                 krows = krows.expand(*fbatch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
             tril = _pair_kernel.pair_factors(L, krows, inv, Q, var, dtype)
         else:
-            tril = reference(L)
+            tril = self._factor_torch(L, rows, inv, var, dtype, fbatch)
         return sel_loc, tril.reshape(*fbatch, S, n, n)
 
     def _factor_torch(

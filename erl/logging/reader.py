@@ -205,14 +205,13 @@ def read_mcap(path: str | Path) -> McapRun:
     scalars: dict[str, list[tuple[int, float]]] = defaultdict(list)
     skipped = []
     for file in files:
-        if len(files) == 1:
+        try:
             _read_one_mcap(file, run, scalars)
-        else:  # a run directory: each relaunch opened its own file; one that holds nothing is skipped
-            try:
-                _read_one_mcap(file, run, scalars)
-            except LogFileError as exc:
-                skipped.append(str(exc))
-                continue
+        except LogFileError as exc:
+            if len(files) == 1:
+                raise
+            skipped.append(str(exc))  # a run directory: each relaunch opened its own file
+            continue
         run.paths.append(file)
     if skipped:
         if not run.paths:

@@ -91,7 +91,7 @@ def test_corrupt_checkpoint_names_file(tmp_path, content, words):
         load_checkpoint(tmp_path)
     msg = str(err.value)
     assert str(tmp_path / "checkpoint.pt") in msg and "resume=false" in msg
-    assert any(w in msg for w in ("empty", "corrupt", "truncated")), msg
+    assert words in msg, msg
 
 
 @pytest.mark.parametrize("state, words", [
