@@ -1,6 +1,8 @@
 # Claim 5: box pushing, BMP vs ProDMP (9 basis per DoF each, conf/mp/) under BBRL and TCE, 4 seeds,
 # launched as an erl.train Hydra sweep; plus the joint-3 velocity profile of both MPs.
-#   python -m erl.experiments.box_pushing size=short|full
+#   python -m erl.experiments.box_pushing size=short|medium|full
+#   python -m erl.experiments.box_pushing size=medium    # the 16-run reproduction at 5 M interactions
+#                                                        # (docs/results/box_pushing_medium/; rerun to resume)
 #   python -m erl.experiments.box_pushing size=full skip_train=true      # re-plot an existing sweep
 #   python -m erl.experiments.box_pushing profiles_only=true             # velocity profiles only
 size: short
@@ -14,6 +16,7 @@ launcher: null            # e.g. local (joblib, 2 jobs) or slurm
 skip_train: false         # only plot an existing sweep under sweep_dir
 profiles_only: false      # only the velocity profiles (no sweep)
 sweep_dir: null           # default: <output dir>/sweep
+results_dir: null         # figures and tables; default: the Hydra output dir
 success_column: train/success_rate   # or eval/success_rate (every eval_every iterations)
 return_column: train/return
 # velocity profile
@@ -29,6 +32,13 @@ sizes:
   short:
     iterations: 20
     overrides: [budget=small]
+  medium:                 # the reproduction this project commits (docs/results/box_pushing_medium/)
+    iterations: 329       # 329 x 152 episodes x 100 steps = 5.0 M interactions per run
+    launcher: local       # 2 runs at once, 1 thread each: 8 % more iterations/s than 1 run on 2 threads
+    sweep_dir: docs/results/box_pushing_medium/runs
+    results_dir: docs/results/box_pushing_medium
+    success_column: eval/success_rate
+    overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
   full:
     iterations: 2000      # the reference budget (38 envs x 4 episodes per iteration)
     overrides: [budget=full]

@@ -61,9 +61,9 @@ def check_trainer() -> None:
 
 def sweep_command(s: dict, sweep_dir: Path) -> list[str]:
     """The ``erl.train`` multirun command line for the settings ``s``."""
-    cmd = [sys.executable, "-m", "erl.train", "-m",
-           f"mp={','.join(s['mps'])}", f"algo={','.join(s['algos'])}",
-           f"seed={','.join(str(x) for x in s['seeds'])}", f"task={s['task']}",
+    # seed first: Hydra runs the product in this order, so an interrupted sweep has whole seeds of every group
+    cmd = [sys.executable, "-m", "erl.train", "-m", f"seed={','.join(str(x) for x in s['seeds'])}",
+           f"mp={','.join(s['mps'])}", f"algo={','.join(s['algos'])}", f"task={s['task']}",
            f"iterations={int(s['iterations'])}", f"hydra.sweep.dir={sweep_dir}", f"name={s['run_name']}"]
     if s.get("launcher"):
         cmd.append(f"hydra/launcher={s['launcher']}")
@@ -248,7 +248,7 @@ def _plot_profiles(profiles: dict, joint: int, path: Path) -> Path:
 def run(cfg, out_dir) -> dict:
     """Run (or re-plot) the sweep and the velocity profiles; writes PNGs, ``box_pushing.csv`` and ``.json``."""
     s = settings(cfg)
-    out_dir = Path(out_dir).resolve()
+    out_dir = Path(s.get("results_dir") or out_dir).resolve()
     sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
     results: dict = {"sweep_dir": str(sweep_dir)}
     paths = []

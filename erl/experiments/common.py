@@ -22,7 +22,6 @@ __all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "sa
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: absolute path of ``conf/experiments`` (Hydra's ``config_path``; ``erl/conf`` in a wheel)
 CONF_DIR = str(conf_dir() / "experiments")
-_SIZES = ("short", "full")
 
 
 def _to_dict(cfg: Any) -> dict:
@@ -61,7 +60,7 @@ def settings(cfg: Any) -> dict:
         return d
     size = d.get("size", "short")
     if size not in sizes:
-        raise ValueError(f"size must be one of {sorted(sizes)}, got {size!r}; pass size=short or size=full")
+        raise ValueError(f"size must be one of {sorted(sizes)}, got {size!r}; pass size=" + " or size=".join(sizes))
     out = {k: v for k, v in d.items()}
     out.update(sizes[size] or {})
     return out
@@ -74,8 +73,6 @@ def load_config(name: str, size: str = "short", **overrides: Any) -> dict:
     """
     from omegaconf import OmegaConf
 
-    if size not in _SIZES:
-        raise ValueError(f"size must be one of {list(_SIZES)}, got {size!r}")
     path = Path(CONF_DIR) / f"{name}.yaml"
     if not path.exists():
         raise FileNotFoundError(f"no experiment config {path}; experiments: {sorted(p.stem for p in path.parent.glob('*.yaml'))}")
