@@ -2,9 +2,8 @@
 
 Batch 1024 × 7 DoF × 8 basis (+ goal for ProDMP) × 100 time steps over 2 s, float32, CPU.
 Times per call for (a) mean position + velocity, (b) full position covariance, (c) the 24
-consecutive point-pair marginals TCE uses (MultivariateNormal incl. Cholesky; ``pairs`` with the
-C kernel mp/_cpairs.c, ``pairs-pt`` with the PyTorch path that serves gradients and machines
-without a C compiler), and the peak memory each call adds. Every case runs in its own
+consecutive point-pair marginals TCE uses (MultivariateNormal incl. Cholesky), and the peak memory
+each call adds. Every case runs in its own
 subprocess so that peak RSS is per case.
 
 Both sides run with PyTorch's ``THP_MEM_ALLOC_ENABLE=1`` (transparent huge pages for large CPU
@@ -63,10 +62,6 @@ def _inputs(num_params: int, batch: int):
 
 
 def _case_erl(kind: str, op: str, batch: int):
-    if op == "pairs-pt":
-        from mp.distribution import TrajectoryDistribution
-
-        TrajectoryDistribution.use_kernel = False
     mp = _erl_mp(kind)
     times = torch.linspace(DURATION / T, DURATION, T)
     mean, tril = _inputs(mp.num_params, batch)
@@ -189,7 +184,7 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     results = {}
-    ops = ("mean", "cov", "pairs", "pairs-pt")
+    ops = ("mean", "cov", "pairs")
 
     def best(a: dict | None, b: dict | None) -> dict | None:
         """The faster of two measurements of one case (an error only if both failed)."""
@@ -241,11 +236,10 @@ def main() -> None:
               f"{floors['chol64']['ms']:.1f} ms")
     print()
     for kind in ("bmp", "promp", "prodmp"):
-        cov, pairs, pt = (results.get((kind, op)) for op in ("cov", "pairs", "pairs-pt"))
+        cov, pairs = (results.get((kind, op)) for op in ("cov", "pairs"))
         if cov and pairs and "error" not in cov and "error" not in pairs:
-            torch_path = f"; PyTorch path {cov['ms'] / pt['ms']:.1f}x" if pt and "error" not in pt else ""
-            print(f"{kind}: (b) full covariance / (c) pair marginals = {cov['ms'] / pairs['ms']:.1f}x (target >= 20x"
-                  f"{torch_path}); (c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
+            print(f"{kind}: (b) full covariance / (c) pair marginals = {cov['ms'] / pairs['ms']:.1f}x (target >= 20x); "
+                  f"(c) peak {pairs['peak_mb']:.1f} MB (target well under 100 MB)")
 
 
 if __name__ == "__main__":

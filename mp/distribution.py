@@ -21,14 +21,14 @@ References:
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property, lru_cache
 
 import torch
 from torch import Tensor
 from torch.distributions import LowRankMultivariateNormal, MultivariateNormal
 
-from mp import _pair_kernel
-from mp._pair_kernel import thread_pool
 from mp.base import MovementPrimitive, Trajectory, check_finite, unexpand
 
 __all__ = ["TrajectoryDistribution", "check_scale_tril"]
@@ -40,19 +40,14 @@ def check_scale_tril(scale_tril: Tensor, size: int, name: str = "scale_tril") ->
     """Raise ValueError unless ``scale_tril`` is ``[*B, size, size]``, lower triangular, diag > 0."""
     if scale_tril.dim() < 2 or scale_tril.shape[-2:] != (size, size):
         raise ValueError(f"{name} must have shape [*B, {size}, {size}], got {tuple(scale_tril.shape)}")
-    fast = _pair_kernel.check_tril(scale_tril)  # one pass in C where it was built
-    if fast is not None:
-        nonfinite, worst, diag_min = fast
-    else:
-        check_finite(name, scale_tril)
-        # gathering the strict upper part reads half the matrix and allocates half of it,
-        # ~1.5x faster than torch.triu (which writes a full copy) on a [1024, 56, 56] factor
-        upper = scale_tril.flatten(-2).index_select(-1, _upper_flat_index(size, scale_tril.device))
-        nonfinite = 0
-        worst = upper.abs().max().item() if upper.any() else 0.0
-        diag_min = torch.diagonal(scale_tril, dim1=-2, dim2=-1).min().item()
-    if nonfinite:
-        raise ValueError(f"{name} contains {nonfinite} NaN/inf value(s); all inputs must be finite")
+    check_finite(name, scale_tril)
+    if scale_tril.numel() == 0:
+        return
+    # gathering the strict upper part reads half the matrix and allocates half of it,
+    # ~1.5x faster than torch.triu (which writes a full copy) on a [1024, 56, 56] factor
+    upper = scale_tril.flatten(-2).index_select(-1, _upper_flat_index(size, scale_tril.device))
+    worst = upper.abs().max().item() if upper.numel() else 0.0
+    diag_min = torch.diagonal(scale_tril, dim1=-2, dim2=-1).min().item()
     if worst > 0:
         raise ValueError(f"{name} must be lower triangular; its strict upper part has |value| up to {worst:.3g}")
     if diag_min <= 0:
@@ -60,6 +55,29 @@ def check_scale_tril(scale_tril: Tensor, size: int, name: str = "scale_tril") ->
             f"{name} must have a positive diagonal (a Cholesky factor of a positive-definite "
             f"covariance), got a diagonal entry {diag_min:.3g}"
         )
+
+
+def _not_positive_definite() -> ValueError:
+    """The error when a grouped marginal covariance cannot be factored."""
+    return ValueError(
+        "the marginal covariance is not positive definite (points with zero variance, e.g. a start "
+        "fixed by boundary conditions, or repeated indices); raise noise_std"
+    )
+
+
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _thread_pool(workers: int) -> ThreadPoolExecutor:
+    """A pool of ``workers`` threads for this process (a forked child makes its own).
+
+    PyTorch's ops release the GIL, so blocks of factors split over it run in parallel; LAPACK
+    factors a batch of small matrices one after another on one core, so torch alone would not.
+    """
+    key = (os.getpid(), workers)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(workers, thread_name_prefix="mp-marginal")
+    return _POOLS[key]
 
 
 @lru_cache(maxsize=32)
@@ -311,9 +329,6 @@ class TrajectoryDistribution:
     #: batch elements per block of the PyTorch path of :meth:`_marginal_factor` (bounds its
     #: temporary memory)
     chunk_size: int = 16
-    #: factor marginals on the CPU with the compiled kernel ``mp._cpairs`` when it was built;
-    #: False forces the PyTorch path (same values to rounding, same gradients)
-    use_kernel: bool = True
 
     def _marginal_factor(self, index: Tensor, kind: str) -> tuple[Tensor, Tensor]:
         """Mean ``[*B, S, n]`` and Cholesky factor ``[*B, S, n, n]`` of the grouped marginals.
@@ -321,10 +336,9 @@ class TrajectoryDistribution:
         The MP is evaluated only at the selected points, and the covariance blocks are
         contracted and factored in float64: nearly collinear points (ProDMP near its goal,
         or right after a start fixed by boundary conditions) make float32 Gram products
-        indefinite. On the CPU the compiled kernel (``mp/_cpairs.c``) does both in one pass
-        per batch element; otherwise PyTorch does, in blocks of :attr:`chunk_size` elements
-        spread over ``torch.get_num_threads()`` threads (LAPACK factors a batch of small
-        matrices one after another on one core). With autograd the PyTorch path runs.
+        indefinite. Blocks of :attr:`chunk_size` elements are spread over
+        ``torch.get_num_threads()`` threads (LAPACK factors a batch of small matrices one
+        after another on one core); with autograd one forward and one backward run.
         With shared basis rows, a weight factor shared by the batch (``[1, P, P]`` or expanded)
         is factored once: ``[S]`` factors instead of ``[N, S]``, returned with batch size 1.
         """
@@ -353,19 +367,10 @@ class TrajectoryDistribution:
         num = int(torch.Size(fbatch).numel())
         L = L.expand(*fbatch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
         var = self.noise_std**2
-        # with autograd the PyTorch path runs once, forward and backward; the kernel serves
-        # gradient-free calls (it would have to recompute the PyTorch path in backward)
-        grad = torch.is_grad_enabled() and (L.requires_grad or rows.requires_grad)
-        if self.use_kernel and not grad and _pair_kernel.supports(L, loc):
-            krows = rows.reshape(*rows.shape[:-3], -1, W)  # [*, U·Q, W], row u·Q + q
-            if krows.dim() > 2:
-                krows = krows.expand(*fbatch, *krows.shape[-2:]).reshape(num, *krows.shape[-2:])
-            tril = _pair_kernel.pair_factors(L, krows, inv, Q, var, dtype)
-        else:
-            tril = self._factor_torch(L, rows, inv, var, dtype, fbatch)
+        tril = self._factor(L, rows, inv, var, dtype, fbatch)
         return sel_loc, tril.reshape(*fbatch, S, n, n)
 
-    def _factor_torch(
+    def _factor(
         self, L: Tensor, rows: Tensor, inv: Tensor, var: float, dtype: torch.dtype, batch: torch.Size
     ) -> Tensor:
         """PyTorch path of :meth:`_marginal_factor`: factors ``[num, S, n, n]`` from ``L`` ``[num, P, P]``."""
@@ -400,7 +405,7 @@ class TrajectoryDistribution:
                     cov.diagonal(dim1=-2, dim2=-1).add_(var)
                 tril, info = torch.linalg.cholesky_ex(cov)
                 if (info > 0).any():
-                    raise _pair_kernel.not_positive_definite()
+                    raise _not_positive_definite()
                 if out is None:
                     return tril.to(dtype)
                 out[lo : lo + self.chunk_size].copy_(tril)
@@ -408,7 +413,7 @@ class TrajectoryDistribution:
 
         starts = range(0, num, self.chunk_size)
         if L.device.type == "cpu" and len(starts) > 1 and torch.get_num_threads() > 1:
-            trils = list(thread_pool(torch.get_num_threads()).map(factor, starts))
+            trils = list(_thread_pool(torch.get_num_threads()).map(factor, starts))
         else:
             trils = [factor(lo) for lo in starts]
         return torch.cat(trils) if out is None else out

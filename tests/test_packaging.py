@@ -44,8 +44,7 @@ def test_wheel_holds_every_module_asset_and_config(wheel):
     assert assets and assets <= names
     configs = {"erl/" + c for c in _tracked("conf/**/*.yaml")}
     assert len(configs) > 10 and configs <= names, f"configs missing from the wheel: {sorted(configs - names)}"
-    if shutil.which("cc") or shutil.which("gcc"):  # the optional C kernel of mp.distribution.marginal
-        assert any(n.startswith("mp/_cpairs") and n.endswith(".so") for n in names), "mp._cpairs not in the wheel"
+    assert not [n for n in names if n.endswith((".so", ".pyd", ".c"))], "erl is pure Python: no compiled parts"
 
 
 def test_unpacked_wheel_composes_its_own_configs(wheel, tmp_path):

@@ -93,14 +93,13 @@ def test_shared_and_per_episode_paths_agree_to_float64_rounding(monkeypatch, alg
     loss_fn = TCELoss(num_points=5, interval=4, noise_std=1e-3) if algo == "tce" else BBRLLoss()
 
     factored = []  # batch sizes of the weight factors that the marginals factor
-    original = TrajectoryDistribution._factor_torch
+    original = TrajectoryDistribution._factor
 
     def spy(self, L, *args):
         factored.append(L.shape[0])
         return original(self, L, *args)
 
-    monkeypatch.setattr(TrajectoryDistribution, "_factor_torch", spy)
-    monkeypatch.setattr(TrajectoryDistribution, "use_kernel", False)
+    monkeypatch.setattr(TrajectoryDistribution, "_factor", spy)
 
     shared = batch.clone()
     shared["weight_scale_tril"] = batch["weight_scale_tril"][:1].expand(N, -1, -1)  # one behaviour factor

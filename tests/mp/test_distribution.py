@@ -284,10 +284,8 @@ def test_marginals_in_threaded_blocks_match_hand_built_mvn_and_its_gradient(name
         # scale_tril's strict upper triangle is not read (as in torch's MultivariateNormal)
         torch.testing.assert_close(grad, grad_ref.tril())
         assert not grad.triu(1).any()
-        dist.use_kernel = False
-        with torch.no_grad():  # the PyTorch path that writes one preallocated factor
-            torch.testing.assert_close(dist.marginal_log_prob(index, y), lp.detach(), rtol=0, atol=1e-12)
-        dist.use_kernel = True
+        with torch.no_grad():  # without autograd each thread writes its rows of one preallocated factor
+            torch.testing.assert_close(dist.marginal_log_prob(index, y), lp_ref.detach(), rtol=1e-12, atol=1e-10)
         # per-element indices, shifted by the element's number modulo 3
         shift = (torch.arange(B) % 3).view(B, 1, 1)
         marg = dist.marginal(index + shift)
