@@ -27,9 +27,26 @@ def read_metrics(path: str | Path) -> list[dict[str, float]]:
     """Rows of a ``metrics.csv`` as dicts of floats (empty cells become NaN)."""
     rows = []
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            rows.append({k: (float(v) if v not in ("", None) else math.nan) for k, v in row.items()})
+        reader = csv.DictReader(f)
+        for row in reader:
+            if None in row:  # more cells than the header names
+                raise ValueError(f"{path}, line {reader.line_num}: {len(row) - 1 + len(row[None])} cells but the header "
+                                 f"names {len(reader.fieldnames)} columns; the file is not a metrics.csv erl wrote")
+            try:
+                rows.append({k: (float(v) if v not in ("", None) else math.nan) for k, v in row.items()})
+            except ValueError:
+                bad = next(k for k, v in row.items() if v not in ("", None) and not _is_float(v))
+                raise ValueError(f"{path}, line {reader.line_num}, column {bad!r}: {row[bad]!r} is not a number; "
+                                 "metrics.csv holds numbers or empty cells only") from None
     return rows
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 class MetricsLogger(Logger):

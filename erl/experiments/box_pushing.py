@@ -1,20 +1,23 @@
 """Claim 5: box pushing with BMP and ProDMP under BBRL and TCE, and the joint-3 velocity profile.
 
-``python -m erl.experiments.box_pushing size=short|full [skip_train=true]``
+``python -m erl.experiments.box_pushing size=short|medium|full [skip_train=true]``
 
-1. Launches the sweep ``python -m erl.train -m mp=bmp,prodmp algo=bbrl,tce seed=0,1,2,3
+1. Launches the sweep ``python -m erl.train -m seed=0,1,2,3 mp=bmp,prodmp algo=bbrl,tce
    task=box_pushing_dense iterations=… hydra.sweep.dir=…`` as a subprocess (``skip_train=true``
    only re-plots an existing sweep). Both MPs have 9 basis per DoF in total (``conf/mp/``: BMP 9
    control points, 3 of them fixed by start position/velocity and end velocity 0; ProDMP 8 + goal).
-2. Plots the success rate against environment interactions, mean ± std over seeds, from each
-   run's ``metrics.csv`` (:mod:`erl.metrics`; columns ``train/interactions`` and
-   ``train/success_rate`` / ``eval/success_rate``).
+   Runs resume from their checkpoints, and finished runs are skipped, when the command is rerun.
+2. Plots the success rate against environment interactions, mean and 95 % bootstrap CI over
+   seeds (:mod:`erl.curves`), on the interactions all seeds reached, from each run's
+   ``metrics.csv``; writes the curves (``box_pushing_curves.csv``) and the success at 1, 3 and 5 M
+   interactions (``box_pushing_table.csv``).
 3. Plots the velocity of joint 3 (``joint3``, index 2) over the 2-s episode for both MPs from the
-   final checkpoint's **mean policy** on a reset context (``source="checkpoint"``). When there is no
-   checkpoint (or with ``profile_source=prior``), it falls back to weights drawn from the trainer's
-   initial policy, ``N(0, init_std² I)``, with the trainer's boundary values (start at rest at
-   ``init_pos``, BMP's end velocity 0); the output then says so. BMP starts and ends at exactly
-   zero velocity by construction; ProDMP's end velocity is not zero.
+   final checkpoint's **mean policy** on a reset context (``source="checkpoint"``), and stores it
+   as ``box_pushing_joint_velocity.csv``, from which ``skip_train=true`` redraws it when the
+   checkpoints are gone (committed results keep no checkpoints). Without either (or with
+   ``profile_source=prior``), it falls back to weights drawn from the trainer's initial policy,
+   ``N(0, init_std² I)``, with the trainer's boundary values; the figure then says so. BMP starts
+   and ends at exactly zero velocity by construction; ProDMP's end velocity is not zero.
 
 References:
     [1] Liao, W., Li, G., Zhou, H., Lioutikov, R. and Neumann, G. (2024). BMP: Bridging the Gap
@@ -38,8 +41,8 @@ import torch
 from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
 from erl.paths import conf_dir
 
-__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "learning_curves",
-           "velocity_profiles", "make_train_mp", "main"]
+__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "learning_curves", "curve_rows",
+           "success_table", "plot_curves", "velocity_profiles", "save_profiles", "load_profiles", "make_train_mp", "main"]
 
 NAME = "box_pushing"
 TRAIN_CONF = conf_dir()
@@ -98,27 +101,89 @@ def find_runs(sweep_dir: Path, mps, algos) -> dict[tuple[str, str], dict[int, Pa
 
 
 def learning_curves(runs, column: str, x_column: str = "train/interactions") -> dict:
-    """Mean and std over seeds of ``column`` against ``x_column`` per ``(algo, mp)``.
+    """:class:`erl.curves.Curve` of ``column`` against ``x_column`` per ``(algo, mp)``.
 
-    Seeds are aligned on the shortest run; NaN cells (e.g. iterations without evaluation) are dropped.
+    Seeds are aligned on the interactions all of them reached (a shorter seed is recorded in
+    ``Curve.short_seeds``); NaN cells (iterations without evaluation) are dropped; the band is the
+    95 % bootstrap CI of the mean over seeds.
     """
+    from erl.curves import summarize
     from erl.metrics import read_metrics
 
     out = {}
     for key, seeds in runs.items():
-        xs, ys = [], []
-        for _, run_dir in sorted(seeds.items()):
+        per_seed = {}
+        for seed, run_dir in sorted(seeds.items()):
             rows = read_metrics(run_dir / "metrics.csv")
-            if not rows or column not in rows[0] and not any(column in r for r in rows):
+            if not any(column in r for r in rows):
                 raise KeyError(f"{run_dir / 'metrics.csv'} has no column {column!r}; columns: {sorted(rows[0]) if rows else []}")
-            pts = [(r[x_column], r[column]) for r in rows if not math.isnan(r.get(column, math.nan))]
-            xs.append(np.array([p[0] for p in pts]))
-            ys.append(np.array([p[1] for p in pts]))
-        n = min(len(x) for x in xs)
-        x = np.mean([x[:n] for x in xs], axis=0)
-        y = np.stack([y[:n] for y in ys])
-        out[key] = {"interactions": x, "mean": y.mean(0), "std": y.std(0), "num_seeds": len(xs), "per_seed": y}
+            per_seed[seed] = ([r[x_column] for r in rows], [r.get(column, math.nan) for r in rows])
+        out[key] = summarize(per_seed)
     return out
+
+
+def curve_rows(curves: dict, column: str) -> list[dict]:
+    """One CSV row per (algo, mp, point): mean, CI and every seed's value."""
+    rows = []
+    for (algo, mp), c in sorted(curves.items()):
+        for i, x in enumerate(c.x):
+            row = {"algo": algo, "mp": mp, "metric": column, "interactions": int(x), "mean": float(c.mean[i]),
+                   "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
+            row.update({f"seed_{s}": float(c.per_seed[k, i]) for k, s in enumerate(c.seeds)})
+            rows.append(row)
+    return rows
+
+
+def success_table(curves: dict, at: list[float]) -> list[dict]:
+    """Success (mean and 95 % CI) at the first evaluation at or after each of ``at`` interactions."""
+    rows = []
+    for (algo, mp), c in sorted(curves.items()):
+        for x in at:
+            i = c.at(x * (1 - 1e-3))  # 329 iterations make 5,000,800; 4.9992 M counts as 5 M too
+            rows.append({"algo": algo, "mp": mp, "target": x, "interactions": None if i is None else int(c.x[i]),
+                         "mean": None if i is None else float(c.mean[i]), "ci95_low": None if i is None else float(c.lo[i]),
+                         "ci95_high": None if i is None else float(c.hi[i]), "num_seeds": c.num_seeds})
+    return rows
+
+
+def _group_label(algo: str, mp: str, c) -> str:
+    from erl.curves import ALGO_NAMES, MP_NAMES, format_interactions
+
+    label = f"{MP_NAMES.get(mp, mp)} + {ALGO_NAMES.get(algo, algo.upper())} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)}"
+    if c.short_seeds:
+        label += "; " + ", ".join(f"seed {s} to {format_interactions(x)}" for s, x in sorted(c.short_seeds.items()))
+    return label + ")"
+
+
+def plot_curves(panels: list[tuple[str, dict]], path: Path, task: str) -> Path:
+    """One panel per ``(column, curves)``: mean and 95 % bootstrap CI over seeds per (algo, mp)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from erl.curves import format_interactions
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 4.4), squeeze=False)
+    keys = sorted({k for _, curves in panels for k in curves})
+    style = {k: (f"C{i}", "-" if k[0] == "tce" else "--") for i, k in enumerate(keys)}
+    for ax, (column, curves) in zip(axes[0], panels):
+        for key, c in sorted(curves.items()):
+            color, ls = style[key]
+            ax.plot(c.x, c.mean, color=color, ls=ls, label=_group_label(*key, c))
+            ax.fill_between(c.x, c.lo, c.hi, color=color, alpha=0.18, lw=0)
+        what = {"eval/success_rate": "evaluation success rate (mean policy)",
+                "train/success_rate": "training success rate (sampled policy)"}.get(column, column)
+        ax.set_ylabel(what)
+        if column.endswith("success_rate"):
+            ax.set_ylim(0, 1)
+        ax.set_xlabel("environment interactions")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: format_interactions(v) if v else "0"))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7.5, loc="upper left")
+    fig.suptitle(f"Box pushing ({task.replace('box_pushing_', '')} reward): mean and 95 % bootstrap CI over seeds")
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def _schema(name: str):
@@ -183,7 +248,7 @@ def _profile_from_checkpoint(run_dir: Path, joint: int, times: torch.Tensor):
         init_pos, init_vel = td["init_pos"][:1].to(torch.float64), td["init_vel"][:1].to(torch.float64)
         t = times.clamp(max=mp.t0 + mp.duration)
         traj = mp.trajectory(mean, t, **_boundary_values(mp, init_pos, init_vel))
-    return traj.vel[0, :, joint].numpy(), f"mean policy of {run_dir} (iteration {ckpt.get('iteration')})"
+    return traj.vel[0, :, joint].numpy(), _source_label(run_dir, ckpt.get("iteration"))
 
 
 def velocity_profiles(s: dict, runs=None) -> dict:
@@ -226,31 +291,75 @@ def velocity_profiles(s: dict, runs=None) -> dict:
     return out
 
 
+PROFILE_CSV = "box_pushing_joint_velocity.csv"
+
+
+def save_profiles(profiles: dict, path: Path) -> Path:
+    """The velocity profiles as CSV: ``mp, time, velocity, source`` (redrawn without checkpoints)."""
+    rows = [{"mp": name, "time": repr(float(t)), "velocity": repr(float(v)), "source": p["source"]}  # full precision
+            for name, p in profiles.items() for t, v in zip(p["times"], p["vel"])]
+    return save_table(path, rows)
+
+
+def load_profiles(path: Path) -> dict:
+    """Inverse of :func:`save_profiles`."""
+    import csv
+
+    out: dict = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            p = out.setdefault(row["mp"], {"times": [], "vel": [], "source": row["source"]})
+            p["times"].append(float(row["time"]))
+            p["vel"].append(float(row["velocity"]))
+    for p in out.values():
+        p["times"], p["vel"] = np.array(p["times"]), np.array(p["vel"])
+        p["start_vel"], p["end_vel"] = float(p["vel"][0]), float(p["vel"][-1])
+    if not out:
+        raise ValueError(f"{path} holds no velocity profile rows")
+    return out
+
+
 def _plot_profiles(profiles: dict, joint: int, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 1, figsize=(6, 3.8))
-    labels = {"bmp": "BMP", "prodmp": "ProDMP", "promp": "ProMP"}
-    for name, p in profiles.items():
-        ax.plot(p["times"], p["vel"], label=f"{labels.get(name, name)} (end {p['end_vel']:.2g} rad/s)")
+    from erl.curves import MP_NAMES
+
+    fig, ax = plt.subplots(1, 1, figsize=(6.6, 4.2))
+
+    def value(v: float) -> str:
+        return "0 exactly" if v == 0.0 else f"{v:.3g} rad/s"
+
+    lines = []
+    for k, (name, p) in enumerate(profiles.items()):
+        mp = MP_NAMES.get(name, name)
+        ax.plot(p["times"], p["vel"], color=f"C{k}", label=mp)
+        ax.plot([p["times"][0], p["times"][-1]], [p["start_vel"], p["end_vel"]], "o", color=f"C{k}", ms=4)
+        lines.append(f"{mp}: start {value(p['start_vel'])}, end {value(p['end_vel'])}")
+    ax.text(0.98, 0.03, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom", fontsize=8,
+            bbox=dict(boxstyle="round", fc="white", ec="0.7", alpha=0.9))
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_xlabel("time (s)")
     ax.set_ylabel(f"joint {joint} velocity (rad/s)")
-    sources = {p["source"] for p in profiles.values()}
-    ax.set_title("\n".join(sorted(sources)), fontsize=6)
-    ax.legend(fontsize=8)
+    sources = [f"{MP_NAMES.get(n, n)}: {p['source']}" for n, p in profiles.items()]
+    ax.set_title(f"Box pushing: joint {joint} velocity of the desired trajectory\n" + "\n".join(sources), fontsize=8)
+    ax.legend(fontsize=8, loc="upper left")
     return save_figure(fig, path)
 
 
+def _source_label(run_dir: Path, iteration) -> str:
+    """``'mean policy of tce_bmp_box_pushing_dense/seed_0 (iteration 329)'``: no absolute paths."""
+    return f"mean policy of {run_dir.parent.name}/{run_dir.name} (iteration {iteration})"
+
+
 def run(cfg, out_dir) -> dict:
-    """Run (or re-plot) the sweep and the velocity profiles; writes PNGs, ``box_pushing.csv`` and ``.json``."""
+    """Run (or re-plot) the sweep and the velocity profiles; writes PNGs, CSVs and ``box_pushing.json``."""
     s = settings(cfg)
     out_dir = Path(s.get("results_dir") or out_dir).resolve()
     sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
-    results: dict = {"sweep_dir": str(sweep_dir)}
+    results: dict = {}
     paths = []
     runs = None
     if not s.get("profiles_only", False):
@@ -261,38 +370,25 @@ def run(cfg, out_dir) -> dict:
         runs = find_runs(sweep_dir, s["mps"], s["algos"])
         if not runs:
             raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
-        curves = learning_curves(runs, s["success_column"])
-        returns = learning_curves(runs, s["return_column"])
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-        rows = []
-        for k, ((algo, mp), c) in enumerate(sorted(curves.items())):
-            label = f"{mp.upper()} + {algo.upper()} ({c['num_seeds']} seeds)"
-            for ax, cc in ((axes[0], c), (axes[1], returns[(algo, mp)])):
-                ax.plot(cc["interactions"], cc["mean"], f"C{k}-", label=label)
-                ax.fill_between(cc["interactions"], cc["mean"] - cc["std"], cc["mean"] + cc["std"], color=f"C{k}", alpha=0.2)
-            r = returns[(algo, mp)]
-            for i, (x, m, sd) in enumerate(zip(c["interactions"], c["mean"], c["std"])):
-                row = {"algo": algo, "mp": mp, "interactions": float(x), "success_mean": float(m),
-                       "success_std": float(sd), "num_seeds": c["num_seeds"]}
-                if i < len(r["mean"]):
-                    row.update(return_mean=float(r["mean"][i]), return_std=float(r["std"][i]))
-                rows.append(row)
-            results[f"{algo}_{mp}_final_success"] = float(c["mean"][-1])
-            results[f"{algo}_{mp}_final_success_std"] = float(c["std"][-1])
-            results[f"{algo}_{mp}_final_return"] = float(r["mean"][-1])
-        for ax, col in zip(axes, (s["success_column"], s["return_column"])):
-            ax.set_xlabel("environment interactions")
-            ax.set_ylabel(col)
-            ax.set_title(f"box pushing ({s['task']}), mean ± std over seeds")
-            ax.legend(fontsize=7)
-        paths.append(save_figure(fig, out_dir / "box_pushing_success.png"))
-        paths.append(save_table(out_dir / "box_pushing.csv", rows))
-    profiles = velocity_profiles(s, runs)
+        columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))
+        curves = {col: learning_curves(runs, col) for col in columns}
+        paths.append(plot_curves([(col, curves[col]) for col in columns], out_dir / "box_pushing_success.png", s["task"]))
+        rows = [r for col in columns for r in curve_rows(curves[col], col)]
+        rows += curve_rows(learning_curves(runs, s["return_column"]), s["return_column"])
+        paths.append(save_table(out_dir / "box_pushing_curves.csv", rows))
+        table = success_table(curves[s["success_column"]], [float(x) for x in s.get("table_at", [1e6, 3e6, 5e6])])
+        paths.append(save_table(out_dir / "box_pushing_table.csv", table))
+        results["table"] = table
+        for (algo, mp), c in sorted(curves[s["success_column"]].items()):
+            results[f"{algo}_{mp}"] = {"final_interactions": float(c.x[-1]), "final_success": float(c.mean[-1]),
+                                       "ci95": [float(c.lo[-1]), float(c.hi[-1])], "seeds": c.seeds,
+                                       "short_seeds": c.short_seeds}
+    stored = out_dir / PROFILE_CSV
+    if s.get("skip_train", False) and stored.exists() and s.get("profile_source", "auto") == "auto" and not _has_checkpoints(s, runs):
+        profiles = load_profiles(stored)  # the committed results hold no checkpoints
+    else:
+        profiles = velocity_profiles(s, runs)
+        paths.append(save_profiles(profiles, stored))
     paths.append(_plot_profiles(profiles, int(s["joint"]), out_dir / "box_pushing_joint_velocity.png"))
     results["profiles"] = {k: {kk: vv for kk, vv in v.items() if kk not in ("times", "vel")} for k, v in profiles.items()}
     paths.append(save_json(out_dir / "box_pushing.json", results))
@@ -301,14 +397,20 @@ def run(cfg, out_dir) -> dict:
     return results
 
 
+def _has_checkpoints(s: dict, runs) -> bool:
+    seeds = (runs or {}).get((s["profile_algo"], s["mps"][0]), {})
+    return bool(seeds) and (seeds[min(seeds)] / "checkpoint.pt").exists()
+
+
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name=NAME)
 def main(cfg) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     out = run(cfg, HydraConfig.get().runtime.output_dir)
-    for key, value in out.items():
-        if key.endswith("_final_success"):
-            print(f"[{NAME}] {key}: {value:.3f} ± {out[key + '_std']:.3f}")
+    for row in out.get("table", []):
+        if row["mean"] is not None:
+            print(f"[{NAME}] {row['algo']}+{row['mp']} eval success at {row['interactions']:,} interactions: "
+                  f"{row['mean']:.3f} (95 % CI {row['ci95_low']:.3f}-{row['ci95_high']:.3f}, {row['num_seeds']} seeds)")
     for name, p in out["profiles"].items():
         print(f"[{NAME}] {name} joint {cfg.joint} velocity: start {p['start_vel']:.3g}, end {p['end_vel']:.3g} rad/s "
               f"[{p['source']}]")

@@ -47,8 +47,8 @@ def settings(cfg: Any) -> dict:
 
     Args:
         cfg: dict, dataclass or DictConfig. With a ``sizes`` mapping, the entries of
-            ``sizes[cfg["size"]]`` override the top-level ones; ``hydra`` and ``sizes``
-            are dropped. Without ``sizes`` the dict is returned as is.
+            ``sizes[cfg["size"]]`` override the top-level ones, except keys given on the
+            command line of a running Hydra app; ``hydra`` and ``sizes`` are dropped. Without ``sizes`` the dict is returned as is.
 
     Returns:
         A plain dict of settings (``size`` kept when present).
@@ -62,8 +62,22 @@ def settings(cfg: Any) -> dict:
     if size not in sizes:
         raise ValueError(f"size must be one of {sorted(sizes)}, got {size!r}; pass size=" + " or size=".join(sizes))
     out = {k: v for k, v in d.items()}
-    out.update(sizes[size] or {})
+    given = _command_line_keys()
+    out.update({k: v for k, v in (sizes[size] or {}).items() if k not in given})
     return out
+
+
+def _command_line_keys() -> set[str]:
+    """Top-level keys set on the command line of the running Hydra app (they beat the size's)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        if not HydraConfig.initialized():
+            return set()
+        task = HydraConfig.get().overrides.task
+    except (ImportError, ValueError):
+        return set()
+    return {o.split("=", 1)[0].lstrip("+~") for o in task if "=" in o}
 
 
 def load_config(name: str, size: str = "short", **overrides: Any) -> dict:

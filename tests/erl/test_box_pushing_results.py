@@ -1,0 +1,116 @@
+"""erl.experiments.box_pushing's results from a sweep on disk: curves with bootstrap CIs over
+seeds, the success table, the stored velocity profiles, and the medium size's budget."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+
+import numpy as np
+import pytest
+
+from erl.experiments import box_pushing
+from erl.experiments.common import load_config
+
+PER_ITERATION = 38 * 4 * 100  # episodes x steps at budget=full
+
+
+def _write_run(root, algo, mp, seed, iterations, success):
+    run = root / f"{algo}_{mp}_box_pushing_dense" / f"seed_{seed}"
+    run.mkdir(parents=True)
+    with open(run / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["iteration", "train/interactions", "train/success_rate", "train/return", "eval/success_rate"])
+        for it in range(iterations):
+            evaluated = (it + 1) % 10 == 0 or it + 1 == iterations
+            w.writerow([it, (it + 1) * PER_ITERATION, success(it) / 2, -100 + it, success(it) if evaluated else ""])
+    return run
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    root = tmp_path / "runs"
+    for seed, rate in enumerate((0.001, 0.002, 0.003)):
+        _write_run(root, "tce", "bmp", seed, 329, lambda it, r=rate: min(1.0, r * it))
+    _write_run(root, "bbrl", "prodmp", 0, 329, lambda it: 0.1)
+    _write_run(root, "bbrl", "prodmp", 1, 150, lambda it: 0.3)  # killed early
+    return root
+
+
+def _settings(root, out, **kw):
+    kw = {"profile_source": "prior", **kw}
+    return load_config("box_pushing", "medium", skip_train=True, sweep_dir=str(root), results_dir=str(out), **kw)
+
+
+def _exact_ci(values):
+    means = np.array([np.mean(c) for c in itertools.product(values, repeat=len(values))])
+    return np.quantile(means, 0.025, method="inverted_cdf"), np.quantile(means, 0.975, method="inverted_cdf")
+
+
+def test_curves_table_and_figures_from_a_sweep(sweep, tmp_path):
+    out_dir = tmp_path / "out"
+    out = box_pushing.run(_settings(sweep, out_dir), tmp_path / "unused")
+    for name in ("box_pushing_success.png", "box_pushing_joint_velocity.png", "box_pushing_curves.csv",
+                 "box_pushing_table.csv", "box_pushing_joint_velocity.csv", "box_pushing.json"):
+        assert (out_dir / name).exists(), name
+    rows = list(csv.DictReader(open(out_dir / "box_pushing_curves.csv")))
+    tce = [r for r in rows if r["algo"] == "tce" and r["metric"] == "eval/success_rate"]
+    assert len(tce) == 33  # every 10th iteration and the last one
+    last = tce[-1]
+    assert int(last["interactions"]) == 329 * PER_ITERATION
+    seeds = [min(1.0, r * 328) for r in (0.001, 0.002, 0.003)]
+    assert float(last["mean"]) == pytest.approx(np.mean(seeds))
+    lo, hi = _exact_ci(seeds)
+    assert (float(last["ci95_low"]), float(last["ci95_high"])) == pytest.approx((lo, hi))
+    # the shorter seed cuts its group at what both seeds reached, and the run says so
+    bbrl = [r for r in rows if r["algo"] == "bbrl" and r["metric"] == "eval/success_rate"]
+    assert int(bbrl[-1]["interactions"]) == 150 * PER_ITERATION and float(bbrl[-1]["mean"]) == pytest.approx(0.2)
+    assert out["bbrl_prodmp"]["short_seeds"] == {1: 150 * PER_ITERATION}
+    table = {(r["algo"], r["target"]): r for r in out["table"]}
+    assert table[("tce", 1e6)]["interactions"] == 70 * PER_ITERATION  # the first evaluation at or after 1 M
+    assert table[("tce", 5e6)]["interactions"] == 329 * PER_ITERATION  # 5,000,800
+    assert table[("bbrl", 3e6)]["mean"] is None  # the group stops at 2.28 M
+
+
+def test_profiles_are_redrawn_from_the_stored_csv_without_checkpoints(sweep, tmp_path):
+    out_dir = tmp_path / "out"
+    first = box_pushing.run(_settings(sweep, out_dir), tmp_path)
+    stored = box_pushing.load_profiles(out_dir / box_pushing.PROFILE_CSV)
+    for name in ("bmp", "prodmp"):
+        np.testing.assert_array_equal(stored[name]["vel"], first["profile_arrays"][name]["vel"])
+    assert stored["bmp"]["start_vel"] == 0.0 and stored["bmp"]["end_vel"] == 0.0  # exact, through the CSV
+    (out_dir / box_pushing.PROFILE_CSV).write_text(
+        "mp,time,velocity,source\nbmp,0.0,0.0,stored\nbmp,2.0,0.0,stored\nprodmp,0.0,0.0,stored\nprodmp,2.0,0.5,stored\n")
+    again = box_pushing.run(_settings(sweep, out_dir, profile_source="auto"), tmp_path)
+    assert again["profiles"]["prodmp"] == {"source": "stored", "start_vel": 0.0, "end_vel": 0.5}
+
+
+def test_medium_size_is_the_issued_budget():
+    s = load_config("box_pushing", "medium")
+    assert 5e6 <= s["iterations"] * PER_ITERATION < 5e6 + PER_ITERATION
+    over = dict(o.split("=", 1) for o in s["overrides"])
+    assert over["budget"] == "full" and int(over["eval_every"]) == 10 and int(over["checkpoint_every"]) <= 10
+    cmd = " ".join(box_pushing.sweep_command(s, box_pushing.Path("/tmp/x")))
+    assert "seed=0,1,2,3 mp=bmp,prodmp algo=bbrl,tce" in cmd and "hydra/launcher=local" in cmd
+
+
+def test_a_garbage_metrics_file_is_named(sweep, tmp_path):
+    bad = sweep / "tce_bmp_box_pushing_dense" / "seed_1" / "metrics.csv"
+    bad.write_text(bad.read_text() + "329,oops,0.5,1,\n")
+    with pytest.raises(ValueError, match=r"seed_1/metrics.csv, line 331, column 'train/interactions': 'oops'"):
+        box_pushing.run(_settings(sweep, tmp_path / "out"), tmp_path)
+
+
+def test_command_line_keys_beat_the_sizes_own(monkeypatch):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from erl.experiments.common import CONF_DIR, settings
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="box_pushing", overrides=["size=medium", "results_dir=/tmp/mine"], return_hydra_config=True)
+    monkeypatch.setattr(HydraConfig.instance(), "cfg", None)  # restored after the test
+    HydraConfig.instance().set_config(cfg)
+    s = settings(cfg)
+    assert s["results_dir"] == "/tmp/mine"  # given on the command line
+    assert s["sweep_dir"] == "docs/results/box_pushing_medium/runs"  # not given: the size's

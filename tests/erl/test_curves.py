@@ -1,0 +1,65 @@
+"""erl.curves: the bootstrap interval against closed forms and scipy, and the alignment of seeds."""
+
+import itertools
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from erl.curves import bootstrap_ci, format_interactions, summarize
+
+
+def test_two_seeds_closed_form():
+    # resample means of (0, 1): 0 w.p. 1/4, 0.5 w.p. 1/2, 1 w.p. 1/4 -> the 2.5 % / 97.5 % quantiles are 0 and 1
+    lo, hi = bootstrap_ci(np.array([[0.0, 2.0], [1.0, 2.0]]))
+    np.testing.assert_allclose(lo, [0.0, 2.0])
+    np.testing.assert_allclose(hi, [1.0, 2.0])
+
+
+def test_exact_interval_agrees_with_scipy_monte_carlo():
+    rng = np.random.default_rng(0)
+    values = rng.normal(size=(4, 6))
+    lo, hi = bootstrap_ci(values)
+    ref = stats.bootstrap((values,), np.mean, axis=0, vectorized=True, n_resamples=200_000,
+                          method="percentile", rng=np.random.default_rng(1)).confidence_interval
+    np.testing.assert_allclose(lo, ref.low, atol=0.03)
+    np.testing.assert_allclose(hi, ref.high, atol=0.03)
+    assert (lo <= values.mean(0)).all() and (values.mean(0) <= hi).all()
+
+
+def test_many_seeds_monte_carlo_agrees_with_enumeration():
+    values = np.array([[0.0], [0.2], [0.1], [0.9], [0.5], [0.4], [0.3]])  # 7 seeds: scipy's draws
+    means = values[np.array(list(itertools.product(range(7), repeat=7)))].mean(axis=1)
+    lo, hi = bootstrap_ci(values)
+    assert lo[0] == pytest.approx(np.quantile(means, 0.025, method="inverted_cdf"), abs=0.01)
+    assert hi[0] == pytest.approx(np.quantile(means, 0.975, method="inverted_cdf"), abs=0.01)
+
+
+def test_bad_values_are_named():
+    with pytest.raises(ValueError, match="1 NaN/inf"):
+        bootstrap_ci(np.array([[0.0, np.nan], [1.0, 1.0]]))
+    with pytest.raises(ValueError, match="at least one seed"):
+        bootstrap_ci(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="level must lie in"):
+        bootstrap_ci(np.zeros((2, 3)), level=1.5)
+
+
+def test_seeds_align_on_what_all_reached_and_short_seeds_are_named():
+    x = np.arange(1, 11) * 100.0
+    seeds = {0: (x, np.linspace(0, 1, 10)), 1: (x[:6], np.linspace(0, 0.5, 6)), 2: (x, np.full(10, np.nan))}
+    seeds[2][1][::2] = 0.25  # NaN where that seed did not evaluate
+    c = summarize(seeds)
+    np.testing.assert_array_equal(c.x, [100.0, 300.0, 500.0])  # where all three have a value, up to seed 1's end
+    assert c.seeds == [0, 1, 2] and c.short_seeds == {1: 600.0, 2: 900.0} and c.longest == 1000.0
+    np.testing.assert_allclose(c.mean, (np.linspace(0, 1, 10)[[0, 2, 4]] + np.linspace(0, 0.5, 6)[[0, 2, 4]] + 0.25) / 3)
+    assert c.at(250) == 1 and c.at(10_000) is None
+
+
+def test_seeds_on_different_grids_are_interpolated_inside_the_common_range():
+    c = summarize({0: ([0.0, 10.0], [0.0, 1.0]), 1: ([5.0, 15.0], [1.0, 2.0])})
+    np.testing.assert_array_equal(c.x, [5.0, 10.0])
+    np.testing.assert_allclose(c.per_seed, [[0.5, 1.0], [1.0, 1.5]])
+
+
+def test_format_interactions():
+    assert format_interactions(1_520_000) == "1.5 M" and format_interactions(32_000) == "32 k"
