@@ -120,9 +120,9 @@ def summarize(seeds: dict, level: float = 0.95) -> Curve:
 
 
 def format_interactions(x: float) -> str:
-    """``1.52e6`` → ``'1.5 M'``, ``3.2e4`` → ``'32 k'``."""
+    """``1.52e6`` → ``'1.52 M'``, ``2.5e3`` → ``'2.5 k'`` (three significant digits)."""
     if x >= 1e6:
-        return f"{x / 1e6:.1f} M"
+        return f"{x / 1e6:.3g} M"
     if x >= 1e3:
-        return f"{x / 1e3:.0f} k"
-    return f"{x:.0f}"
+        return f"{x / 1e3:.3g} k"
+    return f"{x:.3g}"

@@ -62,4 +62,5 @@ def test_seeds_on_different_grids_are_interpolated_inside_the_common_range():
 
 
 def test_format_interactions():
-    assert format_interactions(1_520_000) == "1.5 M" and format_interactions(32_000) == "32 k"
+    assert format_interactions(1_520_000) == "1.52 M" and format_interactions(32_000) == "32 k"
+    assert format_interactions(2_500) == "2.5 k" and format_interactions(5_000_800) == "5 M"
