@@ -26,3 +26,29 @@ hydra:
     subdir: ${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}/seed_${seed}
   job:
     chdir: false
+  help:
+    app_name: erl.train
+    # the groups a user picks from, listed by hand: Hydra's $APP_CONFIG_GROUPS would also list
+    # the schemas (schema/*) and the experiments' configs that share conf/
+    # (tests/erl/test_config.py checks that this list matches conf/<group>/*.yaml)
+    template: |-
+      ${hydra.help.header}
+      == Configuration groups ==
+      Compose your configuration from these groups (group=option):
+
+      mp: bmp, prodmp, promp
+      algo: bbrl, tce
+      task: box_pushing_dense, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
+      logger: csv, mcap, none, rerun
+      budget: full, small
+
+      logger takes a list for several (logger=[rerun,mcap]); metrics.csv is always written.
+      A sweep: -m mp=bmp,prodmp seed=0,1 runs one job after another; add hydra/launcher=local
+      for 2 at once (joblib) or hydra/launcher=slurm for a cluster.
+
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

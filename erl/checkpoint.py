@@ -31,8 +31,9 @@ CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_KEYS = ("iteration", "interactions", "wall_time", "config", "policy", "critic", "trust_region",
                    "policy_opt", "critic_opt", "policy_sched", "critic_sched")
 
-# keys that may differ between a run and its resumption
-RESUME_FREE_KEYS = ("resume", "iterations", "progress", "logger", "num_threads", "eval_every", "checkpoint_every")
+# keys that may differ between a run and its resumption (``iterations`` only with ``extend=true``,
+# checked by erl.train)
+RESUME_FREE_KEYS = ("resume", "extend", "iterations", "progress", "logger", "num_threads", "eval_every", "checkpoint_every")
 
 _PLAIN_LEAVES = (torch.Tensor, bool, int, float, str, bytes, type(None), torch.dtype, torch.device, torch.Size)
 

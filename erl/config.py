@@ -1,7 +1,7 @@
 """Structured-config schemas of ``erl.train``, one ``@dataclass`` per config group.
 
 The YAML files under ``conf/<group>/`` extend these schemas through their defaults list
-(``- bmp_schema``), so an unknown key or a value of the wrong type fails at composition,
+(``- /schema/mp/bmp@_here_``), so an unknown key or a value of the wrong type fails at composition,
 before any work starts, with Hydra naming the key. Values the task determines
 (``num_dof``, ``duration``, ``context_dim``, ...) are not config: the train script
 passes them to ``hydra.utils.instantiate``.
@@ -310,6 +310,10 @@ class Config:
     checkpoint_every: int = 5
     #: None: resume automatically when the run dir has a checkpoint; True: require one; False: start over
     resume: Optional[bool] = None
+    #: continue a checkpointed run to a different (larger) ``iterations``; without it a resume
+    #: whose ``iterations`` differ from the checkpoint's fails (the learning-rate decay then
+    #: spans the new total from the current iteration on)
+    extend: bool = False
     progress: bool = True
 
 
@@ -340,13 +344,14 @@ def register_configs() -> ConfigStore:
     """Store every schema in Hydra's ConfigStore (idempotent)."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
-    cs.store(group="mp", name="bmp_schema", node=BMPConfig)
-    cs.store(group="mp", name="promp_schema", node=ProMPConfig)
-    cs.store(group="mp", name="prodmp_schema", node=ProDMPConfig)
-    cs.store(group="algo", name="bbrl_schema", node=BBRLConfig)
-    cs.store(group="algo", name="tce_schema", node=TCEConfig)
-    cs.store(group="task", name="via_point_schema", node=ViaPointTaskConfig)
-    cs.store(group="task", name="box_pushing_schema", node=BoxPushingTaskConfig)
+    # under schema/<group>, not <group>: `--help` and `mp=...` then offer only the YAML configs
+    cs.store(group="schema/mp", name="bmp", node=BMPConfig)
+    cs.store(group="schema/mp", name="promp", node=ProMPConfig)
+    cs.store(group="schema/mp", name="prodmp", node=ProDMPConfig)
+    cs.store(group="schema/algo", name="bbrl", node=BBRLConfig)
+    cs.store(group="schema/algo", name="tce", node=TCEConfig)
+    cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
+    cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
     return cs
 
 

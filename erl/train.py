@@ -20,6 +20,7 @@ from __future__ import annotations
 import inspect
 import logging
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from tqdm import tqdm
 
 import erl.config  # noqa: F401  (registers the structured-config schemas)
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
+from erl.devices import resolve_device
 from erl.execution import EpisodeRunner, boundary_values
 from erl.metrics import MetricsLogger
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -82,7 +84,9 @@ def build(cfg: DictConfig) -> dict:
 
 
 def _make_loggers(cfg: DictConfig, run_dir: Path, dt: float) -> list:
-    loggers = []
+    """The selected loggers; ``metrics.csv`` is always among them (resume, erl.plot and the
+    experiments read it), whichever of ``logger=...`` was chosen."""
+    loggers = [] if cfg.logger.get("csv") is not None else [MetricsLogger(run_dir)]
     for name, sub in cfg.logger.items():
         if sub is None:
             continue
@@ -125,12 +129,13 @@ def evaluate(runner: EpisodeRunner, seed: int) -> dict[str, float]:
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     """Run (or resume) one training run into ``run_dir``; returns the last iteration's metrics."""
     erl.config.validate(cfg)  # unknown keys (also +key=value appends) fail before any work
+    device = resolve_device(cfg.device)  # and so does a device this machine does not have
     run_dir = Path(run_dir)
+    log.info("run directory: %s", run_dir.resolve())
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    device = torch.device(cfg.device)
 
     # ---------------------------------------------------------------- task, MP, networks
     parts = build(cfg)
@@ -165,6 +170,18 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 f"{run_dir} holds a checkpoint of a different config ({'; '.join(diff)}); "
                 f"pass resume=false to start over there or choose another name=..."
             )
+        trained_for = ckpt["config"].get("iterations")
+        if trained_for != cfg.iterations and not cfg.extend:
+            raise ValueError(
+                f"{run_dir} holds a run of iterations={trained_for} ({ckpt['iteration']} trained); this command asks "
+                f"for iterations={cfg.iterations}. Pass extend=true to continue that run to {cfg.iterations} iterations, "
+                "resume=false to start over there, or another name=..."
+            )
+        if cfg.iterations < ckpt["iteration"]:
+            raise ValueError(f"extend=true needs iterations >= the {ckpt['iteration']} already trained in {run_dir}, "
+                             f"got iterations={cfg.iterations}")
+        if trained_for != cfg.iterations:
+            log.info("extending %s from iterations=%s to %d", run_dir, trained_for, cfg.iterations)
         policy.load_state_dict(ckpt["policy"])
         critic.load_state_dict(ckpt["critic"])
         trust_region.load_state_dict(ckpt["trust_region"])
@@ -315,10 +332,21 @@ def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times) -> None:
                             dt=env.dt)
 
 
+def _remove_if_only_hydra_files(run_dir: Path) -> None:
+    """Remove a run dir that holds nothing but what Hydra wrote on entry (.hydra/, the log)."""
+    if run_dir.is_dir() and all(p.name in (".hydra", "train.log") for p in run_dir.iterdir()):
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> float:
     """Hydra entry point (``erl-train``); returns the last success rate (for sweepers)."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        resolve_device(cfg.device)
+    except ValueError:
+        _remove_if_only_hydra_files(run_dir)  # Hydra made it before this check could run
+        raise
     metrics = train(cfg, run_dir)
     value = metrics.get("eval/success_rate", metrics.get("train/success_rate", math.nan))
     return float(value)

@@ -1,6 +1,6 @@
 # BBRL (Otto et al. 2022): episode-level ratio of whole weight vectors, context value net
 defaults:
-  - bbrl_schema
+  - /schema/algo/bbrl@_here_
   - _self_
 num_envs: 38
 episodes_per_env: 4

@@ -1,6 +1,6 @@
 # TCE (Li et al. 2024): segment-wise ratio from MP marginals, step value net on GAE targets
 defaults:
-  - tce_schema
+  - /schema/algo/tce@_here_
   - _self_
 num_envs: 38
 episodes_per_env: 4

@@ -1,1 +1,1 @@
-# no logger (the resolved config and checkpoints are still written)
+# no logger beyond metrics.csv (always written), the resolved config and checkpoints

@@ -1,6 +1,6 @@
 # B-spline MP: degree 3, 9 control points per DoF in total; start pos+vel and end velocity 0 fixed
 defaults:
-  - bmp_schema
+  - /schema/mp/bmp@_here_
   - _self_
 num_basis: 9
 degree: 3

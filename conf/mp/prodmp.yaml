@@ -1,6 +1,6 @@
 # ProDMP: 8 basis + goal per DoF, alpha 10, alpha_phase 3, bandwidth factor 3, auto-scaled basis
 defaults:
-  - prodmp_schema
+  - /schema/mp/prodmp@_here_
   - _self_
 num_basis: 8
 alpha: 10.0

@@ -1,6 +1,6 @@
 # ProMP: 8 normalised RBFs per DoF, offset by the start position
 defaults:
-  - promp_schema
+  - /schema/mp/promp@_here_
   - _self_
 num_basis: 8
 width_factor: 3.0

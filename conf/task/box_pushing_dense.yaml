@@ -1,6 +1,6 @@
 # 7-DoF Panda box pushing with the dense reward
 defaults:
-  - box_pushing_schema
+  - /schema/task/box_pushing@_here_
   - _self_
 reward: dense
 random_start: false

@@ -1,6 +1,6 @@
 # 7-DoF Panda box pushing with the temporal_sparse reward
 defaults:
-  - box_pushing_schema
+  - /schema/task/box_pushing@_here_
   - _self_
 reward: temporal_sparse
 random_start: false

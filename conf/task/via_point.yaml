@@ -1,6 +1,6 @@
 # cheap analytic task: point mass through a via-point, stop at the end (2 s, dt 0.02)
 defaults:
-  - via_point_schema
+  - /schema/task/via_point@_here_
   - _self_
 num_dof: 2
 num_via: 1

@@ -124,3 +124,19 @@ def test_cli_bad_key_fails_before_any_work(tmp_path):
     assert res.returncode != 0
     assert "mp.nbasis" in res.stderr
     assert not (tmp_path / "run" / "metrics.csv").exists()
+
+
+def test_help_lists_the_yaml_options_of_each_group_and_no_schemas():
+    import re
+
+    res = subprocess.run([sys.executable, "-m", "erl.train", "--help"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0
+    groups = dict(re.findall(r"^(mp|algo|task|logger|budget): (.+)$", res.stdout, flags=re.M))
+    for group, listed in groups.items():
+        assert listed.split(", ") == sorted(p.stem for p in (Path(CONF) / group).glob("*.yaml")), group
+    assert len(groups) == 5 and "schema" not in res.stdout.split("== Config ==")[0]
+
+
+def test_schema_names_are_not_options():
+    with pytest.raises(Exception, match="bmp_schema"):
+        _compose("mp=bmp_schema")

@@ -123,3 +123,10 @@ def test_multirun_sweep_and_plot(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     png = sweep / "train_return.png"
     assert png.exists() and png.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("logger", ["none", "rerun", "[mcap]"])
+def test_metrics_csv_is_written_whichever_loggers_are_chosen(tmp_path, logger):
+    small = ["iterations=2", "algo.policy_epochs=1", "algo.critic_epochs=1", f"logger={logger}"]
+    train(_cfg(*small), tmp_path)
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path / "metrics.csv")] == [0, 1]

@@ -111,7 +111,9 @@ def test_train_checkpoint_loads_weights_only_and_resumes(tmp_path):
     # the file itself passes torch's safe loader, independently of erl's wrapper
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 2
-    train(_cfg("iterations=3"), tmp_path)
+    with pytest.raises(ValueError, match=r"iterations=2 \(2 trained\).*iterations=3. Pass extend=true"):
+        train(_cfg("iterations=3"), tmp_path)  # a resume never changes the budget silently
+    train(_cfg("iterations=3", "extend=true"), tmp_path)
     assert load_checkpoint(tmp_path)["iteration"] == 3
     assert [int(r["iteration"]) for r in read_metrics(tmp_path / "metrics.csv")] == [0, 1, 2]
 
@@ -129,3 +131,13 @@ def test_stale_temp_files_are_removed_on_start(tmp_path):
     train(_cfg(), tmp_path)
     assert not (tmp_path / "checkpoint.pt.tmp").exists() and not (tmp_path / "metrics.csv.tmp").exists()
     assert (tmp_path / "notes.tmp").read_text() == "a user's file"
+
+
+def test_a_shorter_budget_never_reuses_a_longer_run_silently(tmp_path):
+    train(_cfg(), tmp_path)  # iterations=2
+    with pytest.raises(ValueError, match=r"holds a run of iterations=2 .* asks for iterations=1"):
+        train(_cfg("iterations=1"), tmp_path)
+    with pytest.raises(ValueError, match=r"needs iterations >= the 2 already trained"):
+        train(_cfg("iterations=1", "extend=true"), tmp_path)
+    train(_cfg("iterations=1", "resume=false"), tmp_path)  # starting over is explicit
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path / "metrics.csv")] == [0]
