@@ -97,11 +97,9 @@ def segment_log_prob(dist, pos_des: Tensor, index: Tensor) -> Tensor:
     Returns:
         ``[N, K]``.
     """
-    n, _, d = pos_des.shape
-    s, k = index.shape
-    # [N, S, K, D] -> event D·K, DoF-major with points fastest (the layout of docs/interfaces.md)
-    actions = pos_des[:, index].transpose(-1, -2).reshape(n, s, d * k)
-    return dist.marginal(index).log_prob(actions.to(dist.weight_mean.dtype))
+    # factored and solved in float64 (mp.distribution): a float32 solve with ProDMP's
+    # ill-conditioned segment factors is wrong by orders of magnitude
+    return dist.marginal_log_prob(index, pos_des.to(dist.weight_mean.dtype))
 
 
 class TCELoss:

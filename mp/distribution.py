@@ -293,21 +293,32 @@ class TrajectoryDistribution:
         """Log-density of whole position trajectories ``[..., *B, T, D]`` → ``[..., *B]``.
 
         Uses the low-rank structure ``Cov = MMᵀ + σ²I`` with ``M = (I ⊗ Ψ) L`` (Woodbury),
-        so the cost is linear in ``T``.
+        so the cost is linear in ``T``. Computed in float64 whatever the inputs' dtype (the
+        capacitance ``I + MᵀM/σ²`` has condition ~``‖M‖²/σ²``, beyond float32 for small σ) and
+        returned in the inputs' dtype.
         """
         self._check_traj("pos", pos)
         if self.noise_std <= 0:
             raise ValueError("log_prob of whole trajectories needs noise_std > 0 (the covariance has rank D·W)")
+        f64 = torch.float64
         D, W = self.mp.num_dof, self.mp.num_weights
-        L = self.weight_scale_tril.reshape(*self.weight_scale_tril.shape[:-2], D, W, -1)
-        factor = self._psi[0].unsqueeze(-3) @ L  # [*B, D, T, P]
+        L = self.weight_scale_tril.to(f64).tril()
+        L = L.reshape(*L.shape[:-2], D, W, -1)
+        factor = self._psi[0].to(f64).unsqueeze(-3) @ L  # [*B, D, T, P]
         T = self.num_times
         factor = factor.reshape(*factor.shape[:-3], D * T, factor.shape[-1])
         factor = factor.expand(*self.batch_shape, *factor.shape[-2:])
-        loc = _flat(self.mean)
+        loc = _flat(self.mean).to(f64)
         diag = torch.full_like(loc, self.noise_std**2)
-        dist = LowRankMultivariateNormal(loc, cov_factor=factor, cov_diag=diag, validate_args=False)
-        return dist.log_prob(_flat(pos))
+        try:
+            dist = LowRankMultivariateNormal(loc, cov_factor=factor, cov_diag=diag, validate_args=False)
+            out = dist.log_prob(_flat(pos).to(f64))
+        except torch.linalg.LinAlgError:  # only for huge ‖M‖/σ, beyond float64 too
+            raise ValueError(
+                f"log_prob: the trajectory covariance MMᵀ + σ²I cannot be factored even in float64 (noise_std="
+                f"{self.noise_std:g}, largest |M| {factor.abs().max().item():.3g}); raise noise_std"
+            ) from None
+        return out.to(pos.dtype)
 
     def marginal(self, index: Tensor, kind: str = "pos") -> MultivariateNormal:
         """Joint Gaussian of the trajectory at chosen time points (pairs, segments).
@@ -330,7 +341,7 @@ class TrajectoryDistribution:
     #: temporary memory)
     chunk_size: int = 16
 
-    def _marginal_factor(self, index: Tensor, kind: str) -> tuple[Tensor, Tensor]:
+    def _marginal_factor(self, index: Tensor, kind: str, factor_dtype: torch.dtype | None = None) -> tuple[Tensor, Tensor]:
         """Mean ``[*B, S, n]`` and Cholesky factor ``[*B, S, n, n]`` of the grouped marginals.
 
         The MP is evaluated only at the selected points, and the covariance blocks are
@@ -367,7 +378,7 @@ class TrajectoryDistribution:
         num = int(torch.Size(fbatch).numel())
         L = L.expand(*fbatch, *L.shape[-2:]).reshape(num, *L.shape[-2:])
         var = self.noise_std**2
-        tril = self._factor(L, rows, inv, var, dtype, fbatch)
+        tril = self._factor(L, rows, inv, var, factor_dtype or dtype, fbatch)
         return sel_loc, tril.reshape(*fbatch, S, n, n)
 
     def _factor(
@@ -436,7 +447,11 @@ class TrajectoryDistribution:
             parts = [vel]
         values = torch.stack(parts, dim=-2)  # [..., *B, T, Q, D]
         sel = _points_flat(_gather_time(values, index))  # [..., *B, S, D·Q·K]
-        return self.marginal(index, kind).log_prob(sel)
+        # the solve with the float64 factor stays in float64: a float32 copy of a factor with
+        # condition 1e6-1e8 (ProDMP near its goal) makes the Mahalanobis term wrong by orders
+        loc, tril = self._marginal_factor(index, kind, factor_dtype=torch.float64)
+        dist = MultivariateNormal(loc.to(torch.float64), scale_tril=tril, validate_args=False)
+        return dist.log_prob(sel.to(torch.float64)).to(sel.dtype)
 
     def _check_traj(self, name: str, value: Tensor) -> None:
         shape = (self.num_times, self.mp.num_dof)
