@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -71,6 +72,26 @@ def unexpand(x: Tensor, event_dims: int) -> Tensor:
     return x
 
 
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def check_float_tensor(name: str, value: Any) -> None:
+    """Raise a ValueError unless ``value`` is a float32 or float64 tensor (the MPs' dtypes)."""
+    if not torch.is_tensor(value):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if value.dtype not in FLOAT_DTYPES:
+        raise ValueError(f"{name} must be a float32 or float64 tensor, got {value.dtype}; "
+                         "convert it with .float() or .double()")
+
+
+def check_same_dtype(**tensors: Tensor | None) -> None:
+    """Raise a ValueError naming the inputs when float tensors mix float32 and float64."""
+    dtypes = {k: v.dtype for k, v in tensors.items() if v is not None}
+    if len(set(dtypes.values())) > 1:
+        listed = ", ".join(f"{k} {str(d).replace('torch.', '')}" for k, d in dtypes.items())
+        raise ValueError(f"inputs mix dtypes ({listed}); pass them all as float32 or all as float64")
+
+
 def check_finite(name: str, value: Tensor) -> None:
     """Raise a ValueError naming ``name`` if ``value`` holds NaN or inf."""
     # NaN and inf propagate through a sum, so a finite sum proves every entry finite in one
@@ -101,10 +122,14 @@ class MovementPrimitive(ABC):
     required_values: tuple[str, ...] = ()
 
     def __init__(self, num_dof: int, duration: float, t0: float = 0.0, clamp_times: bool = False):
-        if not isinstance(num_dof, int) or num_dof < 1:
+        if isinstance(num_dof, bool) or not isinstance(num_dof, int) or num_dof < 1:
             raise ValueError(f"num_dof must be a positive int, got {num_dof!r}")
-        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        if isinstance(duration, bool) or not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration must be a positive finite number of seconds, got {duration!r}")
+        if isinstance(t0, bool) or not (isinstance(t0, (int, float)) and math.isfinite(t0)):
+            raise ValueError(f"t0 must be a finite number of seconds, got {t0!r}")
+        if not isinstance(clamp_times, bool):
+            raise ValueError(f"clamp_times must be True or False, got {clamp_times!r}")
         self.num_dof = num_dof
         self.duration = float(duration)
         self.t0 = float(t0)
@@ -154,8 +179,7 @@ class MovementPrimitive(ABC):
 
     def check_times(self, times: Tensor) -> Tensor:
         """Validate that ``times`` lie in ``[t0, t0 + T]`` (or clamp when asked)."""
-        if not torch.is_tensor(times):
-            raise ValueError(f"times must be a torch.Tensor, got {type(times).__name__}")
+        check_float_tensor("times", times)
         if times.dim() < 1:
             raise ValueError(f"times must have shape [*B, T], got a scalar")
         check_finite("times", times)
@@ -180,8 +204,7 @@ class MovementPrimitive(ABC):
                     f"required: {list(self.required_values)}"
                 )
         for name, value in bv.items():
-            if not torch.is_tensor(value):
-                raise ValueError(f"{name} must be a torch.Tensor of shape [*B, {self.num_dof}]")
+            check_float_tensor(name, value)
             self._check_last_dim(name, value, self.num_dof)
             check_finite(name, value)
         return bv
@@ -205,9 +228,12 @@ class MovementPrimitive(ABC):
         Returns:
             :class:`Trajectory` with ``pos``, ``vel``, ``acc`` of shape ``[*B, T, D]``.
         """
+        check_float_tensor("params", params)
         self._check_last_dim("params", params, self.num_params)
         check_finite("params", params)
         bv = self.boundary_values(**values)
+        check_float_tensor("times", times)
+        check_same_dtype(params=params, times=times, **dict(bv.items()))
         psi, dpsi, ddpsi = self.basis(times)
         off, doff, ddoff = self.offset(times, bv)
         w = self.split_params(params)  # [*B, D, W]
@@ -220,6 +246,13 @@ class MovementPrimitive(ABC):
                 f"batch shapes do not broadcast: params {tuple(params.shape)}, times {tuple(times.shape)}, "
                 + ", ".join(f"{k} {tuple(v.shape)}" for k, v in bv.items())
             ) from err
+        for name, value in (("pos", pos), ("vel", vel), ("acc", acc)):
+            if not torch.isfinite(value.detach().sum()) and not torch.isfinite(value).all():
+                raise ValueError(
+                    f"the trajectory's {name} overflows {value.dtype} (|params| up to "
+                    f"{params.abs().max().item():.3g}); use smaller weights"
+                    + (" or float64" if value.dtype == torch.float32 else "")
+                )
         return Trajectory(pos, vel, acc)
 
     def distribution(
@@ -269,11 +302,18 @@ class MovementPrimitive(ABC):
         Returns:
             ``[*B, D * W]`` weights (DoF-major).
         """
+        check_float_tensor("times", times)
+        check_float_tensor("pos", pos)
+        if vel is not None:
+            check_float_tensor("vel", vel)
+        check_same_dtype(times=times, pos=pos, vel=vel)
         check_finite("pos", pos)
         if pos.dim() < 2 or pos.shape[-1] != self.num_dof:
             raise ValueError(f"pos must have shape [*B, T, {self.num_dof}], got {tuple(pos.shape)}")
-        if ridge < 0:
-            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        if pos.shape[-2] < 2:
+            raise ValueError(f"fit needs at least 2 time points, got pos of shape {tuple(pos.shape)}")
+        if isinstance(ridge, bool) or not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0):
+            raise ValueError(f"ridge must be a finite number >= 0, got {ridge!r}")
         if times.dim() == 1 and times.shape[0] != pos.shape[-2]:
             raise ValueError(f"times has {times.shape[0]} points but pos has {pos.shape[-2]} (dim -2)")
         if vel is None:

@@ -21,6 +21,7 @@ References:
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property, lru_cache
@@ -29,7 +30,7 @@ import torch
 from torch import Tensor
 from torch.distributions import LowRankMultivariateNormal, MultivariateNormal
 
-from mp.base import MovementPrimitive, Trajectory, check_finite, unexpand
+from mp.base import MovementPrimitive, Trajectory, check_finite, check_float_tensor, check_same_dtype, unexpand
 
 __all__ = ["TrajectoryDistribution", "check_scale_tril"]
 
@@ -117,16 +118,24 @@ class TrajectoryDistribution:
         **values: Tensor | None,
     ):
         P = mp.num_params
+        check_float_tensor("mean", mean)
+        check_float_tensor("scale_tril", scale_tril)
+        check_float_tensor("times", times)
         mp._check_last_dim("mean", mean, P)
         if scale_tril.dim() < 2 or scale_tril.shape[-2:] != (P, P):
             raise ValueError(f"scale_tril must have shape [*B, {P}, {P}], got {tuple(scale_tril.shape)}")
         if validate_args:  # values checks; shapes are always checked
             check_finite("mean", mean)
             check_scale_tril(unexpand(scale_tril, 2), P)  # an expanded factor is checked once
-        if not (noise_std >= 0):
-            raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        try:
+            noise = float(noise_std)
+        except (TypeError, ValueError):
+            noise = math.nan
+        if isinstance(noise_std, bool) or not 0 <= noise < math.inf:
+            raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std!r}")
         self.mp = mp
         self.values = mp.boundary_values(**values)
+        check_same_dtype(mean=mean, scale_tril=scale_tril, times=times, **dict(self.values.items()))
         shapes = [mean.shape[:-1], scale_tril.shape[:-2], times.shape[:-1]]
         shapes += [v.shape[:-1] for _, v in self.values.items()]
         try:

@@ -157,10 +157,10 @@ class ProDMP(MovementPrimitive):
             raise ValueError(f"weights_scale must be a number or {num_basis} numbers, got {weights_scale!r}") from err
         if ws.numel() == 1:
             ws = ws.expand(num_basis)
-        if ws.numel() != num_basis or not torch.isfinite(ws).all():
+        if ws.numel() != num_basis or not torch.isfinite(ws).all() or (ws <= 0).any():
             raise ValueError(
-                f"weights_scale must be a finite number or {num_basis} (num_basis) finite numbers, "
-                f"got {weights_scale!r}"
+                f"weights_scale must be a positive finite number or {num_basis} (num_basis) positive finite numbers, "
+                f"got {weights_scale!r} (a zero or negative scale removes or flips basis functions)"
             )
         self.weights_scale = ws.clone()
 
