@@ -20,6 +20,7 @@ Layout::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Optional
@@ -318,7 +319,8 @@ class Config:
 
 
 def validate(cfg, path: str = "") -> None:
-    """Raise ``KeyError`` naming any key that its schema does not declare.
+    """Raise ``KeyError`` naming any key that its schema does not declare, then ``ValueError``
+    naming a value outside its range (:data:`RANGES`).
 
     Composition already rejects unknown keys and wrong types; this also catches keys
     forced in with ``+key=value`` (Hydra's append), before any work starts.
@@ -338,6 +340,69 @@ def validate(cfg, path: str = "") -> None:
         node = cfg._get_node(key)
         if isinstance(node, DictConfig) and not node._is_none() and not node._is_missing():
             validate(node, name)
+    if not path:
+        check_ranges(cfg)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+#: allowed ranges of numeric keys (dotted paths; a key a config does not have is skipped).
+#: Types are the schemas' business; these are the values a type admits but training cannot use.
+RANGES: dict[str, tuple[str, Any]] = {
+    "iterations": (">= 1", lambda v: v >= 1),
+    "seed": (">= 0", lambda v: v >= 0),
+    "num_threads": (">= 1", lambda v: v >= 1),
+    "eval_every": (">= 0 (0: never)", lambda v: v >= 0),
+    "num_eval": (">= 1", lambda v: v >= 1),
+    "checkpoint_every": (">= 1", lambda v: v >= 1),
+    "algo.num_envs": (">= 1", lambda v: v >= 1),
+    "algo.episodes_per_env": (">= 1", lambda v: v >= 1),
+    "algo.policy_epochs": (">= 1", lambda v: v >= 1),
+    "algo.critic_epochs": (">= 0", lambda v: v >= 0),
+    "algo.policy_minibatches": (">= 1", lambda v: v >= 1),
+    "algo.critic_minibatches": (">= 1", lambda v: v >= 1),
+    "algo.policy_lr": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.critic_lr": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.weight_decay": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.max_grad_norm": ("null or a finite number > 0", lambda v: v is None or (_finite(v) and v > 0)),
+    "algo.mean_bound": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.cov_bound": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.trust_region_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.clip_eps": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.target_entropy": ("a finite number", _finite),
+    "algo.policy.init_std": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.policy.min_std": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.loss.gamma": ("in (0, 1]", lambda v: _finite(v) and 0 < v <= 1),
+    "algo.loss.lmbda": ("in [0, 1]", lambda v: _finite(v) and 0 <= v <= 1),
+    "algo.loss.num_points": (">= 2", lambda v: v >= 2),
+    "algo.loss.interval": (">= 1", lambda v: v >= 1),
+    "algo.loss.noise_std": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.loss.entropy_coeff": ("a finite number", _finite),
+    "task.dt": ("a finite number > 0 (s)", lambda v: _finite(v) and v > 0),
+    "task.duration": ("a finite number > 0 (s)", lambda v: _finite(v) and v > 0),
+    "task.num_dof": (">= 1", lambda v: v >= 1),
+    "task.num_via": (">= 1", lambda v: v >= 1),
+    "task.num_threads": ("null or >= 1", lambda v: v is None or v >= 1),
+    "mp.duration": ("null or a finite number > 0 (s)", lambda v: v is None or (_finite(v) and v > 0)),
+}
+
+
+def check_ranges(cfg) -> None:
+    """Raise ``ValueError`` naming the first key of :data:`RANGES` whose value is out of range."""
+    from omegaconf import OmegaConf
+
+    for key, (allowed, ok) in RANGES.items():
+        value = OmegaConf.select(cfg, key, default="<absent>", throw_on_missing=False)
+        if isinstance(value, str) and value == "<absent>":
+            continue
+        try:
+            good = bool(ok(value))
+        except TypeError:
+            good = False
+        if not good:
+            raise ValueError(f"config key {key!r} must be {allowed}, got {value!r}")
 
 
 def register_configs() -> ConfigStore:

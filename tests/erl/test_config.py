@@ -140,3 +140,32 @@ def test_help_lists_the_yaml_options_of_each_group_and_no_schemas():
 def test_schema_names_are_not_options():
     with pytest.raises(Exception, match="bmp_schema"):
         _compose("mp=bmp_schema")
+
+
+@pytest.mark.parametrize("override, key, allowed", [
+    ("iterations=0", "iterations", ">= 1"),
+    ("algo.num_envs=0", "algo.num_envs", ">= 1"),
+    ("task=via_point task.dt=0", "task.dt", "> 0"),
+    ("seed=-1", "seed", ">= 0"),
+    ("eval_every=-1", "eval_every", ">= 0"),
+    ("num_eval=-2", "num_eval", ">= 1"),
+    ("checkpoint_every=-1", "checkpoint_every", ">= 1"),
+    ("algo.policy_epochs=-1", "algo.policy_epochs", ">= 1"),
+    ("algo.loss.gamma=nan", "algo.loss.gamma", "in \\(0, 1\\]"),
+    ("algo.loss.lmbda=1.5", "algo.loss.lmbda", "in \\[0, 1\\]"),
+    ("algo.policy_lr=inf", "algo.policy_lr", "finite number > 0"),
+    ("algo.max_grad_norm=0", "algo.max_grad_norm", "null or a finite number > 0"),
+    ("algo.policy.init_std=0", "algo.policy.init_std", "> 0"),
+    ("mp.duration=-2", "mp.duration", "> 0"),
+])
+def test_values_out_of_range_are_named(override, key, allowed):
+    cfg = _compose(*override.split())
+    with pytest.raises(ValueError, match=f"config key '{key}' must be .*{allowed}"):
+        erl.config.validate(cfg)
+
+
+def test_every_default_config_is_in_range():
+    for algo in ("bbrl", "tce"):
+        for task in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse"):
+            for budget in ("small", "full"):
+                erl.config.validate(_compose(f"algo={algo}", f"task={task}", f"budget={budget}"))
