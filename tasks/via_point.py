@@ -247,6 +247,10 @@ class ViaPointEnv(EnvBase):
         for name, value in (("pos_des", pos_des), ("vel_des", vel_des)):
             if tuple(value.shape) != expected:
                 raise ValueError(f"{name} must have shape [N, T, D] = {list(expected)}, got {list(value.shape)}")
+            finite = torch.isfinite(value).flatten(1).all(-1)
+            if not finite.all():  # a caller's bug, not an unstable rollout: say so (as box pushing does)
+                raise ValueError(f"{name} must be finite; envs {torch.nonzero(~finite).flatten().tolist()} "
+                                 "have NaN or inf entries")
         pos_des, vel_des = pos_des.to(self.device, torch.float32), vel_des.to(self.device, torch.float32)
         x0 = torch.stack([self._init_pos, torch.zeros_like(self._init_pos)], -1)  # [N, D, 2]
         u = torch.stack([pos_des, vel_des], -1)  # [N, T, D, 2]

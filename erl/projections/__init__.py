@@ -83,6 +83,6 @@ def make_projection(kind: str, mean_bound: float, cov_bound: float, **kwargs) ->
         cls = _PROJECTIONS[kind]
     except (KeyError, TypeError):
         raise ValueError(
-            f"unknown projection kind {kind!r}; allowed values are {sorted(_PROJECTIONS)} (conf/projection/)"
+            f"unknown projection kind {kind!r}; allowed values are {sorted(_PROJECTIONS)} (erl.train: algo.trust_region)"
         ) from None
     return cls(mean_bound, cov_bound, **kwargs)

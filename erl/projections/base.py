@@ -191,7 +191,7 @@ class BaseProjection(nn.Module):
         super().__init__()
         for name, value in (("mean_bound", mean_bound), ("cov_bound", cov_bound)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive finite float, got {value!r}; check conf/projection/")
+                raise ValueError(f"{name} must be a positive finite float, got {value!r}; in erl.train it is algo.{name} (conf/algo/)")
         if entropy_schedule is not None:
             if entropy_schedule not in _ENTROPY_SCHEDULES:
                 raise ValueError(
