@@ -433,28 +433,90 @@ class RrdRecording:
         return t, np.array(v, dtype=np.float64).reshape(len(v), -1)
 
 
+# RRD framing (rerun's re_log_encoding, "RRF2" since 0.23): a 12-byte stream header (magic,
+# version, options), then messages of a 16-byte header (kind u64, payload length u64, little
+# endian) and a payload; kind 0 ends the stream (the footer follows). Written out here because
+# rerun's RrdReader rejects a whole file whose last message was cut; checked against RrdReader
+# in tests/erl/test_logging_rerun_recovery.py.
+_RRD_STREAM_HEADER = 12
+_RRD_MESSAGE_HEADER = 16
+
+
+def rrd_complete_prefix(data: bytes | str | Path) -> tuple[int, int | None]:
+    """``(end, cut)`` of RRD bytes (or a file): the bytes up to the end of the last complete
+    message, and the offset of the message the data stops inside (None if none is cut)."""
+    import io
+    import struct
+
+    f = io.BytesIO(data) if isinstance(data, (bytes, bytearray)) else open(data, "rb")
+    with f:
+        size = f.seek(0, io.SEEK_END)
+        off = end = _RRD_STREAM_HEADER
+        while off < size:
+            f.seek(off)
+            head = f.read(_RRD_MESSAGE_HEADER)
+            if head[:4] == RRD_MAGIC:  # a second stream appended to the file
+                off = end = off + _RRD_STREAM_HEADER
+                continue
+            if len(head) < _RRD_MESSAGE_HEADER:
+                return end, off
+            kind, length = struct.unpack("<QQ", head)
+            if kind == 0:  # end of stream: what follows is the footer
+                return off, None
+            if off + _RRD_MESSAGE_HEADER + length > size:
+                return end, off
+            off = end = off + _RRD_MESSAGE_HEADER + length
+        return end, None
+
+
+def _read_rrd_chunks(file: Path):
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")  # a still-open or killed recording
+        reader = RrdReader(str(file))
+        recordings = reader.recordings()
+        if not recordings:
+            raise LogFileError(f"{file}: RRD file holds no recording (only blueprints?)")
+        entry = recordings[0]
+        return entry, list(reader.stream(store=entry).to_chunks())
+
+
 def read_rrd(path: str | Path) -> RrdRecording:
     """Read the first recording of an ``.rrd`` file (or of the ``*.rrd`` in a run directory).
 
+    A file cut inside a message (a killed run, a partial copy) yields every complete message
+    before the cut, with a :class:`LogTruncatedWarning` that says where the cut is.
+
     Raises:
-        LogFileError: missing, empty, truncated or non-RRD file, or one without a recording.
+        LogFileError: missing, empty or non-RRD file, one without a recording, or one whose
+            complete part cannot be read either.
     """
-    from rerun.chunk import RrdReader
+    import tempfile
 
     file = find_log_file(path, ".rrd")[0]
     _check_magic(file, RRD_MAGIC, "RRD")
+    end, cut = rrd_complete_prefix(file)
+    size = file.stat().st_size
     try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*no footer.*")  # a still-open or killed recording
-            reader = RrdReader(str(file))
-            recordings = reader.recordings()
-            if not recordings:
-                raise LogFileError(f"{file}: RRD file holds no recording (only blueprints?)")
-            entry = recordings[0]
-            chunks = list(reader.stream(store=entry).to_chunks())
-    except LogFileError:
-        raise
-    except (RuntimeError, ValueError, OSError) as exc:
-        raise LogFileError(f"{file}: unreadable RRD file, truncated or corrupted ({exc}); "
-                           "replay the run's .mcap instead") from exc
+        entry, chunks = _read_rrd_chunks(file)
+    except (LogFileError, RuntimeError, ValueError, OSError) as exc:
+        if cut is None and isinstance(exc, LogFileError):
+            raise
+        if cut is None or end <= _RRD_STREAM_HEADER:
+            where = f"; cut at byte {cut:,} before any complete message" if cut is not None else ""
+            raise LogFileError(f"{file}: unreadable RRD file, truncated or corrupted ({exc}){where}; "
+                               "replay the run's .mcap instead") from exc
+        with tempfile.TemporaryDirectory(prefix="erl-rrd-") as tmp:
+            prefix = Path(tmp) / file.name
+            with open(file, "rb") as src:
+                prefix.write_bytes(src.read(end))
+            try:
+                entry, chunks = _read_rrd_chunks(prefix)
+            except (LogFileError, RuntimeError, ValueError, OSError) as exc2:
+                raise LogFileError(f"{file}: unreadable RRD file, truncated or corrupted: even its {end:,} bytes "
+                                   f"before the cut at byte {cut:,} fail ({exc2}); replay the run's .mcap instead") from exc2
+    if cut is not None:
+        warnings.warn(f"{file}: cut inside the message at byte {cut:,} of {size:,}; read the {len(chunks)} "
+                      f"chunks of the {end:,} bytes before it", LogTruncatedWarning, stacklevel=2)
     return RrdRecording(file, entry.application_id, entry.recording_id, chunks)
