@@ -69,7 +69,17 @@ class MetricsLogger(Logger):
         self._rows: dict[int, dict[str, float]] = {}
         self._columns: list[str] = [STEP_COLUMN]
         if self.path.exists():  # continue an existing table (resume); see truncate()
-            for row in read_metrics(self.path):
+            try:
+                rows = read_metrics(self.path)
+            except (ValueError, UnicodeDecodeError, csv.Error) as err:
+                raise ValueError(f"cannot continue {self.path}: {err}; pass resume=false to start the run over") from None
+            if rows and STEP_COLUMN not in rows[0]:
+                raise ValueError(f"cannot continue {self.path}: it has no {STEP_COLUMN!r} column (columns: "
+                                 f"{sorted(rows[0])}); pass resume=false to start the run over")
+            for row in rows:
+                if math.isnan(row[STEP_COLUMN]):
+                    raise ValueError(f"cannot continue {self.path}: a row has no {STEP_COLUMN!r}; "
+                                     "pass resume=false to start the run over")
                 step = int(row[STEP_COLUMN])
                 self._rows[step] = {k: v for k, v in row.items() if k != STEP_COLUMN and not math.isnan(v)}
                 for k in row:

@@ -82,11 +82,11 @@ class BMP(MovementPrimitive):
         clamp_times: bool = False,
     ):
         super().__init__(num_dof, duration, t0, clamp_times)
-        if not (isinstance(weights_scale, (int, float)) and 0 < weights_scale < float("inf")):
+        if isinstance(weights_scale, bool) or not (isinstance(weights_scale, (int, float)) and 0 < weights_scale < float("inf")):
             raise ValueError(f"weights_scale must be a positive finite number, got {weights_scale!r}")
-        if not isinstance(degree, int) or degree < 1:
+        if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
             raise ValueError(f"degree must be an int >= 1, got {degree!r}")
-        if not isinstance(num_basis, int) or num_basis <= degree:
+        if isinstance(num_basis, bool) or not isinstance(num_basis, int) or num_basis <= degree:
             raise ValueError(
                 f"num_basis (control points) must be an int > degree = {degree}, got {num_basis!r}"
             )

@@ -244,14 +244,18 @@ class ViaPointEnv(EnvBase):
         """
         n, t, d = self.num_envs, self.num_steps, self.num_dof
         expected = (n, t, d)
+        checked = []
         for name, value in (("pos_des", pos_des), ("vel_des", vel_des)):
             if tuple(value.shape) != expected:
                 raise ValueError(f"{name} must have shape [N, T, D] = {list(expected)}, got {list(value.shape)}")
-            finite = torch.isfinite(value).flatten(1).all(-1)
+            value32 = value.to(self.device, torch.float32)  # the simulation's dtype
+            finite = torch.isfinite(value32).flatten(1).all(-1)
             if not finite.all():  # a caller's bug, not an unstable rollout: say so (as box pushing does)
-                raise ValueError(f"{name} must be finite; envs {torch.nonzero(~finite).flatten().tolist()} "
+                beyond = " (beyond float32's range)" if torch.isfinite(value).all() else ""
+                raise ValueError(f"{name} must be finite{beyond}; envs {torch.nonzero(~finite).flatten().tolist()} "
                                  "have NaN or inf entries")
-        pos_des, vel_des = pos_des.to(self.device, torch.float32), vel_des.to(self.device, torch.float32)
+            checked.append(value32)
+        pos_des, vel_des = checked
         x0 = torch.stack([self._init_pos, torch.zeros_like(self._init_pos)], -1)  # [N, D, 2]
         u = torch.stack([pos_des, vel_des], -1)  # [N, T, D, 2]
         # x_t = A^t x_0 + sum_j A^(t-1-j) B u_j   for t = 0..T
