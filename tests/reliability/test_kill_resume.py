@@ -1,0 +1,83 @@
+"""SIGKILL a training run at random moments (12 kills, some before the first iteration), relaunch
+the same command each time, and check what the run directory holds at the end: every metrics.csv
+row once, equal to an uninterrupted run; every logged MCAP episode and scalar once, none lost."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+from erl.logging import read_mcap
+from erl.metrics import read_metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+ITERATIONS = 24
+ARGS = ["task=via_point", "algo=bbrl", "mp=bmp", "progress=false", "eval_every=0", "num_threads=1",
+        "algo.num_envs=8", "algo.episodes_per_env=2", "algo.policy_epochs=2", "algo.critic_epochs=2",
+        "algo.critic.hidden=[16]", "logger=[csv,mcap]", "logger.mcap.log_every=1", "logger.mcap.num_episodes=2",
+        "checkpoint_every=3", f"iterations={ITERATIONS}", "seed=5"]
+KILLS = 12
+
+
+def _launch(run_dir: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "erl.train", *ARGS, f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    run = tmp_path_factory.mktemp("reference")
+    proc = _launch(run)
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    return run
+
+
+def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
+    rng = random.Random(0)
+    run = tmp_path / "run"
+    kills = 0
+    while kills < KILLS:
+        proc = _launch(run)
+        # the first kills land during start-up (before or just after the loggers open), later
+        # ones anywhere in the iterations; a run that finishes first ends the loop early
+        time.sleep(rng.uniform(0.5, 3.0) if kills < 3 else rng.uniform(3.0, 7.0))
+        if proc.poll() is not None:
+            break
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        kills += 1
+    while True:  # the same command until it finishes
+        proc = _launch(run)
+        if proc.wait(timeout=300) == 0:
+            break
+        pytest.fail(f"a relaunch failed: {proc.stderr.read()[-2000:]}")
+    assert kills >= 10, f"only {kills} kills landed before the run finished; kill sooner"
+
+    rows = read_metrics(run / "metrics.csv")
+    assert [int(r["iteration"]) for r in rows] == list(range(ITERATIONS))  # none lost, none twice
+    assert _strip(rows) == _strip(read_metrics(reference / "metrics.csv"))  # and the same numbers
+    assert not list(run.glob("*.tmp"))
+
+    with warnings.catch_warnings(record=True):  # files of killed launches may be cut or empty
+        warnings.simplefilter("always")
+        logged = read_mcap(run)
+    keys = [(ep.iteration, ep.episode) for ep in logged.episodes]
+    assert len(keys) == len(set(keys))
+    assert sorted({it for it, _ in keys}) == list(range(ITERATIONS))  # every iteration's episodes
+    assert all(sum(1 for it, _ in keys if it == i) == 2 for i in range(ITERATIONS))
+    steps, values = logged.scalars["train/return"]
+    assert steps.tolist() == list(range(ITERATIONS))
+    assert values.tolist() == pytest.approx([r["train/return"] for r in rows])
