@@ -175,6 +175,11 @@ class TrajectoryDistribution:
 
     def _mean_of(self, order: int) -> Tensor:
         mean = torch.einsum("...tk,...dk->...td", self._psi[order], self._w(self.weight_mean)) + self._off[order]
+        if not torch.isfinite(mean.detach().sum()) and not torch.isfinite(mean).all():
+            kind = ("position", "velocity", "acceleration")[order]
+            raise ValueError(f"the {kind} mean overflows {mean.dtype} (|mean weights| up to "
+                             f"{self.weight_mean.abs().max().item():.3g}); use smaller weights"
+                             + (" or float64" if mean.dtype == torch.float32 else ""))
         return mean.expand(*self.batch_shape, *mean.shape[-2:])
 
     @property
@@ -327,7 +332,7 @@ class TrajectoryDistribution:
                 f"log_prob: the trajectory covariance MMᵀ + σ²I cannot be factored even in float64 (noise_std="
                 f"{self.noise_std:g}, largest |M| {factor.abs().max().item():.3g}); raise noise_std"
             ) from None
-        return out.to(pos.dtype)
+        return _in_dtype("log_prob", out, pos.dtype)
 
     def marginal(self, index: Tensor, kind: str = "pos") -> MultivariateNormal:
         """Joint Gaussian of the trajectory at chosen time points (pairs, segments).
@@ -368,6 +373,10 @@ class TrajectoryDistribution:
         if (index < 0).any() or (index >= T).any():
             raise ValueError(f"index values must lie in [0, {T - 1}], got [{index.min().item()}, {index.max().item()}]")
         rows, loc, inv = self._at_points(index.long(), kind)  # [*, U, Q, W], [*B, U, Q, D], [S, K]
+        if not torch.isfinite(loc.detach().sum()) and not torch.isfinite(loc).all():
+            raise ValueError(f"the marginal mean overflows {loc.dtype} (|mean weights| up to "
+                             f"{self.weight_mean.abs().max().item():.3g}); use smaller weights"
+                             + (" or float64" if loc.dtype == torch.float32 else ""))
         dtype = loc.dtype
         D, W = self.mp.num_dof, self.mp.num_weights
         S, K = index.shape[-2:]
@@ -460,7 +469,7 @@ class TrajectoryDistribution:
         # condition 1e6-1e8 (ProDMP near its goal) makes the Mahalanobis term wrong by orders
         loc, tril = self._marginal_factor(index, kind, factor_dtype=torch.float64)
         dist = MultivariateNormal(loc.to(torch.float64), scale_tril=tril, validate_args=False)
-        return dist.log_prob(sel.to(torch.float64)).to(sel.dtype)
+        return _in_dtype("marginal_log_prob", dist.log_prob(sel.to(torch.float64)), sel.dtype)
 
     def _check_traj(self, name: str, value: Tensor) -> None:
         shape = (self.num_times, self.mp.num_dof)
@@ -550,6 +559,16 @@ class TrajectoryDistribution:
             self.mp, new_mean.to(dtype), tril.to(dtype), self.times, noise_std=self.noise_std,
             validate_args=False, **values
         )
+
+
+def _in_dtype(name: str, value: Tensor, dtype: torch.dtype) -> Tensor:
+    """``value`` (float64) in ``dtype``, or a ValueError where it lies beyond that dtype's range."""
+    out = value.to(dtype)
+    if not torch.isfinite(out.detach().sum()) and torch.isfinite(value).all() and not torch.isfinite(out).all():
+        worst = value[~torch.isfinite(out)].abs().max().item()
+        raise ValueError(f"{name} reaches {-worst:.3g}, beyond {dtype}'s range (the trajectories lie very far from "
+                         "the mean for the covariance); pass float64 inputs")
+    return out
 
 
 def _orders(kind: str) -> list[int]:
