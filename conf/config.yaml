@@ -39,10 +39,11 @@ hydra:
       mp: bmp, prodmp, promp
       algo: bbrl, tce
       task: box_pushing_dense, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
-      logger: csv, mcap, none, rerun
+      logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small
 
       logger takes a list for several (logger=[rerun,mcap]); metrics.csv is always written.
+      Live views: logger.rerun.spawn=true, or logger.rerun.stream=rerun+http://HOST:9876/proxy.
       A sweep: -m mp=bmp,prodmp seed=0,1 runs one job after another; add hydra/launcher=local
       for 2 at once (joblib) or hydra/launcher=slurm for a cluster.
 

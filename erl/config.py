@@ -269,6 +269,15 @@ class RerunLoggerConfig:
     _target_: str = "erl.logging.RerunLogger"
     log_every: int = 10
     num_episodes: int = 4
+    #: also start a rerun viewer and stream to it live (needs a display)
+    spawn: bool = False
+    #: also stream live to a running viewer at this gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy
+    #: (start one with `rerun --port 9876`, on this machine or through an SSH tunnel)
+    stream: Optional[str] = None
+    #: write <run dir>/rollouts.rrd (False: stream only)
+    save: bool = True
+    #: seconds a flush waits for a live viewer before giving up (with a warning; training goes on)
+    flush_timeout: float = 10.0
 
 
 @dataclass
@@ -281,12 +290,34 @@ class McapLoggerConfig:
 
 
 @dataclass
+class TensorboardLoggerConfig:
+    """TorchRL's ``TensorboardLogger`` (:func:`erl.logging.external.tensorboard_logger`)."""
+
+    _target_: str = "erl.logging.external.tensorboard_logger"
+    subdir: str = "tensorboard"
+
+
+@dataclass
+class WandbLoggerConfig:
+    """TorchRL's ``WandbLogger`` (:func:`erl.logging.external.wandb_logger`)."""
+
+    _target_: str = "erl.logging.external.wandb_logger"
+    project: str = "erl"
+    #: online | offline (no account; ``wandb sync`` later) | disabled
+    mode: str = "online"
+    entity: Optional[str] = None
+    group: Optional[str] = None
+
+
+@dataclass
 class LoggersConfig:
     """Active loggers; each selected ``conf/logger/<name>.yaml`` fills its field."""
 
     csv: Optional[CSVLoggerConfig] = None
     rerun: Optional[RerunLoggerConfig] = None
     mcap: Optional[McapLoggerConfig] = None
+    tensorboard: Optional[TensorboardLoggerConfig] = None
+    wandb: Optional[WandbLoggerConfig] = None
 
 
 # ---------------------------------------------------------------------- top level

@@ -91,8 +91,8 @@ def _make_loggers(cfg: DictConfig, run_dir: Path, dt: float) -> list:
         if sub is None:
             continue
         kwargs = {"run_dir": str(run_dir)}
-        target = hydra.utils.get_class(sub._target_)
-        if "dt" in inspect.signature(target.__init__).parameters:
+        target = hydra.utils.get_object(sub._target_)  # a logger class or a factory function
+        if "dt" in inspect.signature(target).parameters:
             kwargs["dt"] = dt
         loggers.append(instantiate(sub, **kwargs))
     return loggers
