@@ -132,6 +132,7 @@ def run(cfg, out_dir) -> dict:
         axes[1].semilogy(t, np.maximum(err, 1e-17), label=f"{label}: max {results['max_dev'][name]:.2e}")
     axes[1].set_xlabel("normalised time")
     axes[1].set_ylabel("|deviation| inside constant parts")
+    axes[1].set_title("deviation from the constant target (grey parts)")
     axes[1].legend(fontsize=7)
     fig_path = save_figure(fig, out_dir / "constant_segments.png")
     json_path = save_json(out_dir / "constant_segments.json", results)

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from erl.curves import MP_NAMES
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 from erl.experiments.digits import make_digits
 from erl.experiments.regression import make_mp
@@ -204,6 +205,8 @@ def run(cfg, out_dir) -> dict:
     for row, i in enumerate(show):
         axes[row, 0].imshow(im_te[i, 0].numpy(), cmap="gray")
         axes[row, 0].set_axis_off()
+        if row == 0:
+            axes[row, 0].set_title("input image (held out)", fontsize=8)
         for col, name in enumerate(mps, start=1):
             mp, net = models[name]
             with torch.no_grad():
@@ -222,14 +225,17 @@ def run(cfg, out_dir) -> dict:
             ax.set_aspect("equal")
             ax.set_xticks([]), ax.set_yticks([])
             if row == 0:
-                ax.set_title(f"{name}: mean (blue), samples", fontsize=8)
+                ax.set_title(MP_NAMES.get(name, name), fontsize=9)
+    fig.suptitle(f"Images to trajectory distributions: demonstration (grey), predicted mean (blue), "
+                 f"{int(s['num_samples_plot'])} samples (orange)", fontsize=9)
     fig_path = save_figure(fig, out_dir / "imitation.png")
     fig, ax = plt.subplots(1, 1, figsize=(5, 3.5))
     for k, name in enumerate(mps):
-        ax.plot(results[name]["train_nll"], f"C{k}-", label=f"{name} train")
-        ax.plot(results[name]["test_nll"], f"C{k}--", label=f"{name} held-out")
+        ax.plot(results[name]["train_nll"], f"C{k}-", label=f"{MP_NAMES.get(name, name)} train")
+        ax.plot(results[name]["test_nll"], f"C{k}--", label=f"{MP_NAMES.get(name, name)} held-out")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("pairwise NLL")
+    ax.set_ylabel("pairwise NLL (lower is better)")
+    ax.set_title("NLL of consecutive point pairs, one seed")
     allv = np.concatenate([np.r_[results[n]["train_nll"], results[n]["test_nll"]] for n in mps])
     ax.set_ylim(allv.min() - 0.3, np.percentile(allv, 90) + 0.5)
     ax.legend(fontsize=7)

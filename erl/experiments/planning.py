@@ -215,8 +215,8 @@ def run(cfg, out_dir) -> dict:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.3))
     ax = axes[0]
-    for (cx, cy), r in zip(prob.centers.numpy(), prob.radii.numpy()):
-        ax.add_patch(plt.Circle((cx, cy), r, color="0.6", alpha=0.6))
+    for k, ((cx, cy), r) in enumerate(zip(prob.centers.numpy(), prob.radii.numpy())):
+        ax.add_patch(plt.Circle((cx, cy), r, color="0.6", alpha=0.6, label="obstacle" if k == 0 else None))
     colors = {"bmp": "C0", "prodmp": "C1"}
     for name, label in (("bmp", "BMP"), ("prodmp", "ProDMP")):
         p = results[name]["pos"]
@@ -227,6 +227,8 @@ def run(cfg, out_dir) -> dict:
     ax.arrow(*prob.init_pos.numpy(), *(sc * prob.init_vel.numpy()), head_width=0.05, color="k")
     ax.arrow(*prob.goal_pos.numpy(), *(sc * prob.goal_vel.numpy()), head_width=0.05, color="k")
     ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
     ax.set_title(f"best paths after {s['iterations']} CMA-ES iterations")
     ax.legend(fontsize=7)
     t = prob.times.numpy()
@@ -240,7 +242,7 @@ def run(cfg, out_dir) -> dict:
         grev = np.array([knots[i + 1 : i + 3].mean() for i in range(len(vcp))]) * prob.duration
         ax.plot(grev, vcp, "o--", color=colors["bmp"], ms=3, lw=0.6, alpha=0.7, label="BMP velocity ctrl pts")
         for sign in (1, -1):
-            ax.axhline(sign * prob.max_vel, color="r", ls="--", lw=1)
+            ax.axhline(sign * prob.max_vel, color="r", ls="--", lw=1, label="velocity bound" if sign > 0 else None)
         ax.plot([t[-1]], [prob.goal_vel[d].item()], "k*", ms=10, label="desired end vel")
         ax.set_xlabel("time (s)")
         ax.set_ylabel(f"velocity {axis} (m/s)")

@@ -133,7 +133,9 @@ def run(cfg, out_dir) -> dict:
         axes[1].plot(traj.pos[0, :, 0], traj.pos[0, :, 1], lw=1.2, label=labels.get(name, name))
     axes[1].set_aspect("equal")
     axes[1].set_title(f"example fit, W = {w_ex}")
-    axes[1].legend(fontsize=7)
+    axes[1].set_xlabel("x")
+    axes[1].set_ylabel("y")
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig_path = save_figure(fig, out_dir / "regression.png")
     table_path = save_table(out_dir / "regression.csv", rows)
     return {"num_weights": widths, "mse": mse, "log10_mse": {k: [math.log10(v) for v in vs] for k, vs in mse.items()},
