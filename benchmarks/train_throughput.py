@@ -127,19 +127,26 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         t["collect"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         critic_net.norm.update(loss_fn.critic_inputs(batch))
-        batch = loss_fn.prepare(batch, critic, mp, times, gen)
+        # checkouts before the LossModule losses (a --baseline) take the old call signatures
+        legacy = hasattr(loss_fn, "policy_loss")
+        batch = loss_fn.prepare(batch, critic, mp, times, gen) if legacy else loss_fn.prepare(batch, gen)
         t["advantages"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for _ in range(a.policy_epochs):
             for idx in minibatches(n, a.policy_minibatches, gen):
-                loss, _ = loss_fn.policy_loss(batch[idx], policy, tr, it, mp, times, shared_cov)
+                if legacy:
+                    loss, _ = loss_fn.policy_loss(batch[idx], policy, tr, it, mp, times, shared_cov)
+                else:
+                    loss_fn.iteration = it
+                    out = loss_fn(batch[idx])
+                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
                 erl_train._gradient_step("policy", loss, popt, policy, policy_net, a.max_grad_norm)
         t["policy"] = time.perf_counter() - t0
         rows = loss_fn.critic_batch(batch)
         t0 = time.perf_counter()
         for _ in range(a.critic_epochs):
             for idx in minibatches(rows.shape[0], min(a.critic_minibatches, rows.shape[0]), gen):
-                loss, _ = loss_fn.critic_loss(rows[idx], critic)
+                loss = loss_fn.critic_loss(rows[idx], critic)[0] if legacy else loss_fn.loss_critic(rows[idx])["loss_critic"]
                 erl_train._gradient_step("critic", loss, copt, critic, critic_net, a.max_grad_norm)
         t["critic"] = time.perf_counter() - t0
 

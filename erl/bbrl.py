@@ -19,12 +19,16 @@ References:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
 from erl.execution import WEIGHTS_KEY
+from erl.loss import EpisodicLoss
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.value import VALUE_KEY
 
@@ -38,60 +42,85 @@ def normalize(x: Tensor, eps: float = 1e-8) -> Tensor:
     return (x - x.mean()) / (x.std() + eps)
 
 
-class BBRLLoss:
-    """Policy and critic losses of BBRL.
+class BBRLLoss(EpisodicLoss):
+    """Policy and critic losses of BBRL, as a TorchRL ``LossModule`` (see :mod:`erl.loss`).
 
     Args:
+        policy, critic, trust_region, shared_cov: see :class:`erl.loss.EpisodicLoss`; the critic
+            reads the context (``critic_in_key``).
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
         entropy_coeff: coefficient of an entropy bonus (0 in [1]).
 
     The batch is the output of :meth:`erl.execution.EpisodeRunner.collect`; :meth:`prepare`
-    adds ``"advantage"`` ``[N]``, ``"value_target"`` ``[N]`` and ``"old_log_prob"`` ``[N]``.
+    adds ``advantage`` ``[N]``, ``value_target`` ``[N]`` and ``sample_log_prob`` ``[N]``.
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the loss (rename with ``set_keys``)."""
+
+        context: NestedKey = "context"
+        weights: NestedKey = WEIGHTS_KEY
+        loc: NestedKey = MEAN_KEY
+        scale_tril: NestedKey = SCALE_TRIL_KEY
+        episode_return: NestedKey = "episode_return"
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        sample_log_prob: NestedKey = "old_log_prob"
+        #: what the critic writes
+        value: NestedKey = VALUE_KEY
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    _forward_in_keys = ("context", "weights", "loc", "scale_tril", "advantage", "sample_log_prob")
+    _forward_out_keys = ("loss_objective", "loss_trust_region", "loss_entropy")
 
     critic_in_key = "context"
     critic_extra_dims = 0
 
-    def __init__(self, normalize_advantages: bool = True, entropy_coeff: float = 0.0):
+    def __init__(self, policy, critic, trust_region, normalize_advantages: bool = True, entropy_coeff: float = 0.0,
+                 shared_cov: bool | None = None):
+        super().__init__(policy, critic, trust_region, shared_cov)
         self.normalize_advantages = normalize_advantages
         self.entropy_coeff = entropy_coeff
 
+    def _value(self, context: Tensor) -> Tensor:
+        return self.critic(TensorDict({"context": context}, batch_size=context.shape[:-1]))[self.tensor_keys.value][..., 0]
+
     @torch.no_grad()
-    def prepare(self, batch: TensorDict, critic, mp=None, times=None, generator=None) -> TensorDict:
+    def prepare(self, tensordict: TensorDictBase, generator=None) -> TensorDictBase:
         """Advantages with the critic before its update, and the behaviour policy's log-likelihoods."""
-        ret = batch["episode_return"]
-        value = critic(TensorDict({"context": batch["context"]}, batch_size=batch.batch_size))[VALUE_KEY][..., 0]
-        adv = ret - value  # A = R − V(c) [1]
-        batch.set("advantage", normalize(adv) if self.normalize_advantages else adv)
-        batch.set("value_target", ret)
-        old = MultivariateNormal(batch[MEAN_KEY], scale_tril=batch[SCALE_TRIL_KEY])
-        batch.set("old_log_prob", old.log_prob(batch[WEIGHTS_KEY]))
-        return batch
+        k = self.tensor_keys
+        ret = tensordict.get(k.episode_return)
+        adv = ret - self._value(tensordict.get(k.context))  # A = R − V(c) [1]
+        tensordict.set(k.advantage, normalize(adv) if self.normalize_advantages else adv)
+        tensordict.set(k.value_target, ret)
+        old = MultivariateNormal(tensordict.get(k.loc), scale_tril=tensordict.get(k.scale_tril))
+        tensordict.set(k.sample_log_prob, old.log_prob(tensordict.get(k.weights)))
+        return tensordict
 
-    def policy_loss(
-        self, batch: TensorDict, policy, trust_region, step: int, mp=None, times=None, shared_cov: bool = False
-    ) -> tuple[Tensor, dict[str, Tensor]]:
-        """``−J(θ)`` on (a minibatch of) prepared episodes; returns the loss and detached stats."""
-        mean, tril, mean_p, tril_p = trust_region.project_policy(policy, batch, step, shared_cov)
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_objective`` (−J(θ)), ``loss_trust_region``, ``loss_entropy`` and diagnostics
+        on (a minibatch of) prepared episodes."""
+        k = self.tensor_keys
+        mean, tril, mean_p, tril_p = self._policy_and_projection(tensordict)
         new = MultivariateNormal(mean_p, scale_tril=tril_p)
-        log_ratio = new.log_prob(batch[WEIGHTS_KEY]) - batch["old_log_prob"]  # whole weight vectors
-        objective, stats = trust_region.surrogate(log_ratio, batch["advantage"])
-        tr_loss = trust_region.regression_loss(mean, tril, mean_p, tril_p)
-        entropy = new.entropy().mean()
-        loss = -objective + tr_loss - self.entropy_coeff * entropy
-        stats.update({"loss/policy": -objective.detach(), "loss/trust_region": tr_loss.detach()})
-        return loss, stats
+        log_ratio = new.log_prob(tensordict.get(k.weights)) - tensordict.get(k.sample_log_prob)  # whole weight vectors
+        objective, stats = self.trust_region.surrogate(log_ratio, tensordict.get(k.advantage))
+        tr_loss = self.trust_region.regression_loss(mean, tril, mean_p, tril_p)
+        return self._output(objective, tr_loss, new.entropy().mean(), self.entropy_coeff, stats)
 
-    def critic_loss(self, batch: TensorDict, critic) -> tuple[Tensor, dict[str, Tensor]]:
-        """MSE of ``V(c)`` to the episode return."""
-        value = critic(TensorDict({"context": batch["context"]}, batch_size=batch.batch_size))[VALUE_KEY][..., 0]
-        loss = (value - batch["value_target"]).pow(2).mean()
-        return loss, {"loss/critic": loss.detach()}
+    def loss_critic(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_critic``: MSE of ``V(c)`` to the episode return (rows of :meth:`critic_batch`)."""
+        k = self.tensor_keys
+        value = self._value(tensordict.get(k.context))
+        return TensorDict({"loss_critic": (value - tensordict.get(k.value_target)).pow(2).mean()}, batch_size=[])
 
-    def critic_inputs(self, batch: TensorDict) -> Tensor:
+    def critic_inputs(self, tensordict: TensorDictBase) -> Tensor:
         """What the critic's input normaliser is updated with."""
-        return batch["context"]
+        return tensordict.get(self.tensor_keys.context)
 
-    def critic_batch(self, batch: TensorDict) -> TensorDict:
+    def critic_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critic's training set: one row per episode."""
-        return batch.select("context", "value_target")
+        k = self.tensor_keys
+        return tensordict.select(k.context, k.value_target)

@@ -29,13 +29,17 @@ References:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.bbrl import normalize
 from erl.execution import boundary_values
+from erl.loss import EpisodicLoss
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.value import VALUE_KEY
 from mp.base import unexpand
@@ -102,10 +106,15 @@ def segment_log_prob(dist, pos_des: Tensor, index: Tensor) -> Tensor:
     return dist.marginal_log_prob(index, pos_des.to(dist.weight_mean.dtype))
 
 
-class TCELoss:
-    """Policy and critic losses of TCE; see the module docstring.
+class TCELoss(EpisodicLoss):
+    """Policy and critic losses of TCE as a TorchRL ``LossModule``; see the module docstring and
+    :mod:`erl.loss`.
 
     Args:
+        policy, critic, trust_region, shared_cov: see :class:`erl.loss.EpisodicLoss`; the critic
+            reads the step observations (``critic_in_key``), with the phase appended.
+        mp: the :class:`mp.base.MovementPrimitive` whose segment marginals give the ratios.
+        times: ``[T]`` control times (s) of the desired trajectory (``env.control_times``).
         num_points: segment boundaries per episode (``K + 1``; 25 in [1]).
         interval: steps between consecutive points (4 in [1]).
         gamma: discount of the critic's GAE targets (1 in [1]).
@@ -118,10 +127,42 @@ class TCELoss:
             (episodic values depend on the time left; not every task observes it).
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the loss (rename with ``set_keys``)."""
+
+        context: NestedKey = "context"
+        loc: NestedKey = MEAN_KEY
+        scale_tril: NestedKey = SCALE_TRIL_KEY
+        observation: NestedKey = "observation"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        pos_des: NestedKey = "pos_des"
+        init_pos: NestedKey = "init_pos"
+        init_vel: NestedKey = "init_vel"
+        advantage: NestedKey = "advantage"
+        value_target: NestedKey = "value_target"
+        sample_log_prob: NestedKey = "old_log_prob"
+        segment_times: NestedKey = "segment_times"
+        alive: NestedKey = "alive"
+        #: what the critic writes
+        value: NestedKey = VALUE_KEY
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    _forward_in_keys = ("context", "loc", "scale_tril", "pos_des", "init_pos", "init_vel", "advantage",
+                        "sample_log_prob", "segment_times")
+    _forward_out_keys = ("loss_objective", "loss_trust_region", "loss_entropy")
+
     critic_in_key = "observation"
 
     def __init__(
         self,
+        policy,
+        critic,
+        trust_region,
+        mp,
+        times: Tensor,
         num_points: int = 25,
         interval: int = 4,
         gamma: float = 1.0,
@@ -131,106 +172,116 @@ class TCELoss:
         entropy_coeff: float = 0.0,
         double: bool = True,
         append_phase: bool = True,
+        shared_cov: bool | None = None,
     ):
+        super().__init__(policy, critic, trust_region, shared_cov)
+        self.mp = mp
+        self.register_buffer("times", torch.as_tensor(times))
         self.append_phase = append_phase
-        self.critic_extra_dims = int(append_phase)
         self.num_points, self.interval = num_points, interval
         self.gamma, self.lmbda = gamma, lmbda
         self.normalize_advantages = normalize_advantages
         self.noise_std, self.entropy_coeff = noise_std, entropy_coeff
         self.dtype = torch.float64 if double else torch.float32
 
-    # ------------------------------------------------------------------ helpers
-    def distribution(self, mp, mean: Tensor, tril: Tensor, times: Tensor, batch: TensorDict):
-        """Trajectory distribution of ``N(mean, tril)`` with the episodes' start-state boundary values."""
-        bv = boundary_values(mp, batch["init_pos"].to(self.dtype), batch["init_vel"].to(self.dtype))
-        # unexpand before the cast: a shared factor is cast, checked and factored once
-        return mp.distribution(
-            mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), times.to(self.dtype), noise_std=self.noise_std, **bv
-        )
-
     @staticmethod
-    def _index(batch: TensorDict) -> Tensor:
-        seg = batch["segment_times"]  # [N, K+1] state times (equal rows)
+    def critic_extra_dims(append_phase: bool = True) -> int:
+        """Inputs the critic gets beyond the task's observation (the phase)."""
+        return int(append_phase)
+
+    # ------------------------------------------------------------------ helpers
+    def distribution(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase):
+        """Trajectory distribution of ``N(mean, tril)`` with the episodes' start-state boundary values."""
+        k = self.tensor_keys
+        bv = boundary_values(self.mp, tensordict.get(k.init_pos).to(self.dtype), tensordict.get(k.init_vel).to(self.dtype))
+        # unexpand before the cast: a shared factor is cast, checked and factored once
+        return self.mp.distribution(mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), self.times.to(self.dtype),
+                                    noise_std=self.noise_std, **bv)
+
+    def _index(self, tensordict: TensorDictBase) -> Tensor:
+        seg = tensordict.get(self.tensor_keys.segment_times)  # [N, K+1] state times (equal rows)
         t = seg[0] - 1  # control-time index of state time t_k
         return torch.stack([t[:-1], t[1:]], -1)  # [K, 2]
 
-    def critic_observation(self, batch: TensorDict) -> Tensor:
+    def critic_observation(self, tensordict: TensorDictBase) -> Tensor:
         """Critic input ``[N, T+1, O (+1)]``: the step observations (and the phase ``t / T``)."""
-        obs = batch["observation"]
+        obs = tensordict.get(self.tensor_keys.observation)
         if not self.append_phase:
             return obs
         steps = obs.shape[-2]
         phase = torch.arange(steps, dtype=obs.dtype, device=obs.device) / (steps - 1)
         return torch.cat([obs, phase.view(1, steps, 1).expand(*obs.shape[:-1], 1)], -1)
 
-    def values(self, critic, batch: TensorDict) -> Tensor:
+    def _value(self, obs: Tensor) -> Tensor:
+        return self.critic(TensorDict({"observation": obs}, batch_size=obs.shape[:-1]))[self.tensor_keys.value][..., 0]
+
+    def values(self, tensordict: TensorDictBase) -> Tensor:
         """``V(s_t)`` ``[N, T+1]``."""
-        obs = self.critic_observation(batch)
-        return critic(TensorDict({"observation": obs}, batch_size=obs.shape[:-1]))[VALUE_KEY][..., 0]
+        return self._value(self.critic_observation(tensordict))
 
     # ------------------------------------------------------------------ API
     @torch.no_grad()
-    def prepare(self, batch: TensorDict, critic, mp, times: Tensor, generator=None) -> TensorDict:
-        """Add ``"segment_times"`` ``[N, K+1]``, ``"advantage"`` ``[N, K]``, ``"old_log_prob"`` ``[N, K]``,
-        ``"value_target"`` ``[N, T]`` and ``"alive"`` ``[N, T+1]`` (critic before its update)."""
-        n, t = batch["reward"].shape
-        values = self.values(critic, batch)  # [N, T+1]
-        alive = alive_mask(batch["done"])
+    def prepare(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        """Add ``segment_times`` ``[N, K+1]``, ``advantage`` ``[N, K]``, ``sample_log_prob`` ``[N, K]``,
+        ``value_target`` ``[N, T]`` and ``alive`` ``[N, T+1]`` (critic before its update)."""
+        k = self.tensor_keys
+        reward, done_steps = tensordict.get(k.reward), tensordict.get(k.done)
+        n, t = reward.shape
+        values = self.values(tensordict)  # [N, T+1]
+        alive = alive_mask(done_steps)
         values = values * alive
-        done = batch["done"].unsqueeze(-1)
+        done = done_steps.unsqueeze(-1)
         adv, target = generalized_advantage_estimate(
             self.gamma,
             self.lmbda,
             values[:, :-1].unsqueeze(-1),
             values[:, 1:].unsqueeze(-1),
-            batch["reward"].unsqueeze(-1),
+            reward.unsqueeze(-1),
             done=done,
             terminated=done,
             time_dim=-2,
         )
-        batch.set("value_target", target[..., 0])
-        batch.set("alive", alive)
+        tensordict.set(k.value_target, target[..., 0])
+        tensordict.set(k.alive, alive)
         seg = segment_times(t, self.num_points, self.interval, generator)  # [K+1]
-        batch.set("segment_times", seg.expand(n, -1).clone())
-        seg_adv = segment_advantages(batch["reward"], values, seg, alive)  # segment advantages [1]
-        batch.set("advantage", normalize(seg_adv) if self.normalize_advantages else seg_adv)
-        dist = self.distribution(mp, batch[MEAN_KEY], batch[SCALE_TRIL_KEY], times, batch)
-        batch.set("old_log_prob", segment_log_prob(dist, batch["pos_des"], self._index(batch)))
-        return batch
+        tensordict.set(k.segment_times, seg.expand(n, -1).clone())
+        seg_adv = segment_advantages(reward, values, seg, alive)  # segment advantages [1]
+        tensordict.set(k.advantage, normalize(seg_adv) if self.normalize_advantages else seg_adv)
+        dist = self.distribution(tensordict.get(k.loc), tensordict.get(k.scale_tril), tensordict)
+        tensordict.set(k.sample_log_prob, segment_log_prob(dist, tensordict.get(k.pos_des), self._index(tensordict)))
+        return tensordict
 
-    def policy_loss(
-        self, batch: TensorDict, policy, trust_region, step: int, mp=None, times=None, shared_cov: bool = False
-    ) -> tuple[Tensor, dict[str, Tensor]]:
-        """``−mean_{i,k}(ratio_ik · A_ik)`` + trust-region regression loss on (a minibatch of) episodes."""
-        mean, tril, mean_p, tril_p = trust_region.project_policy(policy, batch, step, shared_cov)
-        dist = self.distribution(mp, mean_p, tril_p, times, batch)
-        log_prob = segment_log_prob(dist, batch["pos_des"], self._index(batch))  # [N, K]
-        log_ratio = (log_prob - batch["old_log_prob"]).to(mean.dtype)  # segment-wise ratio [1]
-        objective, stats = trust_region.surrogate(log_ratio, batch["advantage"])
-        tr_loss = trust_region.regression_loss(mean, tril, mean_p, tril_p)
-        loss = -objective + tr_loss
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_objective`` (−mean_{i,k} ratio_ik · A_ik), ``loss_trust_region`` (and
+        ``loss_entropy`` with an entropy coefficient) on (a minibatch of) prepared episodes."""
+        k = self.tensor_keys
+        mean, tril, mean_p, tril_p = self._policy_and_projection(tensordict)
+        dist = self.distribution(mean_p, tril_p, tensordict)
+        log_prob = segment_log_prob(dist, tensordict.get(k.pos_des), self._index(tensordict))  # [N, K]
+        log_ratio = (log_prob - tensordict.get(k.sample_log_prob)).to(mean.dtype)  # segment-wise ratio [1]
+        objective, stats = self.trust_region.surrogate(log_ratio, tensordict.get(k.advantage))
+        tr_loss = self.trust_region.regression_loss(mean, tril, mean_p, tril_p)
+        entropy = None
         if self.entropy_coeff:
             entropy = torch.distributions.MultivariateNormal(mean_p, scale_tril=tril_p).entropy().mean()
-            loss = loss - self.entropy_coeff * entropy
-        stats.update({"loss/policy": -objective.detach(), "loss/trust_region": tr_loss.detach()})
-        return loss, stats
+        return self._output(objective, tr_loss, entropy, self.entropy_coeff, stats)
 
-    def critic_inputs(self, batch: TensorDict) -> Tensor:
+    def critic_inputs(self, tensordict: TensorDictBase) -> Tensor:
         """What the critic's input normaliser is updated with: the alive step observations."""
-        return self.critic_observation(batch)[alive_mask(batch["done"])]
+        return self.critic_observation(tensordict)[alive_mask(tensordict.get(self.tensor_keys.done))]
 
-    def critic_batch(self, batch: TensorDict) -> TensorDict:
-        """The critic's training set: one row per alive step ``s_0 … s_{T−1}``."""
-        n, t = batch["reward"].shape
+    def critic_batch(self, tensordict: TensorDictBase) -> TensorDict:
+        """The critic's training set: one row per alive step ``s_0 … s_{T−1}`` (keys ``observation``
+        with the phase, ``value_target``)."""
+        k = self.tensor_keys
+        n, t = tensordict.get(k.reward).shape
         rows = TensorDict(
-            {"observation": self.critic_observation(batch)[:, :-1], "value_target": batch["value_target"]},
+            {"observation": self.critic_observation(tensordict)[:, :-1], "value_target": tensordict.get(k.value_target)},
             batch_size=[n, t],
         )
-        return rows[batch["alive"][:, :-1]]
+        return rows[tensordict.get(k.alive)[:, :-1]]
 
-    def critic_loss(self, batch: TensorDict, critic) -> tuple[Tensor, dict[str, Tensor]]:
-        """MSE of ``V(s_t)`` to the GAE(γ, λ) targets (rows of :meth:`critic_batch`)."""
-        value = critic(TensorDict({"observation": batch["observation"]}, batch_size=batch.batch_size))[VALUE_KEY][..., 0]
-        loss = (value - batch["value_target"]).pow(2).mean()
-        return loss, {"loss/critic": loss.detach()}
+    def loss_critic(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_critic``: MSE of ``V(s_t)`` to the GAE(γ, λ) targets (rows of :meth:`critic_batch`)."""
+        value = self._value(tensordict.get("observation"))
+        return TensorDict({"loss_critic": (value - tensordict.get("value_target")).pow(2).mean()}, batch_size=[])

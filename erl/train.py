@@ -36,6 +36,7 @@ import erl.config  # noqa: F401  (registers the structured-config schemas)
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
 from erl.execution import EpisodeRunner, boundary_values
+from erl.loss import loss_total
 from erl.metrics import MetricsLogger
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
 from erl.paths import conf_dir
@@ -63,11 +64,13 @@ def build(cfg: DictConfig) -> dict:
     if cfg.eval_every > 0 and cfg.num_eval > 0:
         eval_env = instantiate(cfg.task, batch_size=[cfg.num_eval], seed=cfg.seed + EVAL_SEED_OFFSET)
     mp = instantiate(cfg.mp, num_dof=env.num_dof, duration=cfg.mp.duration or env.duration)
-    loss_fn = instantiate(cfg.algo.loss)
+    loss_cls = hydra.utils.get_class(cfg.algo.loss._target_)
     policy = instantiate(cfg.algo.policy, context_dim=env.context_dim, num_params=mp.num_params)
-    critic_dim = env.context_dim if loss_fn.critic_in_key == "context" else env.obs_dim
-    critic_dim += getattr(loss_fn, "critic_extra_dims", 0)
-    critic = instantiate(cfg.algo.critic, in_dim=critic_dim, in_key=loss_fn.critic_in_key)
+    # BBRL's critic reads the context, TCE's the step observations (and the phase)
+    critic_dim = env.context_dim if loss_cls.critic_in_key == "context" else env.obs_dim
+    if loss_cls.critic_in_key == "observation":
+        critic_dim += loss_cls.critic_extra_dims(cfg.algo.loss.get("append_phase", True))
+    critic = instantiate(cfg.algo.critic, in_dim=critic_dim, in_key=loss_cls.critic_in_key)
     schedule = cfg.algo.entropy_schedule
     trust_region = TrustRegion(
         kind=getattr(cfg.algo.trust_region, "value", cfg.algo.trust_region),
@@ -79,6 +82,8 @@ def build(cfg: DictConfig) -> dict:
         target_entropy=cfg.algo.target_entropy,
         total_steps=cfg.iterations,
     )
+    task_parts = {"mp": mp, "times": env.control_times} if "mp" in inspect.signature(loss_cls).parameters else {}
+    loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts)
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,
                 trust_region=trust_region, num_episodes=num_episodes)
 
@@ -96,6 +101,12 @@ def _make_loggers(cfg: DictConfig, run_dir: Path, dt: float) -> list:
             kwargs["dt"] = dt
         loggers.append(instantiate(sub, **kwargs))
     return loggers
+
+
+def _policy_stats(out: TensorDict) -> dict[str, Tensor]:
+    """A loss output's terms and diagnostics under the metric names of metrics.csv."""
+    names = {"loss_objective": "loss/policy", "loss_trust_region": "loss/trust_region", "loss_entropy": "loss/entropy"}
+    return {names.get(k, k): v.detach() for k, v in out.items() if k not in ("loss_entropy", "entropy")}
 
 
 def _mean(stats: list[dict]) -> dict[str, float]:
@@ -142,9 +153,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     env, eval_env, mp = parts["env"], parts["eval_env"], parts["mp"]
     loss_fn, policy, critic, trust_region = parts["loss_fn"], parts["policy"], parts["critic"], parts["trust_region"]
     num_episodes = parts["num_episodes"]
-    policy.to(device), critic.to(device), trust_region.to(device)
+    loss_fn.to(device)  # the policy, critic and trust region it holds, and its times
     policy_net, critic_net = policy.module, critic.module
-    shared_cov = not policy_net.contextual_cov
+    shared_cov = loss_fn.shared_cov
     times = env.control_times.to(device)
     runner = EpisodeRunner(env, mp, policy)
     eval_runner = EpisodeRunner(eval_env, mp, policy) if eval_env is not None else None
@@ -236,26 +247,28 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
 
         # 2. advantages with the critic before its update (BBRL: R − V(c); TCE: segment advantages)
         critic_net.norm.update(loss_fn.critic_inputs(batch))
-        batch = loss_fn.prepare(batch, critic, mp, times, gen)
-        check_finite("batch/advantage", batch["advantage"])
-        check_finite("batch/old_log_prob", batch["old_log_prob"])
+        loss_fn.iteration = it
+        batch = loss_fn.prepare(batch, gen)
+        keys = loss_fn.tensor_keys
+        check_finite("batch/advantage", batch[keys.advantage])
+        check_finite("batch/old_log_prob", batch[keys.sample_log_prob])
 
-        # 3. policy epochs
+        # 3. policy epochs: the loss module's loss_* terms
         policy_stats = []
         for _ in range(algo.policy_epochs):
             for idx in minibatches(num_episodes, algo.policy_minibatches, gen):
-                loss, stats = loss_fn.policy_loss(batch[idx], policy, trust_region, it, mp, times, shared_cov)
-                _gradient_step("policy", loss, policy_opt, policy, policy_net, algo.max_grad_norm)
-                policy_stats.append(stats)
+                out = loss_fn(batch[idx])
+                _gradient_step("policy", loss_total(out), policy_opt, policy, policy_net, algo.max_grad_norm)
+                policy_stats.append(_policy_stats(out))
 
         # 4. critic epochs
         rows = loss_fn.critic_batch(batch)
         critic_stats = []
         for _ in range(algo.critic_epochs):
             for idx in minibatches(rows.shape[0], min(algo.critic_minibatches, rows.shape[0]), gen):
-                loss, stats = loss_fn.critic_loss(rows[idx], critic)
+                loss = loss_fn.loss_critic(rows[idx])["loss_critic"]
                 _gradient_step("critic", loss, critic_opt, critic, critic_net, algo.max_grad_norm)
-                critic_stats.append(stats)
+                critic_stats.append({"loss/critic": loss.detach()})
         policy_sched.step(), critic_sched.step()
         check_module_finite("policy", policy_net, grads=False)
 

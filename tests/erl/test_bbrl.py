@@ -6,6 +6,7 @@ from tensordict import TensorDict
 from torch.distributions import MultivariateNormal
 
 from erl.bbrl import BBRLLoss
+from erl.loss import loss_total
 from erl.policy import make_policy
 from erl.projections import make_projection
 from erl.trust_region import TrustRegion
@@ -61,10 +62,11 @@ def _reference(policy, critic, batch, proj=None, clip=None):
 @pytest.mark.parametrize("kind", ["none", "clip", "kl", "w2", "frobenius"])
 def test_policy_loss_matches_reference(kind):
     policy, critic, batch = _batch()
-    loss_fn = BBRLLoss(normalize_advantages=True)
-    batch = loss_fn.prepare(batch, critic)
     tr = TrustRegion(kind, mean_bound=0.01, cov_bound=0.001, clip_eps=0.1)
-    loss, stats = loss_fn.policy_loss(batch, policy, tr, step=0)
+    loss_fn = BBRLLoss(policy, critic, tr, normalize_advantages=True)
+    batch = loss_fn.prepare(batch)
+    out = loss_fn(batch)
+    loss = loss_total(out)
     proj = make_projection(kind, 0.01, 0.001) if kind in ("kl", "w2", "frobenius") else None
     ref, adv = _reference(policy, critic, batch, proj=proj, clip=0.1 if kind == "clip" else None)
     assert torch.allclose(batch["advantage"], adv, atol=1e-5)
@@ -84,17 +86,18 @@ def test_ratio_is_one_for_the_behaviour_policy():
     with torch.no_grad():
         mean, tril = policy.module(batch["context"])
     batch["weight_mean"], batch["weight_scale_tril"] = mean, tril
-    loss_fn = BBRLLoss()
-    batch = loss_fn.prepare(batch, critic)
-    loss, stats = loss_fn.policy_loss(batch, policy, TrustRegion("none"), step=0)
-    assert stats["ratio_mean"].item() == pytest.approx(1.0, abs=1e-5)
+    loss_fn = BBRLLoss(policy, critic, TrustRegion("none"))
+    batch = loss_fn.prepare(batch)
+    out = loss_fn(batch)
+    loss = loss_total(out)
+    assert out["ratio_mean"].item() == pytest.approx(1.0, abs=1e-5)
     assert loss.item() == pytest.approx(0.0, abs=1e-5)  # mean of normalised advantages
 
 
 def test_critic_loss_is_mse_to_return():
     policy, critic, batch = _batch()
-    loss_fn = BBRLLoss()
-    batch = loss_fn.prepare(batch, critic)
-    loss, _ = loss_fn.critic_loss(loss_fn.critic_batch(batch), critic)
+    loss_fn = BBRLLoss(policy, critic, TrustRegion("none"))
+    batch = loss_fn.prepare(batch)
+    loss = loss_fn.loss_critic(loss_fn.critic_batch(batch))["loss_critic"]
     ref = ((critic.module(batch["context"])[:, 0] - batch["episode_return"]) ** 2).mean()
     assert torch.allclose(loss, ref)

@@ -14,6 +14,7 @@ from torch import nn
 
 from erl.bbrl import BBRLLoss
 from erl.execution import boundary_values
+from erl.loss import loss_total
 from erl.policy import make_policy
 from erl.tce import TCELoss
 from erl.trust_region import TrustRegion
@@ -77,11 +78,17 @@ def _setup(kind, algo, seed=0):
     return mp, policy, policy_b, critic, batch, times
 
 
-def _loss_and_grads(loss_fn, batch, policy, params, mp, times, shared_cov):
+def _make_loss(algo, policy, critic, mp, times, shared_cov):
     tr = TrustRegion("kl", mean_bound=0.01, cov_bound=0.001)
+    if algo == "tce":
+        return TCELoss(policy, critic, tr, mp, times, num_points=5, interval=4, noise_std=1e-3, shared_cov=shared_cov)
+    return BBRLLoss(policy, critic, tr, shared_cov=shared_cov)
+
+
+def _loss_and_grads(loss_fn, batch, params):
     for p in params:
         p.grad = None
-    loss, _ = loss_fn.policy_loss(batch, policy, tr, 0, mp, times, shared_cov)
+    loss = loss_total(loss_fn(batch))
     loss.backward()
     return loss.detach(), [p.grad.clone() for p in params]
 
@@ -90,7 +97,8 @@ def _loss_and_grads(loss_fn, batch, policy, params, mp, times, shared_cov):
 @pytest.mark.parametrize("kind", ["bmp", "prodmp"])
 def test_shared_and_per_episode_paths_agree_to_float64_rounding(monkeypatch, algo, kind):
     mp, policy, policy_b, critic, batch, times = _setup(kind, algo)
-    loss_fn = TCELoss(num_points=5, interval=4, noise_std=1e-3) if algo == "tce" else BBRLLoss()
+    loss_fn = _make_loss(algo, policy, critic, mp, times, shared_cov=True)
+    loss_b_fn = _make_loss(algo, policy_b, critic, mp, times, shared_cov=False)
 
     factored = []  # batch sizes of the weight factors that the marginals factor
     original = TrajectoryDistribution._factor
@@ -106,17 +114,17 @@ def test_shared_and_per_episode_paths_agree_to_float64_rounding(monkeypatch, alg
     per_episode = batch.clone()
     per_episode["weight_scale_tril"] = shared["weight_scale_tril"].contiguous()
     gen = torch.Generator().manual_seed(3)
-    shared = loss_fn.prepare(shared, critic, mp, times, gen)
+    shared = loss_fn.prepare(shared, gen)
     gen = torch.Generator().manual_seed(3)
-    per_episode = loss_fn.prepare(per_episode, critic, mp, times, gen)
+    per_episode = loss_b_fn.prepare(per_episode, gen)
     torch.testing.assert_close(shared["old_log_prob"], per_episode["old_log_prob"], rtol=1e-12, atol=1e-10)
 
     params = list(policy.parameters())
     factored.clear()
-    loss_a, grads_a = _loss_and_grads(loss_fn, shared, policy, params, mp, times, shared_cov=True)
+    loss_a, grads_a = _loss_and_grads(loss_fn, shared, params)
     shared_sizes = list(factored)
     factored.clear()
-    loss_b, grads_b = _loss_and_grads(loss_fn, per_episode, policy_b, params, mp, times, shared_cov=False)
+    loss_b, grads_b = _loss_and_grads(loss_b_fn, per_episode, params)
     torch.testing.assert_close(loss_a, loss_b, rtol=1e-12, atol=1e-12)
     for p, ga, gb in zip(policy.named_parameters(), grads_a, grads_b):
         torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-12, msg=lambda m, name=p[0]: f"{name}: {m}")

@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from torch.distributions import MultivariateNormal
 
 from erl.execution import boundary_values
+from erl.loss import loss_total
 from erl.policy import make_policy
 from erl.projections import make_projection
 from erl.tce import TCELoss, alive_mask, segment_advantages, segment_times
@@ -144,8 +145,9 @@ def test_segment_advantages_match_loops(early_done):
 def test_policy_loss_matches_reference(mp_kind, kind, early_done):
     mp = _mp(mp_kind)
     policy, critic, batch, times = _batch(mp, early_done=early_done)
-    loss_fn = TCELoss(num_points=5, interval=4, gamma=1.0, lmbda=0.95, noise_std=1e-3)
-    batch = loss_fn.prepare(batch, critic, mp, times, torch.Generator().manual_seed(3))
+    tr = TrustRegion(kind, mean_bound=0.01, cov_bound=0.001, clip_eps=0.1)
+    loss_fn = TCELoss(policy, critic, tr, mp, times, num_points=5, interval=4, gamma=1.0, lmbda=0.95, noise_std=1e-3)
+    batch = loss_fn.prepare(batch, torch.Generator().manual_seed(3))
     seg = batch["segment_times"][0]
     assert (seg.diff() == 4).all()
 
@@ -167,8 +169,7 @@ def test_policy_loss_matches_reference(mp_kind, kind, early_done):
     assert torch.allclose(batch["old_log_prob"], old_lp, atol=1e-4, rtol=1e-5)
 
     # loss: −mean_{i,k} ratio_ik A_ik (+ trust-region regression)
-    tr = TrustRegion(kind, mean_bound=0.01, cov_bound=0.001, clip_eps=0.1)
-    loss, _ = loss_fn.policy_loss(batch, policy, tr, 0, mp, times)
+    loss = loss_total(loss_fn(batch))
     mean, tril = policy.module(batch["context"])
     reg = 0.0
     if kind == "kl":
@@ -193,10 +194,11 @@ def test_ratio_is_one_for_the_behaviour_policy_and_gradient_flows():
     with torch.no_grad():
         mean, tril = policy.module(batch["context"])
     batch["weight_mean"], batch["weight_scale_tril"] = mean, tril
-    loss_fn = TCELoss(num_points=5, interval=4)
-    batch = loss_fn.prepare(batch, critic, mp, times)
-    loss, stats = loss_fn.policy_loss(batch, policy, TrustRegion("kl"), 0, mp, times)
-    assert stats["ratio_mean"].item() == pytest.approx(1.0, abs=1e-5)
+    loss_fn = TCELoss(policy, critic, TrustRegion("kl"), mp, times, num_points=5, interval=4)
+    batch = loss_fn.prepare(batch)
+    out = loss_fn(batch)
+    loss = loss_total(out)
+    assert out["ratio_mean"].item() == pytest.approx(1.0, abs=1e-5)
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
 
@@ -204,10 +206,10 @@ def test_ratio_is_one_for_the_behaviour_policy_and_gradient_flows():
 def test_critic_batch_drops_ended_steps():
     mp = _mp("bmp")
     policy, critic, batch, times = _batch(mp, early_done=True)
-    loss_fn = TCELoss(num_points=5, interval=4)
-    batch = loss_fn.prepare(batch, critic, mp, times)
+    loss_fn = TCELoss(policy, critic, TrustRegion("none"), mp, times, num_points=5, interval=4)
+    batch = loss_fn.prepare(batch)
     rows = loss_fn.critic_batch(batch)
     assert rows.shape[0] == N * T - (T - 18)  # episode 1 has states s_0..s_17 only
-    loss, _ = loss_fn.critic_loss(rows, critic)
+    loss = loss_fn.loss_critic(rows)["loss_critic"]
     ref = ((critic.module(rows["observation"])[:, 0] - rows["value_target"]) ** 2).mean()
     assert torch.allclose(loss, ref)

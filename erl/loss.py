@@ -1,0 +1,95 @@
+"""Shared base of :class:`erl.bbrl.BBRLLoss` and :class:`erl.tce.TCELoss`: a TorchRL ``LossModule``
+over episodes whose action is the MP weight vector.
+
+A loss holds the policy (context → Gaussian over weights), the critic and the trust region, and
+speaks TorchRL's protocol: tensordict keys are declared once in ``_AcceptedKeys`` and renamed with
+:meth:`set_keys`; ``forward(tensordict)`` returns a TensorDict of ``loss_*`` terms (their sum is the
+policy loss) plus detached diagnostics; :meth:`loss_critic` returns ``loss_critic`` for the
+critic's rows. Per iteration, :meth:`prepare` (no gradients) adds the advantages, value targets
+and the behaviour policy's log-likelihoods, like the value estimator call before PPO's epochs.
+
+Examples:
+    >>> loss = TCELoss(policy, critic, TrustRegion("kl"), mp=mp, times=env.control_times)  # doctest: +SKIP
+    >>> batch = loss.prepare(batch)                                                        # doctest: +SKIP
+    >>> out = loss(batch)                                                                  # doctest: +SKIP
+    >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()                 # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
+from torchrl.objectives import LossModule
+
+from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
+
+__all__ = ["EpisodicLoss", "loss_total"]
+
+
+def loss_total(out: TensorDictBase) -> Tensor:
+    """The sum of a loss output's ``loss_*`` terms, in their order (what the optimiser minimises)."""
+    terms = [v for k, v in out.items() if k.startswith("loss_")]
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
+class EpisodicLoss(LossModule):
+    """Base class; subclasses define ``_AcceptedKeys``, :meth:`prepare`, :meth:`forward`,
+    :meth:`loss_critic`, :meth:`critic_inputs` and :meth:`critic_batch`.
+
+    Args:
+        policy: a TensorDictModule reading ``"context"`` and writing the weight mean and
+            Cholesky factor (:mod:`erl.policy`).
+        critic: a TensorDictModule writing ``"state_value"`` (:mod:`erl.value`).
+        trust_region: :class:`erl.trust_region.TrustRegion`.
+        shared_cov: whether the policy's covariance is context-free (one factor for the batch);
+            None reads it from the policy network's ``contextual_cov``.
+
+    Attributes:
+        iteration (int): the training iteration, for the trust region's entropy schedule; the
+            trainer sets it before each iteration's epochs.
+    """
+
+    default_value_estimator = None
+
+    def __init__(self, policy: nn.Module, critic: nn.Module, trust_region: nn.Module, shared_cov: bool | None = None):
+        super().__init__()
+        self.policy = policy
+        self.critic = critic
+        self.trust_region = trust_region
+        if shared_cov is None:
+            shared_cov = not getattr(getattr(policy, "module", policy), "contextual_cov", True)
+        self.shared_cov = bool(shared_cov)
+        self.iteration = 0
+
+    # TorchRL's keys of the loss (what forward reads and writes)
+    @property
+    def in_keys(self) -> list:
+        keys = self.tensor_keys
+        return [getattr(keys, name) for name in self._forward_in_keys]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return list(self._forward_out_keys)
+
+    def _policy_and_projection(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(mean, tril, mean_p, tril_p)``: the policy on the contexts and its projection toward
+        the behaviour policy stored in ``tensordict``."""
+        keys = self.tensor_keys
+        td = self.policy(TensorDict({"context": tensordict.get(keys.context)}, batch_size=tensordict.batch_size))
+        mean, tril = td[MEAN_KEY], td[SCALE_TRIL_KEY]
+        mean_p, tril_p = self.trust_region.project(mean, tril, tensordict.get(keys.loc), tensordict.get(keys.scale_tril),
+                                                   self.iteration, self.shared_cov)
+        return mean, tril, mean_p, tril_p
+
+    def _output(self, objective: Tensor, tr_loss: Tensor, entropy: Tensor | None, entropy_coeff: float,
+                stats: dict[str, Tensor]) -> TensorDict:
+        out = {"loss_objective": -objective, "loss_trust_region": tr_loss}
+        if entropy is not None:
+            out["loss_entropy"] = -entropy_coeff * entropy
+            out["entropy"] = entropy.detach()
+        out.update({k: v.detach() for k, v in stats.items()})
+        return TensorDict(out, batch_size=[])
