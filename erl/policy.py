@@ -24,7 +24,7 @@ from torch.distributions import MultivariateNormal
 
 from erl.normalization import RunningNorm
 
-__all__ = ["GaussianWeightPolicy", "make_policy", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
+__all__ = ["GaussianWeightPolicy", "make_policy", "weight_actor", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
 
 CONTEXT_KEY = "context"
 MEAN_KEY = "weight_mean"
@@ -164,3 +164,14 @@ def make_policy(
         full_cov=full_cov,
     )
     return TensorDictModule(net, in_keys=[CONTEXT_KEY], out_keys=[MEAN_KEY, SCALE_TRIL_KEY])
+
+
+def weight_actor(policy: TensorDictModule):
+    """``policy`` as TorchRL's ``ProbabilisticActor``: writes ``action`` = weights drawn from
+    ``N(weight_mean, weight_scale_tril weight_scale_trilᵀ)`` (the mean under deterministic
+    exploration), for TorchRL's collectors on :class:`erl.episodic_env.EpisodicEnv`."""
+    from torch.distributions import MultivariateNormal
+    from torchrl.modules import ProbabilisticActor
+
+    return ProbabilisticActor(policy, in_keys={"loc": MEAN_KEY, "scale_tril": SCALE_TRIL_KEY}, out_keys=["action"],
+                              distribution_class=MultivariateNormal, return_log_prob=False)

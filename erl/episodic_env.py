@@ -1,0 +1,128 @@
+"""The episodic view of a task, as black-box ERL sees it: a TorchRL ``EnvBase`` whose action is the
+MP weight vector and whose one step runs a whole episode.
+
+``reset()`` gives the contexts and start states (``context``, ``init_pos``, ``init_vel``); ``step``
+with ``action`` = weights ``[N, P]`` turns them into desired trajectories with the MP (boundary
+conditions from the start state, as :class:`erl.execution.EpisodeRunner` does), runs the task's
+``run_episodes`` and returns ``reward`` = the episode return, ``done`` = True, and under
+``("next", "rollout")`` the per-step data TCE needs (rewards, observations, desired positions and
+velocities, dones, success). TorchRL's collectors can then drive it; :func:`episodes` turns a
+collected batch into the flat layout the losses read.
+
+Examples:
+    >>> from torchrl.collectors import Collector
+    >>> env = EpisodicEnv(ViaPointEnv(batch_size=[16]), mp)                      # doctest: +SKIP
+    >>> collector = Collector(env, weight_actor(policy), frames_per_batch=16, total_frames=160)  # doctest: +SKIP
+    >>> for data in collector:                                                   # doctest: +SKIP
+    ...     batch = episodes(data)           # [16]: reward [16, T], pos_des [16, T, D], ...
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from erl.execution import WEIGHTS_KEY, boundary_values
+from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
+
+__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS"]
+
+#: the task outputs carried under ("next", "rollout")
+ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
+
+
+class EpisodicEnv(EnvBase):
+    """A task (``reset``, ``run_episodes``, ``control_times``) seen one episode per step.
+
+    Args:
+        task: e.g. :class:`tasks.via_point.ViaPointEnv` or :class:`tasks.box_pushing.BoxPushingEnv`.
+        mp: the movement primitive the weights parameterise; its duration must match the task's.
+    """
+
+    def __init__(self, task, mp):
+        if abs(float(task.control_times[-1]) - (mp.t0 + mp.duration)) > 1e-6:
+            raise ValueError(f"the MP lasts {mp.duration} s from t0={mp.t0} but the task's control times end at "
+                             f"{float(task.control_times[-1])} s; set the MP's duration to {task.duration} s")
+        super().__init__(device=task.device, batch_size=task.batch_size)
+        self.task, self.mp = task, mp
+        n, T, D, O = task.batch_size[0], task.num_steps, task.num_dof, task.obs_dim
+        dev = self.device
+        self.observation_spec = Composite(
+            context=Unbounded(shape=(n, task.context_dim), device=dev),
+            init_pos=Unbounded(shape=(n, D), device=dev),
+            init_vel=Unbounded(shape=(n, D), device=dev),
+            rollout=Composite(
+                reward=Unbounded(shape=(n, T), device=dev),
+                observation=Unbounded(shape=(n, T + 1, O), device=dev),
+                done=Binary(shape=(n, T), dtype=torch.bool, device=dev),
+                pos_des=Unbounded(shape=(n, T, D), device=dev),
+                vel_des=Unbounded(shape=(n, T, D), device=dev),
+                episode_return=Unbounded(shape=(n,), device=dev),
+                success=Binary(shape=(n,), dtype=torch.bool, device=dev),
+                unstable=Binary(shape=(n,), dtype=torch.bool, device=dev),
+                shape=(n,), device=dev,
+            ),
+            shape=(n,), device=dev,
+        )
+        self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), device=dev)
+        self._start: TensorDictBase | None = None
+
+    @property
+    def control_times(self) -> torch.Tensor:
+        return self.task.control_times
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.task.set_seed(seed)
+
+    def _zero_rollout(self) -> TensorDict:
+        return self.observation_spec["rollout"].zero()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        # every episode ends at its one step, so a reset is always of the whole batch
+        start = self.task.reset()
+        self._start = start
+        n = self.batch_size[0]
+        return TensorDict({
+            "context": start["context"], "init_pos": start["init_pos"], "init_vel": start["init_vel"],
+            "rollout": self._zero_rollout(),
+            "done": torch.zeros(n, 1, dtype=torch.bool, device=self.device),
+            "terminated": torch.zeros(n, 1, dtype=torch.bool, device=self.device),
+        }, batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._start is None:
+            raise RuntimeError("EpisodicEnv.step() needs reset() first")
+        start, self._start = self._start, None
+        weights = tensordict.get("action")
+        traj = self.mp.trajectory(weights, self.task.control_times.to(weights),
+                                  **boundary_values(self.mp, start["init_pos"].to(weights), start["init_vel"].to(weights)))
+        out = self.task.run_episodes(traj.pos, traj.vel)
+        n = self.batch_size[0]
+        rollout = TensorDict({k: out[k] for k in ROLLOUT_KEYS}, batch_size=self.batch_size, device=self.device)
+        rollout["observation"] = rollout["observation"].float()
+        return TensorDict({
+            "context": start["context"], "init_pos": start["init_pos"], "init_vel": start["init_vel"],
+            "rollout": rollout,
+            "reward": out["episode_return"].reshape(n, 1).float(),
+            "done": torch.ones(n, 1, dtype=torch.bool, device=self.device),
+            "terminated": torch.ones(n, 1, dtype=torch.bool, device=self.device),
+        }, batch_size=self.batch_size, device=self.device)
+
+
+def episodes(data: TensorDictBase) -> TensorDict:
+    """A collected batch (``[N]`` or ``[N, 1]``, one step per episode) in the losses' flat layout:
+    the rollout's keys plus ``context``, ``init_pos``, ``init_vel``, the behaviour policy's
+    ``weight_mean`` / ``weight_scale_tril`` and ``weights`` (the action)."""
+    if data.ndim == 2:
+        if data.shape[-1] != 1:
+            raise ValueError(f"episodes() expects one step per episode, got a batch of shape {list(data.shape)}; "
+                             "use frames_per_batch = the number of envs")
+        data = data[..., 0]
+    flat = data.get(("next", "rollout")).clone()
+    for key in ("context", "init_pos", "init_vel", MEAN_KEY, SCALE_TRIL_KEY):
+        flat.set(key, data.get(key))
+    flat.set(WEIGHTS_KEY, data.get("action"))
+    return flat
