@@ -32,7 +32,15 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm import tqdm
 
+# the losses and MPs load with the trainer, not at a job's first use: a long-lived sweep worker
+# (hydra/launcher=local) then runs all its jobs with the code it started with, even when the
+# checkout changes underneath (the tasks stay lazy: the analytic one must not import MuJoCo)
+import erl.bbrl  # noqa: F401
 import erl.config  # noqa: F401  (registers the structured-config schemas)
+import erl.tce  # noqa: F401
+import mp.bmp  # noqa: F401
+import mp.prodmp  # noqa: F401
+import mp.promp  # noqa: F401
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
 from erl.execution import EpisodeRunner, boundary_values
