@@ -45,7 +45,7 @@ from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load
 from erl.devices import resolve_device
 from erl.execution import EpisodeRunner, boundary_values
 from erl.loss import loss_total
-from erl.metrics import MetricsLogger
+from erl.metrics import MetricsLogger, read_metrics
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
 from erl.paths import conf_dir
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
@@ -211,6 +211,16 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         start_iter, interactions, wall_offset = ckpt["iteration"], ckpt["interactions"], ckpt["wall_time"]
         log.info("resuming %s from its checkpoint at iteration %d", run_dir, start_iter)
     else:
+        metrics_csv = run_dir / "metrics.csv"
+        if cfg.resume is None and metrics_csv.exists():
+            # rows up to the first checkpoint are recomputed identically; more rows than that mean
+            # the checkpoint went missing (deleted, not copied): starting over would drop them
+            done = len(read_metrics(metrics_csv))
+            if done >= max(cfg.checkpoint_every, 1):
+                raise FileNotFoundError(
+                    f"{metrics_csv} holds {done} iterations but {run_dir / CHECKPOINT_NAME} is missing, so the run cannot "
+                    "resume; pass resume=false to start it over (replacing those metrics), or restore the checkpoint"
+                )
         for stale in ("metrics.csv", CHECKPOINT_NAME):
             (run_dir / stale).unlink(missing_ok=True)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)

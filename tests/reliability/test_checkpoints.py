@@ -141,3 +141,12 @@ def test_a_shorter_budget_never_reuses_a_longer_run_silently(tmp_path):
         train(_cfg("iterations=1", "extend=true"), tmp_path)
     train(_cfg("iterations=1", "resume=false"), tmp_path)  # starting over is explicit
     assert [int(r["iteration"]) for r in read_metrics(tmp_path / "metrics.csv")] == [0]
+
+
+def test_a_run_whose_checkpoint_went_missing_is_not_wiped(tmp_path):
+    train(_cfg("checkpoint_every=1"), tmp_path)  # 2 iterations, checkpointed
+    (tmp_path / "checkpoint.pt").unlink()
+    with pytest.raises(FileNotFoundError, match=r"holds 2 iterations but .*checkpoint.pt is missing.*resume=false"):
+        train(_cfg("checkpoint_every=1"), tmp_path)
+    assert len(read_metrics(tmp_path / "metrics.csv")) == 2  # kept
+    train(_cfg("checkpoint_every=1", "resume=false"), tmp_path)  # starting over is explicit
