@@ -46,8 +46,9 @@ class BBRLLoss(EpisodicLoss):
     """Policy and critic losses of BBRL, as a TorchRL ``LossModule`` (see :mod:`erl.loss`).
 
     Args:
-        policy, critic, trust_region, shared_cov: see :class:`erl.loss.EpisodicLoss`; the critic
-            reads the context (``critic_in_key``).
+        policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel: see
+            :class:`erl.loss.EpisodicLoss`; the critic reads the context (``critic_in_key``); ``mp``
+            is only needed for a kinodynamic bound.
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
         entropy_coeff: coefficient of an entropy bonus (0 in [1]).
 
@@ -67,6 +68,8 @@ class BBRLLoss(EpisodicLoss):
         advantage: NestedKey = "advantage"
         value_target: NestedKey = "value_target"
         sample_log_prob: NestedKey = "old_log_prob"
+        init_pos: NestedKey = "init_pos"
+        init_vel: NestedKey = "init_vel"
         #: what the critic writes
         value: NestedKey = VALUE_KEY
 
@@ -79,8 +82,9 @@ class BBRLLoss(EpisodicLoss):
     critic_extra_dims = 0
 
     def __init__(self, policy, critic, trust_region, normalize_advantages: bool = True, entropy_coeff: float = 0.0,
-                 shared_cov: bool | None = None):
-        super().__init__(policy, critic, trust_region, shared_cov)
+                 shared_cov: bool | None = None, mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0,
+                 max_vel=None):
+        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel)
         self.normalize_advantages = normalize_advantages
         self.entropy_coeff = entropy_coeff
 
@@ -108,7 +112,8 @@ class BBRLLoss(EpisodicLoss):
         log_ratio = new.log_prob(tensordict.get(k.weights)) - tensordict.get(k.sample_log_prob)  # whole weight vectors
         objective, stats = self.trust_region.surrogate(log_ratio, tensordict.get(k.advantage))
         tr_loss = self.trust_region.regression_loss(mean, tril, mean_p, tril_p)
-        return self._output(objective, tr_loss, new.entropy().mean(), self.entropy_coeff, stats)
+        return self._output(objective, tr_loss, new.entropy().mean(), self.entropy_coeff, stats,
+                            self._kinodynamic(tensordict, mean_p, tril_p))
 
     def loss_critic(self, tensordict: TensorDictBase) -> TensorDict:
         """``loss_critic``: MSE of ``V(c)`` to the episode return (rows of :meth:`critic_batch`)."""

@@ -194,6 +194,11 @@ class AlgoConfig:
     #: None or "linear": entropy lower bound decaying to target_entropy over the run
     entropy_schedule: Optional[EntropySchedule] = None
     target_entropy: float = 0.0
+    #: none | penalty (erl.kinodynamic: a loss on BMP's velocity control points beyond max_vel)
+    kinodynamic: str = "none"
+    kinodynamic_coeff: float = 1.0
+    #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
+    max_vel: Optional[list[float]] = None
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     loss: Any = MISSING
@@ -402,6 +407,8 @@ RANGES: dict[str, tuple[str, Any]] = {
     "algo.cov_bound": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.trust_region_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
     "algo.clip_eps": ("a finite number > 0", lambda v: _finite(v) and v > 0),
+    "algo.kinodynamic": ("none or penalty", lambda v: v in ("none", "penalty")),
+    "algo.kinodynamic_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
     "algo.target_entropy": ("a finite number", _finite),
     "algo.policy.init_std": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.policy.min_std": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),

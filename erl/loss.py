@@ -22,6 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
+from erl.kinodynamic import check_mode, same_noise_weights, velocity_penalty
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 
 __all__ = ["EpisodicLoss", "loss_total"]
@@ -47,6 +48,11 @@ class EpisodicLoss(LossModule):
         trust_region: :class:`erl.trust_region.TrustRegion`.
         shared_cov: whether the policy's covariance is context-free (one factor for the batch);
             None reads it from the policy network's ``contextual_cov``.
+        mp: the movement primitive (needed by TCE's marginals and by a kinodynamic bound).
+        kinodynamic: ``none`` or ``penalty`` (:mod:`erl.kinodynamic`: a ``loss_kinodynamic``
+            term on BMP's velocity control points of the executed weights).
+        kinodynamic_coeff: weight of that term.
+        max_vel: velocity limits, one per DoF (or one for all), for the kinodynamic bound.
 
     Attributes:
         iteration (int): the training iteration, for the trust region's entropy schedule; the
@@ -55,7 +61,8 @@ class EpisodicLoss(LossModule):
 
     default_value_estimator = None
 
-    def __init__(self, policy: nn.Module, critic: nn.Module, trust_region: nn.Module, shared_cov: bool | None = None):
+    def __init__(self, policy: nn.Module, critic: nn.Module, trust_region: nn.Module, shared_cov: bool | None = None,
+                 mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0, max_vel=None):
         super().__init__()
         self.policy = policy
         self.critic = critic
@@ -64,6 +71,22 @@ class EpisodicLoss(LossModule):
             shared_cov = not getattr(getattr(policy, "module", policy), "contextual_cov", True)
         self.shared_cov = bool(shared_cov)
         self.iteration = 0
+        self.mp = mp
+        limit = check_mode(kinodynamic, mp, max_vel)
+        self.kinodynamic, self.kinodynamic_coeff = kinodynamic, float(kinodynamic_coeff)
+        if limit is not None:
+            self.register_buffer("max_vel", limit)
+        else:
+            self.max_vel = None
+
+    def _kinodynamic(self, tensordict: TensorDictBase, mean_p: Tensor, tril_p: Tensor) -> Tensor | None:
+        """``loss_kinodynamic`` of the projected policy's version of the executed weights (or None)."""
+        if self.max_vel is None:
+            return None
+        k = self.tensor_keys
+        w = same_noise_weights(tensordict.get(k.weights), tensordict.get(k.loc), tensordict.get(k.scale_tril), mean_p, tril_p)
+        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, tensordict.get(k.init_pos),
+                                                         tensordict.get(k.init_vel), self.max_vel)
 
     # TorchRL's keys of the loss (what forward reads and writes)
     @property
@@ -86,10 +109,12 @@ class EpisodicLoss(LossModule):
         return mean, tril, mean_p, tril_p
 
     def _output(self, objective: Tensor, tr_loss: Tensor, entropy: Tensor | None, entropy_coeff: float,
-                stats: dict[str, Tensor]) -> TensorDict:
+                stats: dict[str, Tensor], kinodynamic: Tensor | None = None) -> TensorDict:
         out = {"loss_objective": -objective, "loss_trust_region": tr_loss}
         if entropy is not None:
             out["loss_entropy"] = -entropy_coeff * entropy
             out["entropy"] = entropy.detach()
+        if kinodynamic is not None:
+            out["loss_kinodynamic"] = kinodynamic
         out.update({k: v.detach() for k, v in stats.items()})
         return TensorDict(out, batch_size=[])

@@ -38,7 +38,7 @@ from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.bbrl import normalize
-from erl.execution import boundary_values
+from erl.execution import WEIGHTS_KEY, boundary_values
 from erl.loss import EpisodicLoss
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.value import VALUE_KEY
@@ -111,8 +111,9 @@ class TCELoss(EpisodicLoss):
     :mod:`erl.loss`.
 
     Args:
-        policy, critic, trust_region, shared_cov: see :class:`erl.loss.EpisodicLoss`; the critic
-            reads the step observations (``critic_in_key``), with the phase appended.
+        policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel: see
+            :class:`erl.loss.EpisodicLoss`; the critic reads the step observations
+            (``critic_in_key``), with the phase appended.
         mp: the :class:`mp.base.MovementPrimitive` whose segment marginals give the ratios.
         times: ``[T]`` control times (s) of the desired trajectory (``env.control_times``).
         num_points: segment boundaries per episode (``K + 1``; 25 in [1]).
@@ -132,6 +133,7 @@ class TCELoss(EpisodicLoss):
         """Tensordict keys of the loss (rename with ``set_keys``)."""
 
         context: NestedKey = "context"
+        weights: NestedKey = WEIGHTS_KEY
         loc: NestedKey = MEAN_KEY
         scale_tril: NestedKey = SCALE_TRIL_KEY
         observation: NestedKey = "observation"
@@ -173,9 +175,11 @@ class TCELoss(EpisodicLoss):
         double: bool = True,
         append_phase: bool = True,
         shared_cov: bool | None = None,
+        kinodynamic: str = "none",
+        kinodynamic_coeff: float = 1.0,
+        max_vel=None,
     ):
-        super().__init__(policy, critic, trust_region, shared_cov)
-        self.mp = mp
+        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel)
         self.register_buffer("times", torch.as_tensor(times))
         self.append_phase = append_phase
         self.num_points, self.interval = num_points, interval
@@ -264,7 +268,8 @@ class TCELoss(EpisodicLoss):
         entropy = None
         if self.entropy_coeff:
             entropy = torch.distributions.MultivariateNormal(mean_p, scale_tril=tril_p).entropy().mean()
-        return self._output(objective, tr_loss, entropy, self.entropy_coeff, stats)
+        return self._output(objective, tr_loss, entropy, self.entropy_coeff, stats,
+                            self._kinodynamic(tensordict, mean_p, tril_p))
 
     def critic_inputs(self, tensordict: TensorDictBase) -> Tensor:
         """What the critic's input normaliser is updated with: the alive step observations."""

@@ -43,7 +43,8 @@ import mp.prodmp  # noqa: F401
 import mp.promp  # noqa: F401
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
-from erl.execution import EpisodeRunner, boundary_values
+from erl.execution import WEIGHTS_KEY, EpisodeRunner, boundary_values
+from erl.kinodynamic import velocity_violations
 from erl.loss import loss_total
 from erl.metrics import MetricsLogger, read_metrics
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -51,7 +52,7 @@ from erl.paths import conf_dir
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.trust_region import TrustRegion
 
-__all__ = ["train", "main", "build", "iteration_seed"]
+__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,14 @@ _EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel"
 def iteration_seed(seed: int, iteration: int) -> int:
     """Seed of one iteration: a resumed run draws exactly what an uninterrupted one does."""
     return (int(seed) * 1_000_003 + int(iteration) * 7919 + 17) % (2**31 - 1)
+
+
+def velocity_limits(cfg: DictConfig, env) -> list[float] | None:
+    """``algo.max_vel``, else the task's ``joint_vel_limits`` (None when neither is there)."""
+    if cfg.algo.get("max_vel") is not None:
+        return list(cfg.algo.max_vel)
+    limits = getattr(env, "joint_vel_limits", None)
+    return None if limits is None else list(limits)
 
 
 def build(cfg: DictConfig) -> dict:
@@ -90,8 +99,12 @@ def build(cfg: DictConfig) -> dict:
         target_entropy=cfg.algo.target_entropy,
         total_steps=cfg.iterations,
     )
-    task_parts = {"mp": mp, "times": env.control_times} if "mp" in inspect.signature(loss_cls).parameters else {}
-    loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts)
+    max_vel = velocity_limits(cfg, env)
+    params = inspect.signature(loss_cls).parameters
+    task_parts = {k: v for k, v in (("mp", mp), ("times", env.control_times)) if k in params}
+    loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
+                          kinodynamic=cfg.algo.kinodynamic, kinodynamic_coeff=cfg.algo.kinodynamic_coeff,
+                          max_vel=None if cfg.algo.kinodynamic == "none" else max_vel)
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,
                 trust_region=trust_region, num_episodes=num_episodes)
 
@@ -113,7 +126,8 @@ def _make_loggers(cfg: DictConfig, run_dir: Path, dt: float) -> list:
 
 def _policy_stats(out: TensorDict) -> dict[str, Tensor]:
     """A loss output's terms and diagnostics under the metric names of metrics.csv."""
-    names = {"loss_objective": "loss/policy", "loss_trust_region": "loss/trust_region", "loss_entropy": "loss/entropy"}
+    names = {"loss_objective": "loss/policy", "loss_trust_region": "loss/trust_region", "loss_entropy": "loss/entropy",
+             "loss_kinodynamic": "loss/kinodynamic"}
     return {names.get(k, k): v.detach() for k, v in out.items() if k not in ("loss_entropy", "entropy")}
 
 
@@ -165,6 +179,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     policy_net, critic_net = policy.module, critic.module
     shared_cov = loss_fn.shared_cov
     times = env.control_times.to(device)
+    limits = velocity_limits(cfg, env)
+    vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
     runner = EpisodeRunner(env, mp, policy)
     eval_runner = EpisodeRunner(eval_env, mp, policy) if eval_env is not None else None
 
@@ -308,6 +324,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         for key in _EPISODE_STATS:
             if key in batch.keys():
                 metrics[f"train/{key}"] = batch[key].float().mean().item()
+        if vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
+            metrics["train/vel_violation_rate"] = velocity_violations(
+                mp, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"], vel_limits).float().mean().item()
         metrics.update(_mean(policy_stats))
         metrics.update(_mean(critic_stats))
         metrics.update({f"diag/{k}": float(v) for k, v in tr_stats.items()})

@@ -123,6 +123,8 @@ class BoxPushingEnv(EnvBase):
     """
 
     num_dof = NUM_DOF
+    #: the Panda's joint velocity limits (rad/s, Franka's datasheet)
+    joint_vel_limits = tuple(float(v) for v in QD_MAX)
     num_steps = NUM_STEPS
     dt = CONTROL_DT
     duration = NUM_STEPS * CONTROL_DT

@@ -27,9 +27,13 @@ def _load(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != "" and not k.startswith("perf/")} for row in csv.DictReader(f)]
 
 
+#: diagnostics added after the references were written (they change no other number)
+ADDED = {"train/vel_violation_rate"}
+
+
 def _compare(ref: dict, new: dict, rtol: float, atol: float) -> list[str]:
     bad = []
-    assert set(ref) == set(new), set(ref) ^ set(new)
+    assert set(ref) <= set(new) and set(new) - set(ref) <= ADDED, set(ref) ^ set(new)
     for key, a in ref.items():
         b = new[key]
         if not math.isclose(a, b, rel_tol=rtol, abs_tol=atol):
