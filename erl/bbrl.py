@@ -27,10 +27,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
-from erl.execution import WEIGHTS_KEY
-from erl.loss import EpisodicLoss
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
-from erl.value import VALUE_KEY
+from erl.loss import EpisodeKeys, EpisodicLoss
 
 __all__ = ["BBRLLoss", "normalize"]
 
@@ -57,21 +54,10 @@ class BBRLLoss(EpisodicLoss):
     """
 
     @dataclass
-    class _AcceptedKeys:
+    class _AcceptedKeys(EpisodeKeys):
         """Tensordict keys of the loss (rename with ``set_keys``)."""
 
-        context: NestedKey = "context"
-        weights: NestedKey = WEIGHTS_KEY
-        loc: NestedKey = MEAN_KEY
-        scale_tril: NestedKey = SCALE_TRIL_KEY
         episode_return: NestedKey = "episode_return"
-        advantage: NestedKey = "advantage"
-        value_target: NestedKey = "value_target"
-        sample_log_prob: NestedKey = "old_log_prob"
-        init_pos: NestedKey = "init_pos"
-        init_vel: NestedKey = "init_vel"
-        #: what the critic writes
-        value: NestedKey = VALUE_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

@@ -17,15 +17,20 @@ Examples:
 
 from __future__ import annotations
 
-import torch
+from dataclasses import dataclass
+
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
+from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
+
+from erl.execution import WEIGHTS_KEY
 
 from erl.kinodynamic import check_mode, same_noise_weights, velocity_penalty
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
+from erl.value import VALUE_KEY
 
-__all__ = ["EpisodicLoss", "loss_total"]
+__all__ = ["EpisodeKeys", "EpisodicLoss", "loss_total"]
 
 
 def loss_total(out: TensorDictBase) -> Tensor:
@@ -35,6 +40,23 @@ def loss_total(out: TensorDictBase) -> Tensor:
     for term in terms[1:]:
         total = total + term
     return total
+
+
+@dataclass
+class EpisodeKeys:
+    """Tensordict keys every episodic loss reads or writes (subclasses add their own)."""
+
+    context: NestedKey = "context"
+    weights: NestedKey = WEIGHTS_KEY
+    loc: NestedKey = MEAN_KEY
+    scale_tril: NestedKey = SCALE_TRIL_KEY
+    init_pos: NestedKey = "init_pos"
+    init_vel: NestedKey = "init_vel"
+    advantage: NestedKey = "advantage"
+    value_target: NestedKey = "value_target"
+    sample_log_prob: NestedKey = "old_log_prob"
+    #: what the critic writes
+    value: NestedKey = VALUE_KEY
 
 
 class EpisodicLoss(LossModule):

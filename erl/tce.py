@@ -38,10 +38,8 @@ from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.bbrl import normalize
-from erl.execution import WEIGHTS_KEY, boundary_values
-from erl.loss import EpisodicLoss
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
-from erl.value import VALUE_KEY
+from erl.execution import boundary_values
+from erl.loss import EpisodeKeys, EpisodicLoss
 from mp.base import unexpand
 
 __all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob"]
@@ -129,26 +127,15 @@ class TCELoss(EpisodicLoss):
     """
 
     @dataclass
-    class _AcceptedKeys:
+    class _AcceptedKeys(EpisodeKeys):
         """Tensordict keys of the loss (rename with ``set_keys``)."""
 
-        context: NestedKey = "context"
-        weights: NestedKey = WEIGHTS_KEY
-        loc: NestedKey = MEAN_KEY
-        scale_tril: NestedKey = SCALE_TRIL_KEY
         observation: NestedKey = "observation"
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         pos_des: NestedKey = "pos_des"
-        init_pos: NestedKey = "init_pos"
-        init_vel: NestedKey = "init_vel"
-        advantage: NestedKey = "advantage"
-        value_target: NestedKey = "value_target"
-        sample_log_prob: NestedKey = "old_log_prob"
         segment_times: NestedKey = "segment_times"
         alive: NestedKey = "alive"
-        #: what the critic writes
-        value: NestedKey = VALUE_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

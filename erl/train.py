@@ -17,6 +17,7 @@ Examples::
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import logging
 import math
@@ -30,17 +31,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torch import Tensor
 from tqdm import tqdm
 
-# the losses and MPs load with the trainer, not at a job's first use: a long-lived sweep worker
-# (hydra/launcher=local) then runs all its jobs with the code it started with, even when the
-# checkout changes underneath (the tasks stay lazy: the analytic one must not import MuJoCo)
-import erl.bbrl  # noqa: F401
 import erl.config  # noqa: F401  (registers the structured-config schemas)
-import erl.tce  # noqa: F401
-import mp.bmp  # noqa: F401
-import mp.prodmp  # noqa: F401
-import mp.promp  # noqa: F401
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
 from erl.execution import WEIGHTS_KEY, EpisodeRunner, boundary_values
@@ -51,6 +45,12 @@ from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_
 from erl.paths import conf_dir
 from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.trust_region import TrustRegion
+
+# the losses and MPs load with the trainer, not at a job's first use: a long-lived sweep worker
+# (hydra/launcher=local) then runs all its jobs with the code it started with, even when the
+# checkout changes underneath (the tasks stay lazy: the analytic one must not import MuJoCo)
+for _module in ("erl.bbrl", "erl.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
+    importlib.import_module(_module)
 
 __all__ = ["train", "main", "build", "iteration_seed", "velocity_limits"]
 

@@ -181,7 +181,7 @@ class MovementPrimitive(ABC):
         """Validate that ``times`` lie in ``[t0, t0 + T]`` (or clamp when asked)."""
         check_float_tensor("times", times)
         if times.dim() < 1:
-            raise ValueError(f"times must have shape [*B, T], got a scalar")
+            raise ValueError("times must have shape [*B, T], got a scalar")
         check_finite("times", times)
         lo, hi = self.t0, self.t0 + self.duration
         tol = 1e-6 * max(1.0, abs(hi))

@@ -378,7 +378,7 @@ class TrajectoryDistribution:
                              f"{self.weight_mean.abs().max().item():.3g}); use smaller weights"
                              + (" or float64" if loc.dtype == torch.float32 else ""))
         dtype = loc.dtype
-        D, W = self.mp.num_dof, self.mp.num_weights
+        D = self.mp.num_dof
         S, K = index.shape[-2:]
         Q = rows.shape[-2]
         n = K * Q * D

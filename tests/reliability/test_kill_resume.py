@@ -1,4 +1,4 @@
-"""SIGKILL a training run at random moments (12 kills, some before the first iteration), relaunch
+"""SIGKILL a training run at random moments (12 kills: 3 during start-up, 9 inside iterations), relaunch
 the same command each time, and check what the run directory holds at the end: every metrics.csv
 row once, equal to an uninterrupted run; every logged MCAP episode and scalar once, none lost."""
 
@@ -19,7 +19,7 @@ from erl.logging import read_mcap
 from erl.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parents[2]
-ITERATIONS = 24
+ITERATIONS = 40
 ARGS = ["task=via_point", "algo=bbrl", "mp=bmp", "progress=false", "eval_every=0", "num_threads=1",
         "algo.num_envs=8", "algo.episodes_per_env=2", "algo.policy_epochs=2", "algo.critic_epochs=2",
         "algo.critic.hidden=[16]", "logger=[csv,mcap]", "logger.mcap.log_every=1", "logger.mcap.num_episodes=2",
@@ -31,6 +31,14 @@ def _launch(run_dir: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen([sys.executable, "-m", "erl.train", *ARGS, f"hydra.run.dir={run_dir}"], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _rows(run: Path) -> int:
+    """metrics.csv rows written so far (the file is replaced whole, atomically)."""
+    try:
+        return max(0, len((run / "metrics.csv").read_text().splitlines()) - 1)
+    except OSError:
+        return 0
 
 
 def _strip(rows):
@@ -51,9 +59,13 @@ def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
     kills = 0
     while kills < KILLS:
         proc = _launch(run)
-        # the first kills land during start-up (before or just after the loggers open), later
-        # ones anywhere in the iterations; a run that finishes first ends the loop early
-        time.sleep(rng.uniform(0.5, 3.0) if kills < 3 else rng.uniform(3.0, 7.0))
+        if kills < 3:  # during start-up: before or just after the loggers open
+            time.sleep(rng.uniform(0.5, 3.0))
+        else:  # inside the iterations: after 0-2 more metrics rows, at a random moment of the next
+            target = _rows(run) + rng.randint(0, 2)
+            while _rows(run) <= target and proc.poll() is None:
+                time.sleep(0.02)
+            time.sleep(rng.uniform(0.0, 0.3))
         if proc.poll() is not None:
             break
         proc.send_signal(signal.SIGKILL)
