@@ -4,7 +4,7 @@ For each case (TCE and BBRL × BMP and ProDMP on dense box pushing, 38 envs × 4
 reference epochs) a worker process builds the run from the checkout's own ``conf/`` and times,
 per iteration, the four parts of :func:`erl.train.train`'s loop:
 
-- ``collect``: contexts → policy → MP → physics (``EpisodeRunner.collect``);
+- ``collect``: contexts → policy → MP → physics (TorchRL's ``Collector`` over ``EpisodicEnv``);
 - ``advantages``: normaliser updates and ``loss.prepare`` (critic values, old log-likelihoods);
 - ``policy``: the policy epochs (trust-region projection, likelihoods, backward, Adam);
 - ``critic``: the critic epochs;
@@ -94,7 +94,10 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
 
     import erl.config  # noqa: F401
     import erl.train as erl_train
-    from erl.execution import EpisodeRunner
+    try:
+        from erl.execution import EpisodeRunner
+    except ImportError:  # erl.train collects through TorchRL's Collector since EpisodeRunner went
+        EpisodeRunner = None
     from erl.optim import make_optimizer, minibatches
 
     root = Path(erl.__file__).resolve().parents[1]
@@ -109,7 +112,17 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
     policy_net, critic_net = policy.module, critic.module
     shared_cov = not policy_net.contextual_cov
     times = env.control_times
-    runner = EpisodeRunner(env, mp, policy)
+    if EpisodeRunner is not None:  # a checkout from before the collector (a --baseline)
+        runner = EpisodeRunner(env, mp, policy)
+    else:
+        from torchrl.collectors import Collector
+
+        from erl.episodic_env import EpisodicEnv, episodes
+        from erl.policy import WeightSampler
+
+        sampler = WeightSampler(policy)
+        batches = iter(Collector(EpisodicEnv(env, mp), sampler, frames_per_batch=parts["num_episodes"], total_frames=-1,
+                                 reset_at_each_iter=True, auto_register_policy_transforms=False))
     popt = make_optimizer(policy, a.policy_lr, a.weight_decay)
     copt = make_optimizer(critic, a.critic_lr, a.weight_decay)
     n = parts["num_episodes"]
@@ -120,11 +133,19 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         env.set_seed(it)
         t = {}
         t0 = time.perf_counter()
-        start = runner.reset()
-        starts = np.stack([_state(env.model, d, spec) for d in env._datas])
-        policy_net.norm.update(start["context"])
-        batch = runner.collect(start)
-        t["collect"] = time.perf_counter() - t0
+        if EpisodeRunner is not None:
+            start = runner.reset()
+            starts = np.stack([_state(env.model, d, spec) for d in env._datas])
+            policy_net.norm.update(start["context"])
+            batch = runner.collect(start)
+            t["collect"] = time.perf_counter() - t0
+        else:  # erl.train's path: TorchRL's Collector over the episodic env
+            sampler.update_norm_next()
+            batch = episodes(next(batches))
+            t["collect"] = time.perf_counter() - t0
+            env.set_seed(it)  # the same start states again, for the bare replay below
+            env.reset()
+            starts = np.stack([_state(env.model, d, spec) for d in env._datas])
         t0 = time.perf_counter()
         critic_net.norm.update(loss_fn.critic_inputs(batch))
         # checkouts before the LossModule losses (a --baseline) take the old call signatures

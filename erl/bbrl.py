@@ -49,7 +49,7 @@ class BBRLLoss(EpisodicLoss):
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
         entropy_coeff: coefficient of an entropy bonus (0 in [1]).
 
-    The batch is the output of :meth:`erl.execution.EpisodeRunner.collect`; :meth:`prepare`
+    The batch is a collected batch in the layout of :func:`erl.episodic_env.episodes`; :meth:`prepare`
     adds ``advantage`` ``[N]``, ``value_target`` ``[N]`` and ``sample_log_prob`` ``[N]``.
     """
 

@@ -3,10 +3,10 @@ MP weight vector and whose one step runs a whole episode.
 
 ``reset()`` gives the contexts and start states (``context``, ``init_pos``, ``init_vel``); ``step``
 with ``action`` = weights ``[N, P]`` turns them into desired trajectories with the MP (boundary
-conditions from the start state, as :class:`erl.execution.EpisodeRunner` does), runs the task's
+conditions from the start state, :func:`erl.execution.boundary_values`), runs the task's
 ``run_episodes`` and returns ``reward`` = the episode return, ``done`` = True, and under
-``("next", "rollout")`` the per-step data TCE needs (rewards, observations, desired positions and
-velocities, dones, success). TorchRL's collectors can then drive it; :func:`episodes` turns a
+``("next", "rollout")`` everything the task's ``run_episodes`` returns: the per-step data TCE needs
+(rewards, observations, desired positions and velocities, dones) and the task's statistics. TorchRL's collectors can then drive it; :func:`episodes` turns a
 collected batch into the flat layout the losses read.
 
 Examples:
@@ -29,8 +29,28 @@ from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
 
 __all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS"]
 
-#: the task outputs carried under ("next", "rollout")
+#: task outputs every rollout carries (the task's others ride along, see :func:`_rollout_spec`)
 ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
+
+
+def _rollout_spec(task, mp) -> Composite:
+    """The spec of everything ``task.run_episodes`` returns, from one probe episode of the MP's
+    zero-weight trajectory (the tasks declare their episodic outputs only in docstrings)."""
+    start = task.reset()
+    zeros = torch.zeros(task.batch_size[0], mp.num_params)
+    traj = mp.trajectory(zeros, task.control_times.to(zeros),
+                         **boundary_values(mp, start["init_pos"].to(zeros), start["init_vel"].to(zeros)))
+    out = task.run_episodes(traj.pos, traj.vel)
+    missing = [k for k in ROLLOUT_KEYS if k not in out.keys()]
+    if missing:
+        raise ValueError(f"{type(task).__name__}.run_episodes does not return {missing}; an episodic env needs {list(ROLLOUT_KEYS)}")
+    specs = {}
+    for key, value in out.items():
+        if value.dtype == torch.bool:
+            specs[key] = Binary(shape=value.shape, dtype=torch.bool, device=task.device)
+        else:
+            specs[key] = Unbounded(shape=value.shape, dtype=value.dtype, device=task.device)
+    return Composite(specs, shape=task.batch_size, device=task.device)
 
 
 class EpisodicEnv(EnvBase):
@@ -47,23 +67,13 @@ class EpisodicEnv(EnvBase):
                              f"{float(task.control_times[-1])} s; set the MP's duration to {task.duration} s")
         super().__init__(device=task.device, batch_size=task.batch_size)
         self.task, self.mp = task, mp
-        n, T, D, O = task.batch_size[0], task.num_steps, task.num_dof, task.obs_dim
+        n, D = task.batch_size[0], task.num_dof
         dev = self.device
         self.observation_spec = Composite(
             context=Unbounded(shape=(n, task.context_dim), device=dev),
             init_pos=Unbounded(shape=(n, D), device=dev),
             init_vel=Unbounded(shape=(n, D), device=dev),
-            rollout=Composite(
-                reward=Unbounded(shape=(n, T), device=dev),
-                observation=Unbounded(shape=(n, T + 1, O), device=dev),
-                done=Binary(shape=(n, T), dtype=torch.bool, device=dev),
-                pos_des=Unbounded(shape=(n, T, D), device=dev),
-                vel_des=Unbounded(shape=(n, T, D), device=dev),
-                episode_return=Unbounded(shape=(n,), device=dev),
-                success=Binary(shape=(n,), dtype=torch.bool, device=dev),
-                unstable=Binary(shape=(n,), dtype=torch.bool, device=dev),
-                shape=(n,), device=dev,
-            ),
+            rollout=_rollout_spec(task, mp),
             shape=(n,), device=dev,
         )
         self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
@@ -101,8 +111,8 @@ class EpisodicEnv(EnvBase):
                                   **boundary_values(self.mp, start["init_pos"].to(weights), start["init_vel"].to(weights)))
         out = self.task.run_episodes(traj.pos, traj.vel)
         n = self.batch_size[0]
-        rollout = TensorDict({k: out[k] for k in ROLLOUT_KEYS}, batch_size=self.batch_size, device=self.device)
-        rollout["observation"] = rollout["observation"].float()
+        rollout = TensorDict({k: out[k] for k in self.observation_spec["rollout"].keys()}, batch_size=self.batch_size,
+                             device=self.device)
         return TensorDict({
             "context": start["context"], "init_pos": start["init_pos"], "init_vel": start["init_vel"],
             "rollout": rollout,

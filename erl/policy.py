@@ -18,13 +18,13 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
 from erl.normalization import RunningNorm
 
-__all__ = ["GaussianWeightPolicy", "make_policy", "weight_actor", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
+__all__ = ["GaussianWeightPolicy", "make_policy", "weight_actor", "WeightSampler", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
 
 CONTEXT_KEY = "context"
 MEAN_KEY = "weight_mean"
@@ -175,3 +175,37 @@ def weight_actor(policy: TensorDictModule):
 
     return ProbabilisticActor(policy, in_keys={"loc": MEAN_KEY, "scale_tril": SCALE_TRIL_KEY}, out_keys=["action"],
                               distribution_class=MultivariateNormal, return_log_prob=False)
+
+
+class WeightSampler(TensorDictModuleBase):
+    """The policy as a collector's actor, drawing ``action = μ + L ε`` with ``ε = randn_like(μ)``
+    (the mean when ``deterministic``). After :meth:`update_norm_next`, its next call first adds
+    the batch's contexts to the policy's context normaliser, as erl.train does once per
+    iteration before sampling (a collector's own calls, e.g. at construction, update nothing).
+    TorchRL's ``ProbabilisticActor`` (:func:`weight_actor`) draws the same distribution with
+    other numbers."""
+
+    def __init__(self, policy: TensorDictModule, deterministic: bool = False):
+        super().__init__()
+        self.policy = policy
+        self.deterministic = deterministic
+        self._update_norm = False
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = [MEAN_KEY, SCALE_TRIL_KEY, "action"]
+
+    def update_norm_next(self) -> None:
+        """Add the contexts of the next call to the normaliser (once)."""
+        self._update_norm = True
+
+    def forward(self, tensordict):
+        if self._update_norm:
+            self._update_norm = False
+            self.policy.module.norm.update(tensordict.get(CONTEXT_KEY))
+        tensordict = self.policy(tensordict)
+        mean, tril = tensordict.get(MEAN_KEY), tensordict.get(SCALE_TRIL_KEY)
+        if self.deterministic:
+            weights = mean
+        else:
+            weights = mean + (tril @ torch.randn_like(mean).unsqueeze(-1)).squeeze(-1)
+        tensordict.set("action", weights)
+        return tensordict

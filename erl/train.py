@@ -32,18 +32,20 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torch import Tensor
+from torchrl.collectors import Collector
 from tqdm import tqdm
 
 import erl.config  # noqa: F401  (registers the structured-config schemas)
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
-from erl.execution import WEIGHTS_KEY, EpisodeRunner, boundary_values
+from erl.episodic_env import EpisodicEnv, episodes
+from erl.execution import WEIGHTS_KEY, boundary_values
 from erl.kinodynamic import velocity_violations
 from erl.loss import loss_total
 from erl.metrics import MetricsLogger, read_metrics
 from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
 from erl.paths import conf_dir
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
+from erl.policy import MEAN_KEY, SCALE_TRIL_KEY, WeightSampler
 from erl.trust_region import TrustRegion
 
 # the losses and MPs load with the trainer, not at a job's first use: a long-lived sweep worker
@@ -148,10 +150,11 @@ def _gradient_step(name: str, loss, optimizer, module, net, max_grad_norm: float
     optimizer.step()
 
 
-def evaluate(runner: EpisodeRunner, seed: int) -> dict[str, float]:
+def evaluate(eval_env: EpisodicEnv, actor, seed: int) -> dict[str, float]:
     """Mean policy on the held-out contexts of the evaluation task (same contexts every call)."""
-    runner.env.set_seed(seed)
-    out = runner.collect(deterministic=True)
+    eval_env.set_seed(seed)
+    with torch.no_grad():
+        out = episodes(eval_env.rollout(1, actor, auto_reset=True))
     metrics = {"eval/success_rate": out["success"].float().mean().item(), "eval/return": out["episode_return"].mean().item()}
     for key in _EPISODE_STATS:
         if key in out.keys():
@@ -181,8 +184,15 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     times = env.control_times.to(device)
     limits = velocity_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
-    runner = EpisodeRunner(env, mp, policy)
-    eval_runner = EpisodeRunner(eval_env, mp, policy) if eval_env is not None else None
+    # episodes through TorchRL's Collector: one step of the episodic env per episode, a reset at
+    # the start of every batch (after the iteration's seed is set), sampled as μ + L·randn
+    sampler = WeightSampler(policy)
+    collector = Collector(EpisodicEnv(env, mp), sampler, frames_per_batch=num_episodes,
+                          total_frames=-1, reset_at_each_iter=True, policy_device=device, env_device=env.device,
+                          auto_register_policy_transforms=False)
+    batches = iter(collector)
+    eval_episodic = EpisodicEnv(eval_env, mp) if eval_env is not None else None
+    eval_actor = WeightSampler(policy, deterministic=True)
 
     # ---------------------------------------------------------------- optimisers
     algo = cfg.algo
@@ -271,9 +281,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         gen = torch.Generator().manual_seed(seed + 1)
 
         # 1. collect: contexts → normaliser → weights w ~ π(·|c) → MP trajectory → task
-        start = runner.reset()
-        policy_net.norm.update(start["context"].to(device))
-        batch = runner.collect(start).to(device)
+        sampler.update_norm_next()
+        batch = episodes(next(batches)).to(device)
         for key in ("reward", "episode_return", "weights"):
             check_finite(f"batch/{key}", batch[key])
         interactions += num_episodes * env.num_steps
@@ -338,8 +347,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             metrics["diag/entropy_bound"] = bound
         metrics["opt/policy_lr"] = policy_opt.param_groups[0]["lr"]
         metrics["opt/critic_lr"] = critic_opt.param_groups[0]["lr"]
-        if eval_runner is not None and ((it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations):
-            metrics.update(evaluate(eval_runner, cfg.seed + EVAL_SEED_OFFSET))
+        if eval_episodic is not None and ((it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations):
+            metrics.update(evaluate(eval_episodic, eval_actor, cfg.seed + EVAL_SEED_OFFSET))
             log.info("iteration %d, %d interactions: train success %.3f return %.3g | eval success %.3f return %.3g",
                      it, interactions, metrics["train/success_rate"], metrics["train/return"],
                      metrics["eval/success_rate"], metrics["eval/return"])
@@ -365,6 +374,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 lg.flush()
             checkpoint(it + 1)
     bar.close()
+    collector.shutdown()
     for lg in loggers:
         lg.shutdown()
     log.info("done: %s (%d interactions, %.0f s)", run_dir, interactions, wall_offset + time.perf_counter() - t_start)

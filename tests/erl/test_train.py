@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 
 import erl.config  # noqa: F401
 from erl.checkpoint import load_checkpoint
-from erl.execution import EpisodeRunner
+from erl.episodic_env import EpisodicEnv
 from erl.metrics import read_metrics
 from erl.optim import NonFiniteError
 from erl.train import train
@@ -56,22 +56,22 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
     train(_cfg(*overrides), full)
 
     calls = {"n": 0}
-    original = EpisodeRunner.collect
+    original = EpisodicEnv._step
 
-    def dying_collect(self, *args, **kwargs):
-        if not kwargs.get("deterministic"):
+    def dying_step(self, tensordict):
+        if self.batch_size[0] == 64:  # the training batch (16 envs x 4), not the 8 evaluation episodes
             calls["n"] += 1
             if calls["n"] == 6:  # killed during iteration 5, after the checkpoint of iteration 3
                 raise KeyboardInterrupt
-        return original(self, *args, **kwargs)
+        return original(self, tensordict)
 
-    monkeypatch.setattr(EpisodeRunner, "collect", dying_collect)
+    monkeypatch.setattr(EpisodicEnv, "_step", dying_step)
     with pytest.raises(KeyboardInterrupt):
         train(_cfg(*overrides), broken)
     assert load_checkpoint(broken)["iteration"] == 3
     rows_before = read_metrics(broken / "metrics.csv")
     assert len(rows_before) == 4  # row 3 was written after the checkpoint: it is dropped and recomputed
-    monkeypatch.setattr(EpisodeRunner, "collect", original)
+    monkeypatch.setattr(EpisodicEnv, "_step", original)
     train(_cfg(*overrides), broken)  # same command: resumes automatically from the checkpoint
 
     a, b = read_metrics(full / "metrics.csv"), read_metrics(broken / "metrics.csv")
