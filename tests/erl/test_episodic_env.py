@@ -83,3 +83,16 @@ def test_step_without_reset_is_named():
     env.step(td.set("action", torch.zeros(2, mp.num_params)))
     with pytest.raises(RuntimeError, match="needs reset\\(\\) first"):
         env.step(td.set("action", torch.zeros(2, mp.num_params)))
+
+
+@pytest.mark.parametrize("contextual", [False, True])
+def test_a_context_free_covariance_stays_one_factor_through_the_collector(contextual):
+    task = ViaPointEnv(batch_size=[6], seed=0)
+    mp = _mp("bmp", task)
+    policy = make_policy(task.context_dim, mp.num_params, hidden=(8,), contextual_cov=contextual)
+    collector = Collector(EpisodicEnv(task, mp), weight_actor(policy), frames_per_batch=6, total_frames=6,
+                          auto_register_policy_transforms=False)
+    batch = episodes(next(iter(collector)))
+    collector.shutdown()
+    tril = batch["weight_scale_tril"]
+    assert (tril.stride(0) == 0) == (not contextual)  # the losses' shared path needs the stride-0 view
