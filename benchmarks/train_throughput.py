@@ -120,9 +120,10 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         from erl.episodic_env import EpisodicEnv, episodes
         from erl.policy import WeightSampler
 
-        sampler = WeightSampler(policy)
-        batches = iter(Collector(EpisodicEnv(env, mp), sampler, frames_per_batch=parts["num_episodes"], total_frames=-1,
-                                 reset_at_each_iter=True, auto_register_policy_transforms=False))
+        sampler = WeightSampler(policy)  # as erl.train: the k-th reset draws iteration k's contexts
+        batches = iter(Collector(EpisodicEnv(env, mp, reset_seed=lambda k: k), sampler,
+                                 frames_per_batch=parts["num_episodes"], total_frames=-1,
+                                 auto_register_policy_transforms=False))
     popt = make_optimizer(policy, a.policy_lr, a.weight_decay)
     copt = make_optimizer(critic, a.critic_lr, a.weight_decay)
     n = parts["num_episodes"]
@@ -146,6 +147,8 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
             env.set_seed(it)  # the same start states again, for the bare replay below
             env.reset()
             starts = np.stack([_state(env.model, d, spec) for d in env._datas])
+            env.set_seed(it + 1)  # and back to the state of the collector's reset for the next batch
+            env.reset()
         t0 = time.perf_counter()
         critic_net.norm.update(loss_fn.critic_inputs(batch))
         # checkouts before the LossModule losses (a --baseline) take the old call signatures

@@ -19,6 +19,8 @@ Examples:
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
@@ -59,9 +61,12 @@ class EpisodicEnv(EnvBase):
     Args:
         task: e.g. :class:`tasks.via_point.ViaPointEnv` or :class:`tasks.box_pushing.BoxPushingEnv`.
         mp: the movement primitive the weights parameterise; its duration must match the task's.
+        reset_seed: ``k -> seed``: the task is seeded with ``reset_seed(k)`` before its ``k``-th
+            reset (k = 0, 1, ...), so that a collector's own resets draw reproducible contexts
+            (erl.train: the seed of iteration ``start + k``); None leaves the task's stream alone.
     """
 
-    def __init__(self, task, mp):
+    def __init__(self, task, mp, reset_seed: Callable[[int], int] | None = None):
         if abs(float(task.control_times[-1]) - (mp.t0 + mp.duration)) > 1e-6:
             raise ValueError(f"the MP lasts {mp.duration} s from t0={mp.t0} but the task's control times end at "
                              f"{float(task.control_times[-1])} s; set the MP's duration to {task.duration} s")
@@ -79,6 +84,7 @@ class EpisodicEnv(EnvBase):
         self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)
         self._start: TensorDictBase | None = None
+        self.reset_seed, self._resets = reset_seed, 0
 
     @property
     def control_times(self) -> torch.Tensor:
@@ -92,6 +98,9 @@ class EpisodicEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # every episode ends at its one step, so a reset is always of the whole batch
+        if self.reset_seed is not None:
+            self.task.set_seed(int(self.reset_seed(self._resets)))
+            self._resets += 1
         start = self.task.reset()
         self._start = start
         n = self.batch_size[0]

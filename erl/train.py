@@ -184,13 +184,6 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     times = env.control_times.to(device)
     limits = velocity_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
-    # episodes through TorchRL's Collector: one step of the episodic env per episode, a reset at
-    # the start of every batch (after the iteration's seed is set), sampled as μ + L·randn
-    sampler = WeightSampler(policy)
-    collector = Collector(EpisodicEnv(env, mp), sampler, frames_per_batch=num_episodes,
-                          total_frames=-1, reset_at_each_iter=True, policy_device=device, env_device=env.device,
-                          auto_register_policy_transforms=False)
-    batches = iter(collector)
     eval_episodic = EpisodicEnv(eval_env, mp) if eval_env is not None else None
     eval_actor = WeightSampler(policy, deterministic=True)
 
@@ -266,6 +259,16 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             "critic_sched": critic_sched.state_dict(),
         })
 
+    # ---------------------------------------------------------------- collector
+    # episodes through TorchRL's Collector: one step of the episodic env per episode, sampled as
+    # μ + L·randn; the k-th reset (the collector's first, then its reset after each batch's done)
+    # draws the contexts of iteration start_iter + k from that iteration's seed
+    sampler = WeightSampler(policy)
+    episodic = EpisodicEnv(env, mp, reset_seed=lambda k: iteration_seed(cfg.seed, start_iter + k))
+    collector = Collector(episodic, sampler, frames_per_batch=num_episodes, total_frames=-1, policy_device=device,
+                          env_device=env.device, auto_register_policy_transforms=False)
+    batches = iter(collector)
+
     # ---------------------------------------------------------------- loop
     metrics: dict[str, float] = {}
     if start_iter >= cfg.iterations:
@@ -276,8 +279,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     for it in bar:
         t_iter = time.perf_counter()
         seed = iteration_seed(cfg.seed, it)
-        torch.manual_seed(seed)
-        env.set_seed(seed)
+        torch.manual_seed(seed)  # the task's seed for this iteration is set by its reset (above)
         gen = torch.Generator().manual_seed(seed + 1)
 
         # 1. collect: contexts → normaliser → weights w ~ π(·|c) → MP trajectory → task
