@@ -101,12 +101,13 @@ def build(cfg: DictConfig) -> dict:
         target_entropy=cfg.algo.target_entropy,
         total_steps=cfg.iterations,
     )
-    max_vel = velocity_limits(cfg, env)
     params = inspect.signature(loss_cls).parameters
     task_parts = {k: v for k, v in (("mp", mp), ("times", env.control_times)) if k in params}
+    # .get: a config from a checkpoint of an earlier version has no kinodynamic keys
+    kinodynamic = cfg.algo.get("kinodynamic", "none")
     loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
-                          kinodynamic=cfg.algo.kinodynamic, kinodynamic_coeff=cfg.algo.kinodynamic_coeff,
-                          max_vel=None if cfg.algo.kinodynamic == "none" else max_vel)
+                          kinodynamic=kinodynamic, kinodynamic_coeff=cfg.algo.get("kinodynamic_coeff", 1.0),
+                          max_vel=None if kinodynamic == "none" else velocity_limits(cfg, env))
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,
                 trust_region=trust_region, num_episodes=num_episodes)
 

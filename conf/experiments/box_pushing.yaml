@@ -17,6 +17,7 @@ skip_train: false         # only plot an existing sweep under sweep_dir
 profiles_only: false      # only the velocity profiles (no sweep)
 sweep_dir: null           # default: <output dir>/sweep
 results_dir: null         # figures and tables; default: the Hydra output dir
+finished_only: false      # plot only runs that reached `iterations` (an interim look at a running sweep)
 success_column: train/success_rate   # or eval/success_rate (every eval_every iterations)
 return_column: train/return
 # velocity profile

@@ -41,7 +41,7 @@ import torch
 from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
 from erl.paths import conf_dir
 
-__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "learning_curves", "curve_rows",
+__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "learning_curves", "curve_rows",
            "success_table", "plot_curves", "velocity_profiles", "save_profiles", "load_profiles", "make_train_mp", "main"]
 
 NAME = "box_pushing"
@@ -98,6 +98,18 @@ def find_runs(sweep_dir: Path, mps, algos) -> dict[tuple[str, str], dict[int, Pa
                     seed = int(run_dir.name.split("_")[-1])
                     runs.setdefault((algo, mp), {})[seed] = run_dir
     return runs
+
+
+def finished_runs(runs: dict, iterations: int) -> dict:
+    """Only the runs whose ``metrics.csv`` holds all ``iterations`` rows (groups without one drop out)."""
+    from erl.metrics import read_metrics
+
+    out = {}
+    for key, seeds in runs.items():
+        done = {seed: d for seed, d in seeds.items() if len(read_metrics(d / "metrics.csv")) >= iterations}
+        if done:
+            out[key] = done
+    return out
 
 
 def learning_curves(runs, column: str, x_column: str = "train/interactions") -> dict:
@@ -368,6 +380,9 @@ def run(cfg, out_dir) -> dict:
         else:
             check_trainer()
         runs = find_runs(sweep_dir, s["mps"], s["algos"])
+        if s.get("finished_only", False):  # an interim look at a sweep still running
+            runs = finished_runs(runs, int(s["iterations"]))
+            results["finished_only"] = True
         if not runs:
             raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
         columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))

@@ -114,3 +114,9 @@ def test_command_line_keys_beat_the_sizes_own(monkeypatch):
     s = settings(cfg)
     assert s["results_dir"] == "/tmp/mine"  # given on the command line
     assert s["sweep_dir"] == "docs/results/box_pushing_medium/runs"  # not given: the size's
+
+
+def test_finished_only_keeps_the_runs_that_reached_the_budget(sweep, tmp_path):
+    out = box_pushing.run(_settings(sweep, tmp_path / "out", finished_only=True), tmp_path)
+    assert out["bbrl_prodmp"]["seeds"] == [0] and out["bbrl_prodmp"]["short_seeds"] == {}
+    assert out["tce_bmp"]["seeds"] == [0, 1, 2]
