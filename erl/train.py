@@ -211,10 +211,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             )
         trained_for = ckpt["config"].get("iterations")
         if trained_for != cfg.iterations and not cfg.extend:
+            grow = (f"Pass extend=true to continue that run to {cfg.iterations} iterations, "
+                    if cfg.iterations > ckpt["iteration"] else "Pass ")
             raise ValueError(
                 f"{run_dir} holds a run of iterations={trained_for} ({ckpt['iteration']} trained); this command asks "
-                f"for iterations={cfg.iterations}. Pass extend=true to continue that run to {cfg.iterations} iterations, "
-                "resume=false to start over there, or another name=..."
+                f"for iterations={cfg.iterations}. {grow}resume=false to start over there, or another name=..."
             )
         if cfg.iterations < ckpt["iteration"]:
             raise ValueError(f"extend=true needs iterations >= the {ckpt['iteration']} already trained in {run_dir}, "
