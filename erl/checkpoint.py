@@ -133,14 +133,26 @@ def clean_stale_files(run_dir: str | Path) -> list[Path]:
     return removed
 
 
+#: keys added to the config after checkpoints were written, with the value that behaves as
+#: before: a checkpoint without the key resumes under a config that has it at this value
+ADDED_KEYS: dict[str, Any] = {
+    "algo.kinodynamic": "none",
+    "algo.kinodynamic_coeff": 1.0,
+    "algo.max_vel": None,
+}
+
+
 def config_diff(old: dict, new: dict, prefix: str = "", ignore: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
-    """Dotted keys whose values differ between two config dicts (``ignore`` only at top level)."""
+    """Dotted keys whose values differ between two config dicts (``ignore`` only at top level;
+    a key of :data:`ADDED_KEYS` missing from ``old`` matches its behave-as-before value)."""
     out = []
     for key in sorted(set(old) | set(new)):
         if not prefix and key in ignore:
             continue
-        a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
         name = f"{prefix}{key}"
+        a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
+        if a == "<missing>" and name in ADDED_KEYS and b == ADDED_KEYS[name]:
+            continue
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_diff(a, b, name + ".", ignore)
         elif a != b:

@@ -150,3 +150,14 @@ def test_a_run_whose_checkpoint_went_missing_is_not_wiped(tmp_path):
         train(_cfg("checkpoint_every=1"), tmp_path)
     assert len(read_metrics(tmp_path / "metrics.csv")) == 2  # kept
     train(_cfg("checkpoint_every=1", "resume=false"), tmp_path)  # starting over is explicit
+
+
+def test_a_checkpoint_from_before_an_added_key_resumes_when_the_key_has_its_old_behaviour():
+    from erl.checkpoint import config_diff
+
+    old = {"seed": 0, "algo": {"name": "tce", "policy_lr": 3e-4}}
+    new = {"seed": 0, "algo": {"name": "tce", "policy_lr": 3e-4, "kinodynamic": "none", "kinodynamic_coeff": 1.0,
+                               "max_vel": None}}
+    assert config_diff(old, new) == []
+    new["algo"]["kinodynamic"] = "penalty"  # a different behaviour is a different run
+    assert config_diff(old, new) == ["algo.kinodynamic: '<missing>' -> 'penalty'"]
