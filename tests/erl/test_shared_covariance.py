@@ -19,21 +19,13 @@ from erl.policy import make_policy
 from erl.tce import TCELoss
 from erl.trust_region import TrustRegion
 from erl.value import make_value_net
-from mp.bmp import BMP
 from mp.distribution import TrajectoryDistribution
-from mp.prodmp import ProDMP
+from test_tce import _mp  # the same MPs, on the same D, T and DT
 
 torch.set_num_threads(1)
 F64 = torch.float64
 N, C, D, T, O = 6, 3, 2, 30, 5
 DT = 0.02
-
-
-def _mp(kind):
-    if kind == "bmp":
-        return BMP(num_dof=D, num_basis=7, degree=3, duration=T * DT, start="pos+vel", end="vel")
-    return ProDMP(num_dof=D, num_basis=4, duration=T * DT, alpha=10.0, relative_goal=True, weights_scale=0.3,
-                  goal_scale=0.3, auto_scale_basis=True)
 
 
 class _Materialised(nn.Module):
