@@ -28,6 +28,9 @@ algo:
   clip_eps: 0.2
   entropy_schedule: linear
   target_entropy: 0.0
+  kinodynamic: none
+  kinodynamic_coeff: 1.0
+  max_vel: null
   policy:
     _target_: erl.policy.make_policy
     hidden:
