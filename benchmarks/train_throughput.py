@@ -141,7 +141,8 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
             batch = runner.collect(start)
             t["collect"] = time.perf_counter() - t0
         else:  # erl.train's path: TorchRL's Collector over the episodic env
-            sampler.update_norm_next()
+            if hasattr(sampler, "update_norm_next"):  # a checkout from before erl.collection
+                sampler.update_norm_next()
             batch = episodes(next(batches))
             t["collect"] = time.perf_counter() - t0
             env.set_seed(it)  # the same start states again, for the bare replay below

@@ -9,6 +9,7 @@ defaults:
   - algo: tce
   - task: box_pushing_dense
   - logger: [csv]
+  - collector: local
   - budget: small
   - optional specialize: ${algo}_${task}
   - _self_
@@ -41,9 +42,12 @@ hydra:
       task: box_pushing_dense, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
       logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small
+      collector: local, multiprocess, ray
 
       logger takes a list for several (logger=[rerun,mcap]); metrics.csv is always written.
       Live views: logger.rerun.spawn=true, or logger.rerun.stream=rerun+http://HOST:9876/proxy.
+      collector=multiprocess (or ray) splits each batch's episodes over collector.workers workers,
+      with the same results as local.
       A sweep: -m mp=bmp,prodmp seed=0,1 runs one job after another; add hydra/launcher=local
       for 2 at once (joblib) or hydra/launcher=slurm for a cluster.
 

@@ -32,8 +32,9 @@ CHECKPOINT_KEYS = ("iteration", "interactions", "wall_time", "config", "policy",
                    "policy_opt", "critic_opt", "policy_sched", "critic_sched")
 
 # keys that may differ between a run and its resumption (``iterations`` only with ``extend=true``,
-# checked by erl.train)
-RESUME_FREE_KEYS = ("resume", "extend", "iterations", "progress", "logger", "num_threads", "eval_every", "checkpoint_every")
+# checked by erl.train); a checkpoint from before a key existed resumes too
+RESUME_FREE_KEYS = ("resume", "extend", "iterations", "progress", "logger", "num_threads", "eval_every", "checkpoint_every",
+                    "collector")  # the collector draws the same batches in one process or many
 
 _PLAIN_LEAVES = (torch.Tensor, bool, int, float, str, bytes, type(None), torch.dtype, torch.device, torch.Size)
 

@@ -13,6 +13,7 @@ Layout::
     conf/algo/{bbrl,tce}.yaml               -> BBRLConfig, TCEConfig
     conf/task/{via_point,box_pushing_*}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig
     conf/logger/{none,csv,rerun,mcap}.yaml  -> LoggersConfig (several at once: logger=[csv,rerun])
+    conf/collector/{local,multiprocess,ray}.yaml -> CollectorConfig (erl.collection)
     conf/budget/{small,full}.yaml           small default job (~1 min) | reference batch sizes (_global_)
     conf/specialize/<algo>_<task>.yaml      optional per-(algo, task) overrides (sparse rewards)
     conf/hydra/launcher/{local,slurm}.yaml  joblib / submitit_slurm launchers
@@ -47,6 +48,7 @@ __all__ = [
     "RerunLoggerConfig",
     "McapLoggerConfig",
     "LoggersConfig",
+    "CollectorConfig",
     "Config",
     "register_configs",
     "validate",
@@ -325,6 +327,23 @@ class LoggersConfig:
     wandb: Optional[WandbLoggerConfig] = None
 
 
+# ---------------------------------------------------------------------- collector
+@dataclass
+class CollectorConfig:
+    """How the episodes of an iteration are collected (:func:`erl.collection.make_collector`): in
+    this process, split over ``workers`` processes, or over ``workers`` Ray actors. Every kind
+    collects the same batches for the same seed."""
+
+    #: local (TorchRL's Collector) | multiprocess (MultiSyncCollector) | ray (RayCollector)
+    kind: str = "local"
+    #: processes or Ray actors, each running a shard of the batch's episodes
+    workers: int = 2
+    #: torch and physics threads in each worker
+    threads_per_worker: int = 1
+    #: ray: address of an existing cluster ("auto", "ray://host:10001"); null starts a local one
+    address: Optional[str] = None
+
+
 # ---------------------------------------------------------------------- top level
 @dataclass
 class Config:
@@ -334,6 +353,7 @@ class Config:
     algo: Any = MISSING
     task: Any = MISSING
     logger: LoggersConfig = field(default_factory=LoggersConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     #: name of the experiment: runs go to logs/<name>/<algo>_<mp>_<task>/seed_<seed>
     name: str = "default"
     seed: int = 0
@@ -424,6 +444,9 @@ RANGES: dict[str, tuple[str, Any]] = {
     "task.num_via": (">= 1", lambda v: v >= 1),
     "task.num_threads": ("null or >= 1", lambda v: v is None or v >= 1),
     "mp.duration": ("null or a finite number > 0 (s)", lambda v: v is None or (_finite(v) and v > 0)),
+    "collector.kind": ("local, multiprocess or ray", lambda v: v in ("local", "multiprocess", "ray")),
+    "collector.workers": (">= 1", lambda v: v >= 1),
+    "collector.threads_per_worker": (">= 1", lambda v: v >= 1),
 }
 
 
@@ -455,6 +478,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="schema/algo", name="tce", node=TCEConfig)
     cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
     cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
+    cs.store(group="schema/collector", name="base", node=CollectorConfig)
     return cs
 
 

@@ -6,8 +6,14 @@ with ``action`` = weights ``[N, P]`` turns them into desired trajectories with t
 conditions from the start state, :func:`erl.execution.boundary_values`), runs the task's
 ``run_episodes`` and returns ``reward`` = the episode return, ``done`` = True, and under
 ``("next", "rollout")`` everything the task's ``run_episodes`` returns: the per-step data TCE needs
-(rewards, observations, desired positions and velocities, dones) and the task's statistics. TorchRL's collectors can then drive it; :func:`episodes` turns a
-collected batch into the flat layout the losses read.
+(rewards, observations, desired positions and velocities, dones) and the task's statistics. TorchRL's
+collectors can then drive it; :func:`episodes` turns a collected batch into the flat layout the losses read.
+
+Every observation also carries ``"sampling"``: what a policy needs to draw this batch's weights the
+same way however its episodes are split over processes (a task built with ``shard=``, see
+:mod:`tasks.sharding`): each episode's index in the whole batch, the batch's size and seed, the
+reset's number, and the mean and variance of the whole batch's contexts
+(:class:`erl.policy.WeightSampler` reads them).
 
 Examples:
     >>> from torchrl.collectors import Collector
@@ -27,9 +33,9 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from erl.execution import WEIGHTS_KEY, boundary_values
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
+from erl.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
 
-__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS"]
+__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY"]
 
 #: task outputs every rollout carries (the task's others ride along, see :func:`_rollout_spec`)
 ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
@@ -79,6 +85,14 @@ class EpisodicEnv(EnvBase):
             init_pos=Unbounded(shape=(n, D), device=dev),
             init_vel=Unbounded(shape=(n, D), device=dev),
             rollout=_rollout_spec(task, mp),
+            **{SAMPLING_KEY: Composite(
+                episode_index=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
+                episodes=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
+                seed=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
+                reset_index=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
+                context_mean=Unbounded(shape=(n, task.context_dim), device=dev),
+                context_var=Unbounded(shape=(n, task.context_dim), device=dev),
+                shape=(n,), device=dev)},
             shape=(n,), device=dev,
         )
         self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
@@ -98,17 +112,43 @@ class EpisodicEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # every episode ends at its one step, so a reset is always of the whole batch
+        seed = -1
         if self.reset_seed is not None:
-            self.task.set_seed(int(self.reset_seed(self._resets)))
-            self._resets += 1
+            seed = int(self.reset_seed(self._resets))
+            self.task.set_seed(seed)
+        self._resets += 1
         start = self.task.reset()
         self._start = start
+        self._sampling = self._sampling_of(seed)
         n = self.batch_size[0]
         return TensorDict({
             "context": start["context"], "init_pos": start["init_pos"], "init_vel": start["init_vel"],
-            "rollout": self._zero_rollout(),
+            "rollout": self._zero_rollout(), SAMPLING_KEY: self._sampling,
             "done": torch.zeros(n, 1, dtype=torch.bool, device=self.device),
             "terminated": torch.zeros(n, 1, dtype=torch.bool, device=self.device),
+        }, batch_size=self.batch_size, device=self.device)
+
+    def _sampling_of(self, seed: int) -> TensorDict:
+        """This reset's ``"sampling"`` entry; the context moments are those of the whole batch
+        (``task.batch_contexts``), as :meth:`erl.normalization.RunningNorm.update` computes them."""
+        n, task = self.batch_size[0], self.task
+        offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
+        contexts = getattr(task, "batch_contexts", None) if total != n else None
+        if contexts is None:
+            contexts = self._start["context"]
+        contexts = contexts.reshape(total, -1).float()
+
+        def rows(x):  # one value for every episode of this shard (a view, no copies)
+            return x.expand(n, *x.shape[1:]) if x.ndim and x.shape[0] == 1 else x
+
+        full = dict(dtype=torch.int64, device=self.device)
+        return TensorDict({
+            "episode_index": torch.arange(offset, offset + n, **full),
+            "episodes": rows(torch.full((1,), total, **full)),
+            "seed": rows(torch.full((1,), seed, **full)),
+            "reset_index": rows(torch.full((1,), self._resets, **full)),
+            "context_mean": rows(contexts.mean(0, keepdim=True)),
+            "context_var": rows(contexts.var(0, unbiased=False, keepdim=True)),
         }, batch_size=self.batch_size, device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -124,7 +164,7 @@ class EpisodicEnv(EnvBase):
                              device=self.device)
         return TensorDict({
             "context": start["context"], "init_pos": start["init_pos"], "init_vel": start["init_vel"],
-            "rollout": rollout,
+            "rollout": rollout, SAMPLING_KEY: self._sampling,
             "reward": out["episode_return"].reshape(n, 1).float(),
             "done": torch.ones(n, 1, dtype=torch.bool, device=self.device),
             "terminated": torch.ones(n, 1, dtype=torch.bool, device=self.device),
@@ -135,11 +175,14 @@ def episodes(data: TensorDictBase) -> TensorDict:
     """A collected batch (``[N]`` or ``[N, 1]``, one step per episode) in the losses' flat layout:
     the rollout's keys plus ``context``, ``init_pos``, ``init_vel``, the behaviour policy's
     ``weight_mean`` / ``weight_scale_tril`` and ``weights`` (the action)."""
-    if data.ndim == 2:
+    if data.ndim >= 2:  # [N, 1], or [workers, N / workers, 1] from a RayCollector
         if data.shape[-1] != 1:
             raise ValueError(f"episodes() expects one step per episode, got a batch of shape {list(data.shape)}; "
                              "use frames_per_batch = the number of envs")
-        data = data[..., 0]
+        data = data[..., 0].reshape(-1)
+    index = data.get((SAMPLING_KEY, "episode_index"), None)
+    if index is not None and data.shape[0] > 1 and not bool((index[1:] > index[:-1]).all()):
+        data = data[index.argsort()]  # collectors over shards may return them in any order
     flat = data.get(("next", "rollout")).clone()
     for key in ("context", "init_pos", "init_vel", MEAN_KEY):
         flat.set(key, data.get(key))

@@ -46,10 +46,16 @@ class RunningNorm(nn.Module):
         if not self.enabled:
             return
         x = x.reshape(-1, x.shape[-1]).to(self.mean)
-        n = x.shape[0]
-        if n == 0:
+        if x.shape[0]:
+            self.merge(x.mean(0), x.var(0, unbiased=False), x.shape[0])
+
+    @torch.no_grad()
+    def merge(self, b_mean: Tensor, b_var: Tensor, n: int) -> None:
+        """Merge a batch of ``n`` samples given by its mean and (biased) variance ``[F]``: the
+        same update as :meth:`update` of that batch, for a batch this process holds only part of."""
+        if not self.enabled or n == 0:
             return
-        b_mean, b_var = x.mean(0), x.var(0, unbiased=False)
+        b_mean, b_var = b_mean.to(self.mean), b_var.to(self.mean)
         total = self.count + n
         delta = b_mean - self.mean
         frac = float(n / total)

@@ -27,6 +27,7 @@ from erl.normalization import RunningNorm
 __all__ = ["GaussianWeightPolicy", "make_policy", "weight_actor", "WeightSampler", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
 
 CONTEXT_KEY = "context"
+SAMPLING_KEY = "sampling"  # erl.episodic_env.SAMPLING_KEY: how to draw a batch split over processes
 MEAN_KEY = "weight_mean"
 SCALE_TRIL_KEY = "weight_scale_tril"
 
@@ -178,34 +179,65 @@ def weight_actor(policy: TensorDictModule):
 
 
 class WeightSampler(TensorDictModuleBase):
-    """The policy as a collector's actor, drawing ``action = μ + L ε`` with ``ε = randn_like(μ)``
-    (the mean when ``deterministic``). After :meth:`update_norm_next`, its next call first adds
-    the batch's contexts to the policy's context normaliser, as erl.train does once per
-    iteration before sampling (a collector's own calls, e.g. at construction, update nothing).
-    TorchRL's ``ProbabilisticActor`` (:func:`weight_actor`) draws the same distribution with
-    other numbers."""
+    """The policy as a collector's actor, drawing ``action = μ + L ε`` (the mean when ``deterministic``).
 
-    def __init__(self, policy: TensorDictModule, deterministic: bool = False):
+    On :class:`erl.episodic_env.EpisodicEnv`'s observations, which carry ``"sampling"``, a batch is
+    drawn the same way however its episodes are split over processes, as one process draws it:
+
+    * ``ε`` is row ``episode_index`` of ``randn(episodes, P)`` from a generator seeded with the
+      batch's seed (erl.train: the iteration seed; the numbers ``torch.manual_seed(seed)`` followed
+      by ``randn_like`` of the whole batch's mean would give);
+    * with ``update_norm``, the first call on a reset adds the whole batch's contexts to the policy's
+      context normaliser (from the moments in ``"sampling"``) before the mean is computed, as
+      erl.train does once per iteration. :meth:`observe` does the same from a collected batch, for
+      the trainer's copy of a policy that sampled in other processes; each reset is merged once.
+
+    Without ``"sampling"`` (or a seed of -1), ``ε = randn_like(μ)`` from torch's global generator.
+    TorchRL's ``ProbabilisticActor`` (:func:`weight_actor`) draws the same distribution with other numbers.
+    """
+
+    def __init__(self, policy: TensorDictModule, deterministic: bool = False, update_norm: bool | None = None):
         super().__init__()
         self.policy = policy
         self.deterministic = deterministic
-        self._update_norm = False
+        self.update_norm = not deterministic if update_norm is None else update_norm
+        # the last reset whose contexts are in the normaliser: a buffer, so that it travels with the
+        # normaliser's statistics to the copies a collector's workers sample with
+        self.register_buffer("merged_reset", torch.zeros((), dtype=torch.int64))
         self.in_keys = list(policy.in_keys)
         self.out_keys = [MEAN_KEY, SCALE_TRIL_KEY, "action"]
 
-    def update_norm_next(self) -> None:
-        """Add the contexts of the next call to the normaliser (once)."""
-        self._update_norm = True
+    def observe(self, tensordict) -> None:
+        """Merge the contexts of the reset ``tensordict`` comes from into the normaliser (once per reset)."""
+        sampling = tensordict.get(SAMPLING_KEY, None)
+        if not self.update_norm or sampling is None:
+            return
+        reset = int(sampling.get("reset_index").reshape(-1)[0])
+        if reset > int(self.merged_reset):
+            self.merged_reset.fill_(reset)
+            first = sampling[(0,) * sampling.ndim]
+            self.policy.module.norm.merge(first.get("context_mean"), first.get("context_var"), int(first.get("episodes")))
 
     def forward(self, tensordict):
-        if self._update_norm:
-            self._update_norm = False
-            self.policy.module.norm.update(tensordict.get(CONTEXT_KEY))
+        self.observe(tensordict)
         tensordict = self.policy(tensordict)
         mean, tril = tensordict.get(MEAN_KEY), tensordict.get(SCALE_TRIL_KEY)
         if self.deterministic:
             weights = mean
         else:
-            weights = mean + (tril @ torch.randn_like(mean).unsqueeze(-1)).squeeze(-1)
+            weights = mean + (tril @ self._noise(tensordict, mean).unsqueeze(-1)).squeeze(-1)
         tensordict.set("action", weights)
         return tensordict
+
+    @staticmethod
+    def _noise(tensordict, mean: Tensor) -> Tensor:
+        sampling = tensordict.get(SAMPLING_KEY, None)
+        if sampling is None:
+            return torch.randn_like(mean)
+        seed = int(sampling.get("seed").reshape(-1)[0])
+        if seed < 0:
+            return torch.randn_like(mean)
+        total = int(sampling.get("episodes").reshape(-1)[0])
+        gen = torch.Generator().manual_seed(seed)
+        eps = torch.randn(total, mean.shape[-1], generator=gen, dtype=mean.dtype)
+        return eps[sampling.get("episode_index").reshape(-1).cpu()].reshape(mean.shape).to(mean.device)

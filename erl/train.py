@@ -32,10 +32,10 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torch import Tensor
-from torchrl.collectors import Collector
 from tqdm import tqdm
 
 import erl.config  # noqa: F401  (registers the structured-config schemas)
+from erl.collection import CollectorError, IterationSeeds, ShardFactory, iteration_seed, make_collector, shard_sizes, sync_weights
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
 from erl.episodic_env import EpisodicEnv, episodes
@@ -60,11 +60,6 @@ log = logging.getLogger(__name__)
 
 EVAL_SEED_OFFSET = 1_000_003
 _EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel", "energy", "jerk")
-
-
-def iteration_seed(seed: int, iteration: int) -> int:
-    """Seed of one iteration: a resumed run draws exactly what an uninterrupted one does."""
-    return (int(seed) * 1_000_003 + int(iteration) * 7919 + 17) % (2**31 - 1)
 
 
 def velocity_limits(cfg: DictConfig, env) -> list[float] | None:
@@ -262,13 +257,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         })
 
     # ---------------------------------------------------------------- collector
-    # episodes through TorchRL's Collector: one step of the episodic env per episode, sampled as
-    # μ + L·randn; the k-th reset (the collector's first, then its reset after each batch's done)
-    # draws the contexts of iteration start_iter + k from that iteration's seed
+    # episodes through a TorchRL collector (erl.collection): one step of the episodic env per
+    # episode, sampled as μ + L·ε; the k-th reset (the collector's first, then its reset after each
+    # batch's done) draws the contexts and noise of iteration start_iter + k from that iteration's seed
     sampler = WeightSampler(policy)
-    episodic = EpisodicEnv(env, mp, reset_seed=lambda k: iteration_seed(cfg.seed, start_iter + k))
-    collector = Collector(episodic, sampler, frames_per_batch=num_episodes, total_frames=-1, policy_device=device,
-                          env_device=env.device, auto_register_policy_transforms=False)
+    collector = _make_collector(cfg, env, mp, sampler, device, IterationSeeds(cfg.seed, start_iter))
     batches = iter(collector)
 
     # ---------------------------------------------------------------- loop
@@ -285,8 +278,23 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         gen = torch.Generator().manual_seed(seed + 1)
 
         # 1. collect: contexts → normaliser → weights w ~ π(·|c) → MP trajectory → task
-        sampler.update_norm_next()
-        batch = episodes(next(batches)).to(device)
+        sync_weights(collector, sampler)  # workers sample with this iteration's policy
+        try:
+            data = next(batches)
+        except Exception as err:
+            if cfg.collector.kind == "local":
+                raise
+            for lg in loggers:
+                lg.flush()
+            if it > start_iter:
+                checkpoint(it)  # every finished iteration is kept; the same command resumes
+            collector.shutdown()
+            raise CollectorError(
+                f"collector={cfg.collector.kind} failed while collecting iteration {it} of {run_dir} "
+                f"({type(err).__name__}: {err}); the {it} finished iterations are checkpointed: rerun the "
+                "same command to resume") from err
+        sampler.observe(data)  # the normaliser update the workers made on their copies
+        batch = episodes(data).to(device)
         for key in ("reward", "episode_return", "weights"):
             check_finite(f"batch/{key}", batch[key])
         interactions += num_episodes * env.num_steps
@@ -383,6 +391,23 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         lg.shutdown()
     log.info("done: %s (%d interactions, %.0f s)", run_dir, interactions, wall_offset + time.perf_counter() - t_start)
     return metrics
+
+
+def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, reset_seed: IterationSeeds):
+    """``cfg.collector``'s collector: the training task itself in this process, or shards of the
+    batch (the task's config with ``shard=``) in worker processes or Ray actors."""
+    kind = cfg.collector.kind
+    if kind == "local":
+        return make_collector("local", sampler, env=EpisodicEnv(env, mp, reset_seed=reset_seed), policy_device=device)
+    total = env.batch_size[0]
+    sizes = shard_sizes(total, cfg.collector.workers)
+    task_cfg = OmegaConf.to_container(cfg.task, resolve=True)
+    factory = hydra.utils.get_class(task_cfg.pop("_target_"))
+    threads = cfg.collector.threads_per_worker
+    shards = [ShardFactory(factory, mp, sum(sizes[:w]), size, total, reset_seed, threads, seed=cfg.seed, **task_cfg)
+              for w, size in enumerate(sizes)]
+    return make_collector(kind, sampler, shards=shards, policy_device=device, address=cfg.collector.address,
+                          threads_per_worker=threads)
 
 
 def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times) -> None:

@@ -36,6 +36,8 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tasks.sharding import check_shard
+
 __all__ = ["ViaPointEnv"]
 
 
@@ -56,6 +58,8 @@ class ViaPointEnv(EnvBase):
         via_tol, stop_tol: success tolerances (m, m/s).
         seed: seed of the task's own generator.
         device: torch device.
+        shard: ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of a batch of
+            ``total`` (see :mod:`tasks.sharding`); full resets then draw the whole batch.
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class ViaPointEnv(EnvBase):
         stop_tol: float = 0.1,
         seed: int | None = 0,
         device="cpu",
+        shard: tuple[int, int] | None = None,
     ):
         batch_size = torch.Size(batch_size if not isinstance(batch_size, int) else [batch_size])
         if len(batch_size) != 1:
@@ -89,6 +94,7 @@ class ViaPointEnv(EnvBase):
             raise ValueError(f"duration ({duration} s) must be a multiple >= 2 of dt ({dt} s)")
         super().__init__(device=device, batch_size=batch_size)
         self.num_envs = batch_size[0]
+        self.episode_offset, self.episodes_total = check_shard(shard, self.num_envs)
         self.num_dof, self.num_via = num_dof, num_via
         self.num_steps, self.dt, self.duration = num_steps, float(dt), float(duration)
         self.kp = float(kp)
@@ -105,6 +111,8 @@ class ViaPointEnv(EnvBase):
         self.rng.manual_seed(0 if seed is None else int(seed))
         n, d = self.num_envs, num_dof
         self._context = torch.zeros(n, self.context_dim, device=self.device)
+        #: contexts of the whole batch at the last full reset (tasks.sharding)
+        self.batch_contexts = torch.zeros(self.episodes_total, self.context_dim, device=self.device)
         self._init_pos = torch.zeros(n, d, device=self.device)
         self._q = torch.zeros(n, d, device=self.device)
         self._dq = torch.zeros(n, d, device=self.device)
@@ -173,8 +181,17 @@ class ViaPointEnv(EnvBase):
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         n = int(mask.sum())
+        if self.episodes_total != self.num_envs and n not in (0, self.num_envs):
+            raise ValueError(f"a shard (episodes {self.episode_offset}.. of {self.episodes_total}) resets all its "
+                             f"{self.num_envs} episodes at once, got a mask of {n}")
         if n:
-            context, start = self._sample_contexts(n)
+            if n == self.num_envs:  # a full reset: draw the whole batch, keep this shard's rows
+                context, start = self._sample_contexts(self.episodes_total)
+                self.batch_contexts = context
+                rows = slice(self.episode_offset, self.episode_offset + n)
+                context, start = context[rows], start[rows]
+            else:
+                context, start = self._sample_contexts(n)
             self._context[mask], self._init_pos[mask] = context, start
             self._q[mask], self._dq[mask] = start, torch.zeros_like(start)
             self._t[mask] = 0

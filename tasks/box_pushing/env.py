@@ -16,6 +16,7 @@ from torchrl.envs import EnvBase
 
 from tasks.box_pushing import rewards as R
 from tasks.box_pushing.ik import solve_ik
+from tasks.sharding import check_shard
 from tasks.box_pushing.model import (
     BOX_REGION, BOX_REST_Z, CONTROL_DT, FIXED_START, KD, KP, MIN_GOAL_DISTANCE, NUM_DOF, NUM_STEPS,
     NUM_SUBSTEPS, PD_TORQUE_LIMIT, Q_MAX, Q_MIN, QD_MAX, TAU_MAX, TIP_HEIGHT, SceneIndex, load_model,
@@ -105,6 +106,9 @@ class BoxPushingEnv(EnvBase):
         clip_torque (bool): clip "torque"-mode actions to the torque limits.
         settle_steps (int): control steps of settling after the IK reset.
         device: torch device of the outputs.
+        shard (tuple of int, optional): ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of
+            a batch of ``total`` (see :mod:`tasks.sharding`); full resets draw the whole batch's goals.
+            Needs ``random_start=False`` (the random-start context holds every episode's settled posture).
 
     Examples:
         >>> env = BoxPushingEnv(batch_size=[4], reward="dense", seed=0)
@@ -141,6 +145,7 @@ class BoxPushingEnv(EnvBase):
         clip_torque: bool = True,
         settle_steps: int = 5,
         device: str | torch.device = "cpu",
+        shard: tuple[int, int] | None = None,
     ):
         batch_size = self._check_batch_size(batch_size)
         if reward not in R.REWARD_TYPES:
@@ -167,6 +172,10 @@ class BoxPushingEnv(EnvBase):
             self.model.actuator_forcelimited[:] = 0
         self._idx = SceneIndex.of(self.model)
         self.num_envs = n = batch_size[0]
+        self.episode_offset, self.episodes_total = check_shard(shard, n)
+        if self.random_start and self.episodes_total != n:
+            raise ValueError(f"shard={shard!r} needs random_start=False: a random-start context holds the settled "
+                             "start posture of every episode, which only the shard that holds it simulates")
         self._datas = [mujoco.MjData(self.model) for _ in range(n)]
         self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         self.body_names = [self.model.body(b).name for b in range(self.model.nbody)]
@@ -183,6 +192,8 @@ class BoxPushingEnv(EnvBase):
         self._unstable = np.zeros(n, dtype=bool)
         self._fresh = np.zeros(n, dtype=bool)
         self._fixed_state = None  # cached settled physics state for the fixed start
+        #: contexts of the whole batch at the last full reset (tasks.sharding)
+        self.batch_contexts = torch.zeros(self.episodes_total, self.context_dim, device=self.device)
         self._make_specs()
         self._set_seed(seed)
 
@@ -259,23 +270,37 @@ class BoxPushingEnv(EnvBase):
         envs = np.arange(self.num_envs) if mask is None else np.flatnonzero(mask)
         if envs.size:
             self._reset_envs(envs)
-        return self._reset_output()
+        out = self._reset_output()
+        if envs.size == self.num_envs and self.episodes_total == self.num_envs:
+            self.batch_contexts = out["context"].clone()
+        return out
 
     def _reset_envs(self, envs: np.ndarray) -> None:
         k = envs.size
+        sharded = self.episodes_total != self.num_envs
+        if sharded and k != self.num_envs:
+            raise ValueError(f"a shard (episodes {self.episode_offset}.. of {self.episodes_total}) resets all its "
+                             f"{self.num_envs} episodes at once, got {k}")
+        m = self.episodes_total if sharded else k  # a shard draws the goals of the whole batch
         if self.random_start:
-            starts = self._sample_region(k)
+            starts = self._sample_region(m)
             q_ik = self._start_posture(starts)  # may resample a start whose IK fails
         else:
-            starts = np.broadcast_to(FIXED_START, (k, 3)).copy()
-        goals = self._sample_region(k)
+            starts = np.broadcast_to(FIXED_START, (m, 3)).copy()
+        goals = self._sample_region(m)
         far = np.linalg.norm(goals[:, :2] - starts[:, :2], axis=1) >= MIN_GOAL_DISTANCE
         while not far.all():
             goals[~far] = self._sample_region(int((~far).sum()))
             far = np.linalg.norm(goals[:, :2] - starts[:, :2], axis=1) >= MIN_GOAL_DISTANCE
+        goal_pos = np.column_stack([goals[:, :2], np.full(m, BOX_REST_Z)])
+        goal_quat = _yaw_quat(goals[:, 2])
+        if sharded:  # random_start is False here (checked at construction)
+            self.batch_contexts = self._tensor(self._context_of(goal_pos, goal_quat, starts, None))
+            rows = slice(self.episode_offset, self.episode_offset + k)
+            starts, goal_pos, goal_quat = starts[rows], goal_pos[rows], goal_quat[rows]
         self._start[envs] = starts
-        self._goal_pos[envs] = np.column_stack([goals[:, :2], np.full(k, BOX_REST_Z)])
-        self._goal_quat[envs] = _yaw_quat(goals[:, 2])
+        self._goal_pos[envs] = goal_pos
+        self._goal_quat[envs] = goal_quat
 
         if self.random_start:
             self._parallel(envs, self._settle_chunk, q_ik_all=dict(zip(envs.tolist(), q_ik)))
@@ -358,11 +383,14 @@ class BoxPushingEnv(EnvBase):
         )
 
     def _context(self) -> np.ndarray:
-        gyaw = 2.0 * np.arctan2(self._goal_quat[:, 3], self._goal_quat[:, 0])
-        ctx = [self._goal_pos[:, :2], np.sin(gyaw)[:, None], np.cos(gyaw)[:, None]]
+        return self._context_of(self._goal_pos, self._goal_quat, self._start, self._init_pos)
+
+    def _context_of(self, goal_pos, goal_quat, start, init_pos) -> np.ndarray:
+        gyaw = 2.0 * np.arctan2(goal_quat[:, 3], goal_quat[:, 0])
+        ctx = [goal_pos[:, :2], np.sin(gyaw)[:, None], np.cos(gyaw)[:, None]]
         if self.random_start:
-            syaw = self._start[:, 2]
-            ctx += [self._start[:, :2], np.sin(syaw)[:, None], np.cos(syaw)[:, None], self._init_pos]
+            syaw = start[:, 2]
+            ctx += [start[:, :2], np.sin(syaw)[:, None], np.cos(syaw)[:, None], init_pos]
         return np.concatenate(ctx, axis=1)
 
     def _tensor(self, x: np.ndarray, dtype=torch.float32) -> torch.Tensor:

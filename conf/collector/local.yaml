@@ -1,0 +1,5 @@
+# episodes in this process (TorchRL's Collector)
+defaults:
+  - /schema/collector/base@_here_
+  - _self_
+kind: local

@@ -1,0 +1,152 @@
+"""Episode collection through TorchRL's collectors: ``collector=local|multiprocess|ray``.
+
+One iteration's batch of ``N`` episodes is one step of :class:`erl.episodic_env.EpisodicEnv`.
+``local`` steps it in this process with TorchRL's ``Collector``. ``multiprocess`` and ``ray`` split
+it into ``workers`` shards of consecutive episodes (tasks built with ``shard=(offset, N)``, see
+:mod:`tasks.sharding`), each an episodic env of its own run by TorchRL's ``MultiSyncCollector``
+(processes) or ``RayCollector`` (Ray actors) with a copy of the sampler. Shards draw the whole
+batch's contexts and keep their own rows, and :class:`erl.policy.WeightSampler` draws episode
+``i``'s noise as row ``i`` of the batch's, so every kind collects the same batch for the same seed
+(:func:`erl.episodic_env.episodes` puts the rows back in episode order).
+
+What erl adds to TorchRL here, and why: the shard factories (TorchRL splits frames over workers,
+not one env's episodes), :func:`sync_weights` (a sampler's normaliser buffers must travel with
+its parameters), and the error a dead Ray actor raises (:class:`CollectorError`).
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import logging
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase
+from torchrl.weight_update import MultiProcessWeightSyncScheme
+
+from erl.episodic_env import EpisodicEnv
+
+__all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
+           "CollectorError", "KINDS"]
+
+log = logging.getLogger(__name__)
+
+KINDS = ("local", "multiprocess", "ray")
+
+
+class CollectorError(RuntimeError):
+    """A collector lost a worker (a Ray actor or process died) during a collection."""
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    """Seed of one iteration: a resumed run draws exactly what an uninterrupted one does."""
+    return (int(seed) * 1_000_003 + int(iteration) * 7919 + 17) % (2**31 - 1)
+
+
+@dataclass(frozen=True)
+class IterationSeeds:
+    """``k -> iteration_seed(seed, start + k)``: the seed of an episodic env's ``k``-th reset
+    (a picklable ``reset_seed`` for envs built in other processes)."""
+
+    seed: int
+    start: int = 0
+
+    def __call__(self, k: int) -> int:
+        return iteration_seed(self.seed, self.start + k)
+
+
+def shard_sizes(num_episodes: int, workers: int) -> list[int]:
+    """Episodes per worker: as equal as possible, the first ``num_episodes % workers`` one more."""
+    if workers < 1 or workers > num_episodes:
+        raise ValueError(f"collector.workers must be in [1, {num_episodes}] (the batch's episodes), got {workers}")
+    base, extra = divmod(num_episodes, workers)
+    return [base + (w < extra) for w in range(workers)]
+
+
+class ShardFactory:
+    """Builds, in a worker, the episodic env of episodes ``offset .. offset + size - 1`` of a batch of
+    ``total``: ``task_factory(batch_size=[size], shard=(offset, total), **task_kwargs)`` seen by
+    :class:`EpisodicEnv` with ``reset_seed``. Torch (and, where the task takes ``num_threads``,
+    the physics) run on ``threads`` threads."""
+
+    def __init__(self, task_factory: Callable[..., EnvBase], mp, offset: int, size: int, total: int,
+                 reset_seed: Callable[[int], int] | None, threads: int = 1, **task_kwargs: Any):
+        self.task_factory, self.mp = task_factory, mp
+        self.offset, self.size, self.total = offset, size, total
+        self.reset_seed, self.threads, self.task_kwargs = reset_seed, threads, task_kwargs
+
+    def __call__(self) -> EpisodicEnv:
+        torch.set_num_threads(self.threads)
+        kwargs = dict(self.task_kwargs)
+        if _accepts(self.task_factory, "num_threads") and kwargs.get("num_threads") is None:
+            kwargs["num_threads"] = self.threads
+        if not _accepts(self.task_factory, "shard"):
+            raise ValueError(f"{self.task_factory!r} takes no shard=(offset, total), so its episodes cannot be "
+                             "split over workers; use collector=local")
+        task = self.task_factory(batch_size=[self.size], shard=(self.offset, self.total), **kwargs)
+        return EpisodicEnv(task, self.mp, reset_seed=self.reset_seed)
+
+
+def _accepts(factory, name: str) -> bool:
+    while isinstance(factory, functools.partial):
+        factory = factory.func
+    if isinstance(factory, type):  # TorchRL's env metaclass hides the signature of __init__
+        factory = factory.__init__
+    try:
+        return name in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards: list[ShardFactory] | None = None,
+                   policy_device=None, address: str | None = None, threads_per_worker: int = 1):
+    """A TorchRL collector of one batch per iteration (``total_frames=-1``: it runs until shut down).
+
+    Args:
+        kind: ``local`` (``env``, in this process), ``multiprocess`` or ``ray`` (``shards``).
+        sampler: the actor (:class:`erl.policy.WeightSampler`); workers get copies, kept current
+            with :func:`sync_weights`.
+        address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"collector.kind must be one of {KINDS}, got {kind!r}")
+    if kind == "local":
+        if env is None:
+            raise ValueError("collector=local needs the episodic env")
+        return Collector(env, sampler, frames_per_batch=env.batch_size[0], total_frames=-1, policy_device=policy_device,
+                         env_device=env.device, auto_register_policy_transforms=False)
+    if not shards:
+        raise ValueError(f"collector={kind} needs the shard factories")
+    frames = [s.size for s in shards]
+    if kind == "multiprocess":
+        # copies of the weights through queues (MultiProcessWeightSyncScheme): with TorchRL's default,
+        # shared memory, the workers' normaliser updates would add up in the trainer's policy
+        return MultiSyncCollector(shards, sampler, weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
+                                  frames_per_batch=frames, total_frames=-1, cat_results=0,
+                                  policy_device=policy_device, env_device="cpu", num_threads=1,
+                                  num_sub_threads=threads_per_worker, auto_register_policy_transforms=False)
+    try:
+        from torchrl.collectors.distributed import RayCollector
+        import ray  # noqa: F401
+    except ImportError as err:
+        raise ImportError("collector=ray needs Ray: pip install 'erl[ray]'") from err
+    if len(set(frames)) > 1:  # RayCollector stacks its collectors' batches
+        raise ValueError(f"collector=ray needs the batch's {sum(frames)} episodes to split evenly over "
+                         f"collector.workers={len(frames)}; choose a divisor of {sum(frames)}")
+    init = {"address": address} if address else {"num_cpus": len(shards) * threads_per_worker, "include_dashboard": False}
+    # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
+    return RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62, num_collectors=len(shards),
+                        sync=True, ray_init_config=init, remote_configs={"num_cpus": threads_per_worker},
+                        collector_kwargs=[{"frames_per_batch": f, "auto_register_policy_transforms": False}
+                                          for f in frames])
+
+
+def sync_weights(collector, sampler) -> None:
+    """Send the sampler's parameters and buffers (the policy's normaliser) to the workers."""
+    if isinstance(collector, Collector):
+        return  # the local collector runs this very sampler
+    collector.update_policy_weights_(TensorDict.from_module(sampler))
