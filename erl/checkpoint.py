@@ -14,6 +14,8 @@ or foreign one, raises :class:`CheckpointError` naming the file.
 
 from __future__ import annotations
 
+import inspect
+
 import os
 import pickle
 import zipfile
@@ -143,6 +145,23 @@ ADDED_KEYS: dict[str, Any] = {
 }
 
 
+def _is_constructor_default(target, name: str, value) -> bool:
+    """Whether ``value`` is the default of argument ``name`` of the callable ``target`` names."""
+    if not isinstance(target, str):
+        return False
+    try:
+        from hydra.utils import get_object
+
+        obj = get_object(target)
+        param = inspect.signature(obj.__init__ if isinstance(obj, type) else obj).parameters.get(name)
+    except (ImportError, AttributeError, ValueError, TypeError):
+        return False
+    if param is None or param.default is inspect.Parameter.empty:
+        return False
+    default = list(param.default) if isinstance(param.default, tuple) else param.default
+    return default == value
+
+
 def config_diff(old: dict, new: dict, prefix: str = "", ignore: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
     """Dotted keys whose values differ between two config dicts (``ignore`` only at top level;
     a key of :data:`ADDED_KEYS` missing from ``old`` matches its behave-as-before value)."""
@@ -154,6 +173,8 @@ def config_diff(old: dict, new: dict, prefix: str = "", ignore: tuple[str, ...] 
         a, b = old.get(key, "<missing>"), new.get(key, "<missing>")
         if a == "<missing>" and name in ADDED_KEYS and b == ADDED_KEYS[name]:
             continue
+        if a == "<missing>" and _is_constructor_default(new.get("_target_"), key, b):
+            continue  # a config from before the schema listed this argument ran with its default
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_diff(a, b, name + ".", ignore)
         elif a != b:

@@ -31,6 +31,7 @@ from torchrl.weight_update import MultiProcessWeightSyncScheme
 from erl.episodic_env import EpisodicEnv
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
+           "close_collector",
            "CollectorError", "KINDS"]
 
 log = logging.getLogger(__name__)
@@ -139,10 +140,24 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
                          f"collector.workers={len(frames)}; choose a divisor of {sum(frames)}")
     init = {"address": address} if address else {"num_cpus": len(shards) * threads_per_worker, "include_dashboard": False}
     # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
-    return RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62, num_collectors=len(shards),
-                        sync=True, ray_init_config=init, remote_configs={"num_cpus": threads_per_worker},
-                        collector_kwargs=[{"frames_per_batch": f, "auto_register_policy_transforms": False}
-                                          for f in frames])
+    collector = RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62,
+                             num_collectors=len(shards), sync=True, ray_init_config=init,
+                             remote_configs={"num_cpus": threads_per_worker},
+                             collector_kwargs=[{"frames_per_batch": f, "auto_register_policy_transforms": False}
+                                               for f in frames])
+    collector._erl_started_ray = address is None  # close_collector then stops the local cluster
+    return collector
+
+
+def close_collector(collector) -> None:
+    """Shut the collector's workers down (after a failure too), and a local Ray cluster it started."""
+    try:
+        collector.shutdown()
+    finally:
+        if getattr(collector, "_erl_started_ray", False):
+            import ray
+
+            ray.shutdown()
 
 
 def sync_weights(collector, sampler) -> None:

@@ -1,5 +1,9 @@
 """Structured-config schemas of ``erl.train``, one ``@dataclass`` per config group.
 
+What the trainer instantiates (MPs, tasks, policy, critic, losses) has its schema built from the
+constructor's signature with hydra-zen's ``builds``: its defaults are the code's, written once.
+The trainer's own settings (:class:`AlgoConfig`, :class:`Config`, the loggers) are written here.
+
 The YAML files under ``conf/<group>/`` extend these schemas through their defaults list
 (``- /schema/mp/bmp@_here_``), so an unknown key or a value of the wrong type fails at composition,
 before any work starts, with Hydra naming the key. Values the task determines
@@ -21,8 +25,9 @@ Layout::
 
 from __future__ import annotations
 
+import inspect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from enum import Enum
 from typing import Any, Optional
 
@@ -71,109 +76,61 @@ class EntropySchedule(Enum):
     linear = "linear"
 
 
-# ---------------------------------------------------------------------- mp
-@dataclass
-class MPConfig:
-    """Common MP fields; ``num_dof`` comes from the task."""
-
-    _target_: str = MISSING
-    #: seconds; None = the task's duration
-    duration: Optional[float] = None
-
-
-@dataclass
-class BMPConfig(MPConfig):
-    """:class:`mp.bmp.BMP`: degree 3, 9 control points per DoF, start pos+vel, end velocity 0."""
-
-    _target_: str = "mp.bmp.BMP"
-    num_basis: int = 9
-    degree: int = 3
-    start: str = "pos+vel"
-    end: str = "vel"
-    baseline: str = "auto"
-    goal: str = "learned"
-    weights_scale: float = 1.0
+# ---------------------------------------------------------------------- constructor schemas
+# One source of defaults: the schemas of everything the trainer instantiates are built from the
+# constructors' signatures (hydra-zen's ``builds``), so a default is written once, in the code;
+# conf/<group>/*.yaml set only the reference values that differ from it
+# (tests/erl/test_config.py::test_yaml_files_set_only_what_differs_from_the_code).
+#: constructor arguments the trainer passes itself (from the task, the MP or the run)
+TRAINER_GIVEN = {
+    "mp": ("num_dof",),
+    "task": ("batch_size", "seed", "device", "shard"),
+    "policy": ("context_dim", "num_params"),
+    "critic": ("in_dim", "in_key"),
+    "loss": ("policy", "critic", "trust_region", "mp", "times", "shared_cov", "kinodynamic", "kinodynamic_coeff",
+             "max_vel"),
+}
 
 
-@dataclass
-class ProMPConfig(MPConfig):
-    """:class:`mp.promp.ProMP` with 8 basis functions, offset by the start position."""
+def _schema(target: str, group: str, doc: str, **overrides):
+    """The structured config of ``target``'s signature, without the arguments the trainer gives;
+    ``overrides`` change a default only where the config means something else by it."""
+    from hydra.utils import get_object
 
-    _target_: str = "mp.promp.ProMP"
-    num_basis: int = 8
-    width_factor: float = 3.0
-    num_basis_outside: int = 0
-    zero_start: int = 0
-    start_offset: bool = True
+    from hydra_zen import builds
+
+    obj = get_object(target)
+    init = obj.__init__ if isinstance(obj, type) else obj  # TorchRL's env metaclass hides __init__'s signature
+    # a required argument is a MISSING ("???") value that the YAML file must set
+    required = {name: MISSING for name, p in inspect.signature(init).parameters.items()
+                if p.default is inspect.Parameter.empty and p.kind is p.POSITIONAL_OR_KEYWORD
+                and name not in ("self", *TRAINER_GIVEN[group])}
+    cls = builds(obj, populate_full_signature=True, zen_exclude=TRAINER_GIVEN[group], **{**required, **overrides})
+    # _target_ as written (a package path, e.g. tasks.box_pushing.BoxPushingEnv, not its module's)
+    schema = make_dataclass(f"{target.rsplit('.', 1)[-1]}Schema", [("_target_", str, field(default=target))],
+                            bases=(cls,))
+    schema.__doc__ = doc
+    return schema
 
 
-@dataclass
-class ProDMPConfig(MPConfig):
-    """:class:`mp.prodmp.ProDMP`: 8 basis + goal per DoF, α = 10, α_phase = 3, scales 0.3."""
-
-    _target_: str = "mp.prodmp.ProDMP"
-    num_basis: int = 8
-    alpha: float = 10.0
-    alpha_phase: float = 3.0
-    width_factor: float = 3.0
-    num_basis_outside: int = 0
-    relative_goal: bool = True
-    weights_scale: float = 0.3
-    goal_scale: float = 0.3
-    auto_scale_basis: bool = True
+#: ``duration``: None = the task's (the trainer passes it)
+_MP_DURATION = {"duration": None}
+BMPConfig = _schema("mp.bmp.BMP", "mp", ":class:`mp.bmp.BMP`", **_MP_DURATION)
+ProMPConfig = _schema("mp.promp.ProMP", "mp", ":class:`mp.promp.ProMP`", **_MP_DURATION)
+ProDMPConfig = _schema("mp.prodmp.ProDMP", "mp", ":class:`mp.prodmp.ProDMP`", **_MP_DURATION)
+PolicyConfig = _schema("erl.policy.make_policy", "policy", ":func:`erl.policy.make_policy`")
+CriticConfig = _schema("erl.value.make_value_net", "critic", ":func:`erl.value.make_value_net`")
+BBRLLossConfig = _schema("erl.bbrl.BBRLLoss", "loss", ":class:`erl.bbrl.BBRLLoss`")
+TCELossConfig = _schema("erl.tce.TCELoss", "loss", ":class:`erl.tce.TCELoss`")
+ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
+BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
 
 
 # ---------------------------------------------------------------------- algo
 @dataclass
-class PolicyConfig:
-    """:func:`erl.policy.make_policy` (``context_dim``, ``num_params`` from task and MP)."""
-
-    _target_: str = "erl.policy.make_policy"
-    hidden: list[int] = field(default_factory=lambda: [128, 128])
-    activation: str = "leaky_relu"
-    init_std: float = 1.0
-    min_std: float = 1e-4
-    contextual_cov: bool = False
-    output_gain: float = 0.01
-    normalize_context: bool = True
-    full_cov: bool = True
-
-
-@dataclass
-class CriticConfig:
-    """:func:`erl.value.make_value_net` (``in_dim``, ``in_key`` from the loss and task)."""
-
-    _target_: str = "erl.value.make_value_net"
-    hidden: list[int] = field(default_factory=lambda: [256, 256])
-    activation: str = "leaky_relu"
-    normalize_input: bool = True
-    output_gain: float = 1.0
-
-
-@dataclass
-class BBRLLossConfig:
-    _target_: str = "erl.bbrl.BBRLLoss"
-    normalize_advantages: bool = True
-    entropy_coeff: float = 0.0
-
-
-@dataclass
-class TCELossConfig:
-    _target_: str = "erl.tce.TCELoss"
-    num_points: int = 25
-    interval: int = 4
-    gamma: float = 1.0
-    lmbda: float = 0.95
-    normalize_advantages: bool = True
-    noise_std: float = 1e-4
-    entropy_coeff: float = 0.0
-    double: bool = True
-    append_phase: bool = True
-
-
-@dataclass
 class AlgoConfig:
-    """Batch sizes, optimisation and trust region shared by BBRL and TCE."""
+    """Batch sizes, optimisation and trust region of both trainers (the trainer's own settings,
+    not a constructor's: their defaults are written here, BBRL's reference values)."""
 
     name: str = MISSING
     num_envs: int = 38
@@ -208,56 +165,18 @@ class AlgoConfig:
 
 @dataclass
 class BBRLConfig(AlgoConfig):
-    """BBRL defaults (Otto et al. 2022, box pushing)."""
+    """BBRL (Otto et al. 2022, box pushing): :class:`AlgoConfig`'s defaults are its reference values."""
 
     name: str = "bbrl"
-    policy_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    policy_epochs: int = 20
-    critic_epochs: int = 10
-    cov_bound: float = 0.001
     loss: BBRLLossConfig = field(default_factory=BBRLLossConfig)
 
 
 @dataclass
 class TCEConfig(AlgoConfig):
-    """TCE defaults (Li et al. 2024, dense box pushing)."""
+    """TCE (Li et al. 2024); its reference values that differ from BBRL's are in conf/algo/tce.yaml."""
 
     name: str = "tce"
-    policy_lr: float = 3e-4
-    critic_lr: float = 1e-3
-    policy_epochs: int = 50
-    critic_epochs: int = 50
-    cov_bound: float = 0.0005
-    entropy_schedule: Optional[EntropySchedule] = EntropySchedule.linear
-    target_entropy: float = 0.0
     loss: TCELossConfig = field(default_factory=TCELossConfig)
-
-
-# ---------------------------------------------------------------------- task
-@dataclass
-class ViaPointTaskConfig:
-    """:class:`tasks.via_point.ViaPointEnv` (``batch_size`` and ``seed`` from the trainer)."""
-
-    _target_: str = "tasks.via_point.ViaPointEnv"
-    num_dof: int = 2
-    num_via: int = 1
-    duration: float = 2.0
-    dt: float = 0.02
-    random_start: bool = False
-    via_tol: float = 0.05
-    stop_tol: float = 0.1
-
-
-@dataclass
-class BoxPushingTaskConfig:
-    """:class:`tasks.box_pushing.BoxPushingEnv` (``batch_size`` and ``seed`` from the trainer)."""
-
-    _target_: str = "tasks.box_pushing.BoxPushingEnv"
-    reward: str = "dense"
-    random_start: bool = False
-    #: physics worker threads (None: CPU count, at most N)
-    num_threads: Optional[int] = None
 
 
 # ---------------------------------------------------------------------- logger

@@ -35,7 +35,8 @@ from torch import Tensor
 from tqdm import tqdm
 
 import erl.config  # noqa: F401  (registers the structured-config schemas)
-from erl.collection import CollectorError, IterationSeeds, ShardFactory, iteration_seed, make_collector, shard_sizes, sync_weights
+from erl.collection import (CollectorError, IterationSeeds, ShardFactory, close_collector, iteration_seed, make_collector,
+                            shard_sizes, sync_weights)
 from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.devices import resolve_device
 from erl.episodic_env import EpisodicEnv, episodes
@@ -278,8 +279,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         gen = torch.Generator().manual_seed(seed + 1)
 
         # 1. collect: contexts → normaliser → weights w ~ π(·|c) → MP trajectory → task
-        sync_weights(collector, sampler)  # workers sample with this iteration's policy
         try:
+            sync_weights(collector, sampler)  # workers sample with this iteration's policy
             data = next(batches)
         except Exception as err:
             if cfg.collector.kind == "local":
@@ -288,7 +289,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 lg.flush()
             if it > start_iter:
                 checkpoint(it)  # every finished iteration is kept; the same command resumes
-            collector.shutdown()
+            close_collector(collector)
             raise CollectorError(
                 f"collector={cfg.collector.kind} failed while collecting iteration {it} of {run_dir} "
                 f"({type(err).__name__}: {err}); the {it} finished iterations are checkpointed: rerun the "
@@ -386,7 +387,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 lg.flush()
             checkpoint(it + 1)
     bar.close()
-    collector.shutdown()
+    close_collector(collector)
     for lg in loggers:
         lg.shutdown()
     log.info("done: %s (%d interactions, %.0f s)", run_dir, interactions, wall_offset + time.perf_counter() - t_start)

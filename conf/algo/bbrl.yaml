@@ -1,17 +1,6 @@
-# BBRL (Otto et al. 2022): episode-level ratio of whole weight vectors, context value net
+# BBRL (Otto et al. 2022): episode-level ratio of whole weight vectors, context value net;
+# its reference hyperparameters are erl.config.AlgoConfig's defaults (38 envs x 4 episodes,
+# lr 3e-4, 20 policy / 10 critic epochs, KL trust region 0.05 / 0.001)
 defaults:
   - /schema/algo/bbrl@_here_
   - _self_
-num_envs: 38
-episodes_per_env: 4
-policy_lr: 3.0e-4
-critic_lr: 3.0e-4
-weight_decay: 5.0e-5
-policy_epochs: 20
-critic_epochs: 10
-trust_region: kl
-mean_bound: 0.05
-cov_bound: 0.001
-entropy_schedule: null
-critic:
-  hidden: [256, 256]

@@ -1,10 +1,9 @@
-# B-spline MP: degree 3, 9 control points per DoF in total; start pos+vel and end velocity 0 fixed
+# B-spline MP: 9 control points per DoF in total, end velocity 0 fixed (degree 3 and start
+# pos+vel are mp.bmp.BMP's defaults)
 defaults:
   - /schema/mp/bmp@_here_
   - _self_
 num_basis: 9
-degree: 3
-start: pos+vel
 end: vel
 # control points move 0.5 rad per unit weight: with the policy's initial std 1 this starts box
 # pushing where ProDMP (weights_scale 0.3) starts. Over 152 prior episodes: return -296 vs

@@ -3,4 +3,3 @@ defaults:
   - /schema/task/box_pushing@_here_
   - _self_
 reward: temporal_spatial_sparse
-random_start: false

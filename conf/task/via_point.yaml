@@ -1,8 +1,5 @@
-# cheap analytic task: point mass through a via-point, stop at the end (2 s, dt 0.02)
+# cheap analytic task: a 2-DoF point mass through one via-point, stopping at the end (2 s, dt 0.02):
+# tasks.via_point.ViaPointEnv's defaults
 defaults:
   - /schema/task/via_point@_here_
   - _self_
-num_dof: 2
-num_via: 1
-duration: 2.0
-dt: 0.02

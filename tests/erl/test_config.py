@@ -1,5 +1,6 @@
 """Hydra composition of every config group, schema validation, instantiation of the MPs."""
 
+import inspect
 import subprocess
 import sys
 from pathlib import Path
@@ -169,3 +170,63 @@ def test_every_default_config_is_in_range():
         for task in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse"):
             for budget in ("small", "full"):
                 erl.config.validate(_compose(f"algo={algo}", f"task={task}", f"budget={budget}"))
+
+
+# ---------------------------------------------------------------------- one source of defaults
+def _signature_defaults(target: str, group: str) -> dict:
+    """Defaults of a constructor read straight from its signature (tuples as the lists a config holds)."""
+    from hydra.utils import get_object
+
+    obj = get_object(target)
+    params = inspect.signature(obj.__init__ if isinstance(obj, type) else obj).parameters
+    return {name: (list(p.default) if isinstance(p.default, tuple) else p.default)
+            for name, p in params.items() if name != "self" and name not in erl.config.TRAINER_GIVEN[group]}
+
+
+_CONSTRUCTED = [("mp", "mp", g) for g in ("bmp", "prodmp", "promp")] + \
+    [("task", "task", g) for g in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse",
+                                   "box_pushing_temporal_spatial_sparse")]
+
+
+@pytest.mark.parametrize("group,kind,option", _CONSTRUCTED)
+def test_yaml_files_set_only_what_differs_from_the_code(group, kind, option):
+    """A default is written once, in the constructor's signature: the composed config of an option
+    is the signature's defaults with exactly the YAML file's keys changed, and each of those keys
+    changes something (or fills an argument the signature leaves required)."""
+    from omegaconf import OmegaConf
+
+    raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / group / f"{option}.yaml"))
+    raw.pop("defaults")
+    cfg = OmegaConf.to_container(_compose(f"{group}={option}")[group])
+    defaults = _signature_defaults(cfg["_target_"], kind)
+    if group == "mp":
+        defaults["duration"] = None  # the config's meaning: the task's duration (the trainer passes it)
+    for key, value in raw.items():
+        assert key in defaults, f"conf/{group}/{option}.yaml sets {key!r}, which {cfg['_target_']} does not take"
+        assert defaults[key] is inspect.Parameter.empty or value != defaults[key], \
+            f"conf/{group}/{option}.yaml restates {key}={value!r}, the default of {cfg['_target_']}"
+    for key, default in defaults.items():
+        expected = raw.get(key, default)
+        assert cfg[key] == expected, f"{group}={option}: {key} is {cfg[key]!r}, neither the YAML's nor the code's {default!r}"
+
+
+@pytest.mark.parametrize("algo,loss_target", [("bbrl", "erl.bbrl.BBRLLoss"), ("tce", "erl.tce.TCELoss")])
+def test_algo_networks_and_losses_default_to_their_signatures(algo, loss_target):
+    """policy, critic and loss come from make_policy, make_value_net and the LossModule's signature,
+    and the algo YAML files restate none of the trainer's own defaults (erl.config.AlgoConfig)."""
+    from dataclasses import MISSING as NO_DEFAULT
+    from dataclasses import fields
+
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(_compose(f"algo={algo}").algo, enum_to_str=True)
+    for sub, target, kind in (("policy", "erl.policy.make_policy", "policy"),
+                              ("critic", "erl.value.make_value_net", "critic"), ("loss", loss_target, "loss")):
+        defaults = _signature_defaults(target, kind)
+        assert {k: v for k, v in cfg[sub].items() if k != "_target_"} == defaults, sub
+    raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "algo" / f"{algo}.yaml"))
+    raw.pop("defaults")
+    base = {f.name: f.default for f in fields(erl.config.AlgoConfig) if f.default is not NO_DEFAULT}
+    for key, value in raw.items():
+        old = base[key].value if hasattr(base[key], "value") else base[key]
+        assert value != old, f"conf/algo/{algo}.yaml restates {key}={value!r}, AlgoConfig's default"

@@ -1,0 +1,222 @@
+"""collector=local|multiprocess|ray: sharded tasks reset what one task resets, and every collector
+gives the batch (and the training run) of the in-process one; a dead Ray actor fails clearly and
+loses no finished iteration."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.envs import check_env_specs
+
+from erl.checkpoint import load_checkpoint
+from erl.collection import IterationSeeds, close_collector, ShardFactory, make_collector, shard_sizes, sync_weights
+from erl.episodic_env import EpisodicEnv, episodes
+from erl.metrics import read_metrics
+from erl.policy import WeightSampler, make_policy
+from mp.bmp import BMP
+from tasks.sharding import check_shard
+from tasks.via_point import ViaPointEnv
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[2]
+ray = pytest.importorskip("ray", reason="collector=ray needs Ray (pip install 'erl[ray]'; the test extra has it)")
+
+
+# ---------------------------------------------------------------------- shards
+@pytest.mark.parametrize("task", ["via_point", "box_pushing"])
+def test_shards_reset_what_one_task_resets(task):
+    if task == "via_point":
+        make = functools.partial(ViaPointEnv, num_dof=3, num_via=2)
+    else:
+        from tasks.box_pushing import BoxPushingEnv
+        make = functools.partial(BoxPushingEnv, num_threads=1)
+    whole = make(batch_size=[7], seed=11)
+    shards = [make(batch_size=[n], seed=11, shard=(off, 7)) for off, n in ((0, 3), (3, 2), (5, 2))]
+    for _ in range(2):  # the second reset continues each generator as the whole task's does
+        ref = whole.reset()
+        outs = [s.reset() for s in shards]
+        for key in ("context", "init_pos", "init_vel", "observation"):
+            assert torch.equal(torch.cat([o[key] for o in outs]), ref[key]), key
+        for s in shards:
+            assert torch.equal(s.batch_contexts, ref["context"])
+
+
+def test_shard_errors_name_the_value():
+    with pytest.raises(ValueError, match=r"shard=\(3, 4\).*2 episodes"):
+        check_shard((3, 4), 2)
+    with pytest.raises(ValueError, match="offset, total"):
+        check_shard("ab", 2)
+    shard = ViaPointEnv(batch_size=[2], shard=(2, 4))
+    shard.reset()
+    td = shard.reset()
+    td["_reset"] = torch.tensor([[True], [False]])
+    with pytest.raises(ValueError, match="resets all its 2 episodes"):
+        shard.reset(td)
+    from tasks.box_pushing import BoxPushingEnv
+    with pytest.raises(ValueError, match="random_start=False"):
+        BoxPushingEnv(batch_size=[2], random_start=True, shard=(0, 4))
+    with pytest.raises(ValueError, match=r"workers must be in \[1, 4\].*got 5"):
+        shard_sizes(4, 5)
+    assert shard_sizes(7, 3) == [3, 2, 2]
+
+
+def test_shard_env_passes_check_env_specs():
+    mp = BMP(num_dof=2, duration=2.0, num_basis=4)
+    env = ShardFactory(ViaPointEnv, mp, 2, 3, 8, IterationSeeds(0))()
+    check_env_specs(env)
+    td = env.reset()
+    assert td["sampling", "episode_index"].tolist() == [2, 3, 4]
+    assert td["sampling", "episodes"].tolist() == [8] * 3
+    # the moments of the whole batch's contexts, as RunningNorm.update computes them
+    ctx = env.task.batch_contexts
+    assert torch.equal(td["sampling", "context_mean"][0], ctx.mean(0))
+    assert torch.equal(td["sampling", "context_var"][0], ctx.var(0, unbiased=False))
+
+
+def test_task_without_shard_is_refused_for_workers():
+    mp = BMP(num_dof=2, duration=2.0, num_basis=4)
+
+    def plain_task(batch_size, seed=0):
+        return ViaPointEnv(batch_size=batch_size, seed=seed)
+
+    with pytest.raises(ValueError, match="takes no shard=.*collector=local"):
+        ShardFactory(plain_task, mp, 0, 2, 4, None)()
+
+
+# ---------------------------------------------------------------------- the same batches
+def _collect(kind: str, iterations: int = 3, n: int = 12, workers: int = 2):
+    """Batches of ``iterations`` collections with a policy that changes between them (as after an update)."""
+    torch.manual_seed(0)
+    mp = BMP(num_dof=2, duration=2.0, num_basis=5)
+    policy = make_policy(2 + 1, mp.num_params)
+    sampler = WeightSampler(policy)
+    sizes = shard_sizes(n, workers)
+    shards = [ShardFactory(ViaPointEnv, mp, sum(sizes[:w]), size, n, IterationSeeds(4), seed=4)
+              for w, size in enumerate(sizes)]
+    env = EpisodicEnv(ViaPointEnv(batch_size=[n], seed=4), mp, reset_seed=IterationSeeds(4))
+    collector = make_collector(kind, sampler, env=env, shards=shards)
+    out, batches = [], iter(collector)
+    try:
+        for _ in range(iterations):
+            sync_weights(collector, sampler)
+            data = next(batches)
+            sampler.observe(data)
+            norm = policy.module.norm
+            out.append((episodes(data), norm.mean.clone(), norm.var.clone(), float(norm.count)))
+            with torch.no_grad():
+                for p in policy.parameters():
+                    p.add_(0.05 * torch.randn_like(p))
+    finally:
+        close_collector(collector)
+    return out
+
+
+def _reference_batch(iteration: int, n: int = 12):
+    """What the sampler must draw, written out: contexts from one task seeded as erl.train seeds
+    iteration ``iteration``, noise = torch.manual_seed(seed) then randn of the whole batch."""
+    seed = IterationSeeds(4)(iteration)
+    task = ViaPointEnv(batch_size=[n], seed=seed)
+    start = task.reset()
+    torch.manual_seed(seed)
+    return start["context"], torch.randn(n, BMP(num_dof=2, duration=2.0, num_basis=5).num_params)
+
+
+@pytest.mark.parametrize("kind", ["multiprocess", "ray"])
+def test_workers_collect_the_batches_of_one_process(kind):
+    local, split = _collect("local"), _collect(kind)
+    for it, ((a, ma, va, ca), (b, mb, vb, cb)) in enumerate(zip(local, split)):
+        for key in ("context", "weights", "weight_mean", "episode_return", "reward", "observation", "pos_des"):
+            assert torch.equal(a[key], b[key]), (it, key)
+        assert torch.equal(ma, mb) and torch.equal(va, vb) and ca == cb == 12.0 * (it + 1)
+    context, noise = _reference_batch(0)
+    first = local[0][0]
+    assert torch.equal(first["context"], context)
+    tril = first["weight_scale_tril"]
+    assert torch.allclose(first["weights"], first["weight_mean"] + (tril @ noise.unsqueeze(-1)).squeeze(-1))
+
+
+# ---------------------------------------------------------------------- erl.train
+ARGS = ["task=via_point", "algo=tce", "mp=bmp", "progress=false", "eval_every=2", "num_eval=8", "num_threads=1",
+        "algo.num_envs=8", "algo.episodes_per_env=2", "algo.policy_epochs=2", "algo.critic_epochs=2",
+        "algo.critic.hidden=[16]", "checkpoint_every=1", "seed=3"]
+
+
+def _train(run_dir: Path, *extra: str, timeout: int = 400) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"}
+    return subprocess.run([sys.executable, "-m", "erl.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("local")
+    res = _train(run, "iterations=2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return run
+
+
+def test_train_on_two_ray_workers_equals_local(tmp_path, local_run):
+    run = tmp_path / "ray"
+    res = _train(run, "iterations=2", "collector=ray", "collector.workers=2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(local_run / "metrics.csv"))
+
+
+def test_train_on_two_processes_equals_local(tmp_path, local_run):
+    run = tmp_path / "mp"
+    res = _train(run, "iterations=2", "collector=multiprocess", "collector.workers=2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(local_run / "metrics.csv"))
+
+
+def _ray_actor_pids() -> list[int]:
+    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines() if "ray::Collector" in line or "ray::RemoteCollector" in line]
+
+
+def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path):
+    run, iterations = tmp_path / "killed", 60
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "erl.train", *ARGS, f"iterations={iterations}", "collector=ray", f"hydra.run.dir={run}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            pids = _ray_actor_pids()
+            if len(read_metrics(run / "metrics.csv")) >= 3 if (run / "metrics.csv").exists() else False:
+                if pids:
+                    os.kill(pids[0], signal.SIGKILL)
+                    break
+            time.sleep(0.02)
+        else:
+            pytest.fail("the run never reached 3 iterations with a Ray actor alive: "
+                        + (proc.stderr.read()[-3000:] if proc.poll() is not None else "timeout"))
+        assert proc.wait(timeout=120) != 0
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "CollectorError: collector=ray failed while collecting iteration" in err, err[-3000:]
+    assert "rerun the same command to resume" in err
+    done = read_metrics(run / "metrics.csv")
+    assert 3 <= len(done) < iterations
+    assert load_checkpoint(run)["iteration"] == len(done)  # every finished iteration is in the checkpoint
+    # the same command (here on the local collector, which draws the same batches) finishes the run,
+    # and it equals one that was never interrupted
+    res = _train(run, f"iterations={iterations}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    full = _train(tmp_path / "full", f"iterations={iterations}")
+    assert full.returncode == 0, full.stderr[-3000:]
+    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(tmp_path / "full" / "metrics.csv"))
