@@ -109,6 +109,8 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
 
     Args:
         kind: ``local`` (``env``, in this process), ``multiprocess`` or ``ray`` (``shards``).
+        policy_device: where the local collector's sampler runs; workers sample on their CPU (the
+            update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         sampler: the actor (:class:`erl.policy.WeightSampler`); workers get copies, kept current
             with :func:`sync_weights`.
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
@@ -128,7 +130,7 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         # shared memory, the workers' normaliser updates would add up in the trainer's policy
         return MultiSyncCollector(shards, sampler, weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
                                   frames_per_batch=frames, total_frames=-1, cat_results=0,
-                                  policy_device=policy_device, env_device="cpu", num_threads=1,
+                                  policy_device="cpu", env_device="cpu", num_threads=1,
                                   num_sub_threads=threads_per_worker, auto_register_policy_transforms=False)
     try:
         from torchrl.collectors.distributed import RayCollector
@@ -141,7 +143,7 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
     init = {"address": address} if address else {"num_cpus": len(shards) * threads_per_worker, "include_dashboard": False}
     # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
     collector = RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62,
-                             num_collectors=len(shards), sync=True, ray_init_config=init,
+                             num_collectors=len(shards), sync=True, ray_init_config=init, policy_device="cpu",
                              remote_configs={"num_cpus": threads_per_worker},
                              collector_kwargs=[{"frames_per_batch": f, "auto_register_policy_transforms": False}
                                                for f in frames])
@@ -164,4 +166,4 @@ def sync_weights(collector, sampler) -> None:
     """Send the sampler's parameters and buffers (the policy's normaliser) to the workers."""
     if isinstance(collector, Collector):
         return  # the local collector runs this very sampler
-    collector.update_policy_weights_(TensorDict.from_module(sampler))
+    collector.update_policy_weights_(TensorDict.from_module(sampler).cpu())
