@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 
 from hydra import compose, initialize_config_dir  # noqa: E402
 
-import erl.config  # noqa: E402,F401
-from erl.metrics import read_metrics  # noqa: E402
+import erl.run.config  # noqa: E402,F401
+from erl.run.metrics import read_metrics  # noqa: E402
 from erl.plot import plot_sweep  # noqa: E402
 from erl.train import train  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Box-pushing collection throughput of ``collector=local|multiprocess|ray`` (erl.collection).
+"""Box-pushing collection throughput of ``collector=local|multiprocess|ray`` (erl.collect.collection).
 
 Times ``--batches`` collections of one ``budget=full`` batch (38 envs x 4 episodes = 152 episodes,
 15,200 control steps) after one warm-up batch, for the in-process collector (the baseline: one
@@ -15,9 +15,9 @@ import time
 
 import torch
 
-from erl.collection import IterationSeeds, ShardFactory, close_collector, make_collector, shard_sizes, sync_weights
-from erl.episodic_env import EpisodicEnv, episodes
-from erl.policy import WeightSampler, make_policy
+from erl.collect.collection import IterationSeeds, ShardFactory, close_collector, make_collector, shard_sizes, sync_weights
+from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.nets.policy import WeightSampler, make_policy
 from mp import BMP
 from tasks.box_pushing import BoxPushingEnv
 

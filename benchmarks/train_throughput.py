@@ -88,17 +88,25 @@ def _bare_steps(net, params, x, steps: int, lr: float, weight_decay: float) -> f
     return time.perf_counter() - t0
 
 
+def _erl(role: str, name: str):
+    """``erl.<role>.<name>``, or ``erl.<name>`` in a checkout from before the layout by role (a --baseline)."""
+    import importlib
+
+    try:
+        return importlib.import_module(f"erl.{role}.{name}")
+    except ModuleNotFoundError:
+        return importlib.import_module(f"erl.{name}")
+
+
 def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, float]:
     """Times of the parts and floors in this process (erl imported from ``sys.path``)."""
     from hydra import compose, initialize_config_dir
 
-    import erl.config  # noqa: F401
-    import erl.train as erl_train
-    try:
-        from erl.execution import EpisodeRunner
-    except ImportError:  # erl.train collects through TorchRL's Collector since EpisodeRunner went
-        EpisodeRunner = None
-    from erl.optim import make_optimizer, minibatches
+    import erl
+    import erl.train as erl_train  # also registers the config schemas
+
+    EpisodeRunner = getattr(_erl("collect", "execution"), "EpisodeRunner", None)  # gone since the collector
+    make_optimizer, minibatches = _erl("run", "optim").make_optimizer, _erl("run", "optim").minibatches
 
     root = Path(erl.__file__).resolve().parents[1]
     torch.set_num_threads(threads)
@@ -117,8 +125,8 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
     else:
         from torchrl.collectors import Collector
 
-        from erl.episodic_env import EpisodicEnv, episodes
-        from erl.policy import WeightSampler
+        EpisodicEnv, episodes = _erl("collect", "episodic_env").EpisodicEnv, _erl("collect", "episodic_env").episodes
+        WeightSampler = _erl("nets", "policy").WeightSampler
 
         sampler = WeightSampler(policy)  # as erl.train: the k-th reset draws iteration k's contexts
         batches = iter(Collector(EpisodicEnv(env, mp, reset_seed=lambda k: k), sampler,
@@ -141,7 +149,7 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
             batch = runner.collect(start)
             t["collect"] = time.perf_counter() - t0
         else:  # erl.train's path: TorchRL's Collector over the episodic env
-            if hasattr(sampler, "update_norm_next"):  # a checkout from before erl.collection
+            if hasattr(sampler, "update_norm_next"):  # a checkout from before erl.collect.collection
                 sampler.update_norm_next()
             batch = episodes(next(batches))
             t["collect"] = time.perf_counter() - t0
@@ -195,7 +203,7 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
             cfg = compose("config", overrides=_overrides(algo, mp_name, threads)
                           + [f"iterations={iterations + 1}", "logger=csv"])
         erl_train.train(cfg, run_dir)
-        from erl.metrics import read_metrics
+        read_metrics = _erl("run", "metrics").read_metrics
 
         rows = read_metrics(Path(run_dir) / "metrics.csv")
         best["train"] = min(r["perf/iteration_s"] for r in rows[1:]) if len(rows) > 1 else rows[0]["perf/iteration_s"]

@@ -2,7 +2,7 @@
 #   python -m erl.train                                  # default: small TCE + BMP job
 #   python -m erl.train mp=prodmp algo=bbrl task=box_pushing_dense budget=full   # reference batch sizes
 #   python -m erl.train -m mp=bmp,promp,prodmp seed=0,1,2,3   # 12-run sweep
-# Schemas: erl/config.py (unknown keys / wrong types fail before any work starts).
+# Schemas: erl/run/config.py (unknown keys / wrong types fail before any work starts).
 defaults:
   - base_config
   - mp: bmp

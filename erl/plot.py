@@ -2,7 +2,7 @@
 
 Finds every ``metrics.csv`` under the directory and groups runs by (task, algorithm, MP) from
 the ``config.yaml`` next to it. Each task gets its own panel and each (algorithm, MP) its own
-curve: the mean over seeds with its 95 % bootstrap confidence interval (:mod:`erl.curves`), on
+curve: the mean over seeds with its 95 % bootstrap confidence interval (:mod:`erl.run.curves`), on
 the interactions every seed of the group reached; a seed that stops earlier is named in the
 legend. Writes a PNG (default ``<sweep dir>/<metric>.png``).
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from erl.curves import ALGO_NAMES, MP_NAMES, Curve, format_interactions, summarize
-from erl.metrics import read_metrics
+from erl.run.curves import ALGO_NAMES, MP_NAMES, Curve, format_interactions, summarize
+from erl.run.metrics import read_metrics
 
 __all__ = ["collect_runs", "group_curves", "plot_sweep", "main"]
 
@@ -68,7 +68,7 @@ def collect_runs(sweep_dir: str | Path, metric: str, x: str = "train/interaction
 
 
 def group_curves(runs: dict) -> dict[tuple[str, str, str], Curve]:
-    """One :class:`~erl.curves.Curve` (mean, 95 % bootstrap CI) per (task, algo, mp)."""
+    """One :class:`~erl.run.curves.Curve` (mean, 95 % bootstrap CI) per (task, algo, mp)."""
     return {key: summarize(seeds) for key, seeds in sorted(runs.items())}
 
 

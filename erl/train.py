@@ -34,25 +34,25 @@ from tensordict import TensorDict
 from torch import Tensor
 from tqdm import tqdm
 
-import erl.config  # noqa: F401  (registers the structured-config schemas)
-from erl.collection import (CollectorError, IterationSeeds, ShardFactory, close_collector, iteration_seed, make_collector,
+import erl.run.config  # noqa: F401  (registers the structured-config schemas)
+from erl.collect.collection import (CollectorError, IterationSeeds, ShardFactory, close_collector, iteration_seed, make_collector,
                             shard_sizes, sync_weights)
-from erl.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
-from erl.devices import resolve_device
-from erl.episodic_env import EpisodicEnv, episodes
-from erl.execution import WEIGHTS_KEY, boundary_values
-from erl.kinodynamic import velocity_violations
-from erl.loss import loss_total
-from erl.metrics import MetricsLogger, read_metrics
-from erl.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
-from erl.paths import conf_dir
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY, WeightSampler
-from erl.trust_region import TrustRegion
+from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
+from erl.run.devices import resolve_device
+from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.collect.execution import WEIGHTS_KEY, boundary_values
+from erl.algos.kinodynamic import velocity_violations
+from erl.algos.loss import loss_total
+from erl.run.metrics import MetricsLogger, read_metrics
+from erl.run.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
+from erl.run.paths import conf_dir
+from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY, WeightSampler
+from erl.algos.trust_region import TrustRegion
 
 # the losses and MPs load with the trainer, not at a job's first use: a long-lived sweep worker
 # (hydra/launcher=local) then runs all its jobs with the code it started with, even when the
 # checkout changes underneath (the tasks stay lazy: the analytic one must not import MuJoCo)
-for _module in ("erl.bbrl", "erl.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
+for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
     importlib.import_module(_module)
 
 __all__ = ["train", "main", "build", "iteration_seed", "velocity_limits"]
@@ -161,7 +161,7 @@ def evaluate(eval_env: EpisodicEnv, actor, seed: int) -> dict[str, float]:
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     """Run (or resume) one training run into ``run_dir``; returns the last iteration's metrics."""
-    erl.config.validate(cfg)  # unknown keys (also +key=value appends) fail before any work
+    erl.run.config.validate(cfg)  # unknown keys (also +key=value appends) fail before any work
     device = resolve_device(cfg.device)  # and so does a device this machine does not have
     run_dir = Path(run_dir)
     log.info("run directory: %s", run_dir.resolve())
@@ -258,7 +258,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         })
 
     # ---------------------------------------------------------------- collector
-    # episodes through a TorchRL collector (erl.collection): one step of the episodic env per
+    # episodes through a TorchRL collector (erl.collect.collection): one step of the episodic env per
     # episode, sampled as μ + L·ε; the k-th reset (the collector's first, then its reset after each
     # batch's done) draws the contexts and noise of iteration start_iter + k from that iteration's seed
     sampler = WeightSampler(policy)

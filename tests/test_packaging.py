@@ -50,8 +50,8 @@ def test_wheel_holds_every_module_asset_and_config(wheel):
 def test_unpacked_wheel_composes_its_own_configs(wheel, tmp_path):
     zipfile.ZipFile(wheel).extractall(tmp_path)
     code = (
-        "import erl, erl.paths; "
-        "print(erl.__file__); print(erl.paths.conf_dir())"
+        "import erl, erl.run.paths; "
+        "print(erl.__file__); print(erl.run.paths.conf_dir())"
     )
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)

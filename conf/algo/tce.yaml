@@ -1,5 +1,5 @@
 # TCE (Li et al. 2024): segment-wise ratio from MP marginals, step value net on GAE targets;
-# what differs from the shared defaults (erl.config.AlgoConfig, erl.tce.TCELoss: 25 segments of 4 steps)
+# what differs from the shared defaults (erl.run.config.AlgoConfig, erl.algos.tce.TCELoss: 25 segments of 4 steps)
 defaults:
   - /schema/algo/tce@_here_
   - _self_

@@ -1,4 +1,4 @@
 # one row per iteration in <run dir>/metrics.csv
 csv:
-  _target_: erl.metrics.MetricsLogger
+  _target_: erl.run.metrics.MetricsLogger
   filename: metrics.csv

@@ -8,7 +8,7 @@
    control points, 3 of them fixed by start position/velocity and end velocity 0; ProDMP 8 + goal).
    Runs resume from their checkpoints, and finished runs are skipped, when the command is rerun.
 2. Plots the success rate against environment interactions, mean and 95 % bootstrap CI over
-   seeds (:mod:`erl.curves`), on the interactions all seeds reached, from each run's
+   seeds (:mod:`erl.run.curves`), on the interactions all seeds reached, from each run's
    ``metrics.csv``; writes the curves (``box_pushing_curves.csv``) and the success at 1, 3 and 5 M
    interactions (``box_pushing_table.csv``).
 3. Plots the velocity of joint 3 (``joint3``, index 2) over the 2-s episode for both MPs from the
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
-from erl.paths import conf_dir
+from erl.run.paths import conf_dir
 
 __all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "learning_curves", "curve_rows",
            "success_table", "plot_curves", "velocity_profiles", "save_profiles", "load_profiles", "make_train_mp", "main"]
@@ -102,7 +102,7 @@ def find_runs(sweep_dir: Path, mps, algos) -> dict[tuple[str, str], dict[int, Pa
 
 def finished_runs(runs: dict, iterations: int) -> dict:
     """Only the runs whose ``metrics.csv`` holds all ``iterations`` rows (groups without one drop out)."""
-    from erl.metrics import read_metrics
+    from erl.run.metrics import read_metrics
 
     out = {}
     for key, seeds in runs.items():
@@ -113,14 +113,14 @@ def finished_runs(runs: dict, iterations: int) -> dict:
 
 
 def learning_curves(runs, column: str, x_column: str = "train/interactions") -> dict:
-    """:class:`erl.curves.Curve` of ``column`` against ``x_column`` per ``(algo, mp)``.
+    """:class:`erl.run.curves.Curve` of ``column`` against ``x_column`` per ``(algo, mp)``.
 
     Seeds are aligned on the interactions all of them reached (a shorter seed is recorded in
     ``Curve.short_seeds``); NaN cells (iterations without evaluation) are dropped; the band is the
     95 % bootstrap CI of the mean over seeds.
     """
-    from erl.curves import summarize
-    from erl.metrics import read_metrics
+    from erl.run.curves import summarize
+    from erl.run.metrics import read_metrics
 
     out = {}
     for key, seeds in runs.items():
@@ -159,7 +159,7 @@ def success_table(curves: dict, at: list[float]) -> list[dict]:
 
 
 def _group_label(algo: str, mp: str, c) -> str:
-    from erl.curves import ALGO_NAMES, MP_NAMES, format_interactions
+    from erl.run.curves import ALGO_NAMES, MP_NAMES, format_interactions
 
     label = f"{MP_NAMES.get(mp, mp)} + {ALGO_NAMES.get(algo, algo.upper())} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)}"
     if c.short_seeds:
@@ -174,7 +174,7 @@ def plot_curves(panels: list[tuple[str, dict]], path: Path, task: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from erl.curves import format_interactions
+    from erl.run.curves import format_interactions
 
     fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 4.4), squeeze=False)
     keys = sorted({k for _, curves in panels for k in curves})
@@ -200,7 +200,7 @@ def plot_curves(panels: list[tuple[str, dict]], path: Path, task: str) -> Path:
 
 def _schema(name: str):
     try:
-        import erl.config as ec
+        import erl.run.config as ec
 
         return {"bmp": ec.BMPConfig, "prodmp": ec.ProDMPConfig, "promp": ec.ProMPConfig}[name]
     except (ImportError, AttributeError, KeyError):
@@ -220,17 +220,17 @@ def make_train_mp(name: str, num_dof: int, duration: float):
     schema = _schema(name)
     cfg = OmegaConf.merge(OmegaConf.structured(schema), raw) if schema is not None else raw
     if "_target_" not in cfg:
-        raise ValueError(f"{path} has no _target_ and erl.config has no schema for {name!r}")
+        raise ValueError(f"{path} has no _target_ and erl.run.config has no schema for {name!r}")
     kwargs = {"num_dof": num_dof, "duration": cfg.get("duration") or duration}
     return instantiate(cfg, **kwargs)
 
 
 def _boundary_values(mp, init_pos, init_vel):
     try:
-        from erl.execution import boundary_values
+        from erl.collect.execution import boundary_values
 
         return boundary_values(mp, init_pos, init_vel)
-    except ImportError:  # the same rule as erl.execution: start state, end velocity 0
+    except ImportError:  # the same rule as erl.collect.execution: start state, end velocity 0
         avail = {"init_pos": init_pos, "init_vel": init_vel, "end_vel": torch.zeros_like(init_vel)}
         return {k: avail[k] for k in mp.required_values}
 
@@ -240,8 +240,8 @@ def _profile_from_checkpoint(run_dir: Path, joint: int, times: torch.Tensor):
     try:
         from omegaconf import OmegaConf
 
-        from erl.checkpoint import load_checkpoint
-        from erl.policy import MEAN_KEY
+        from erl.run.checkpoint import load_checkpoint
+        from erl.nets.policy import MEAN_KEY
         from erl.train import build
     except ImportError:
         return None
@@ -337,7 +337,7 @@ def _plot_profiles(profiles: dict, joint: int, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from erl.curves import MP_NAMES
+    from erl.run.curves import MP_NAMES
 
     fig, ax = plt.subplots(1, 1, figsize=(6.6, 4.2))
 

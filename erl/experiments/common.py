@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from erl.paths import conf_dir
+from erl.run.paths import conf_dir
 
 __all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "save_json", "save_figure", "report"]
 

@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from erl.curves import MP_NAMES
+from erl.run.curves import MP_NAMES
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 from erl.experiments.digits import make_digits
 from erl.experiments.regression import make_mp

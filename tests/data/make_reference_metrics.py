@@ -29,7 +29,7 @@ COMMON = ["logger=csv", "progress=false", "seed=3", "num_threads=1", "algo.num_e
 
 def run(root: Path, name: str, out: Path) -> Path:
     """Train case ``name`` with the configs of checkout ``root`` into ``out / name``."""
-    import erl.config  # noqa: F401
+    import erl.run.config  # noqa: F401
     from erl.train import train
 
     torch.set_num_threads(1)

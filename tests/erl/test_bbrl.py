@@ -5,12 +5,12 @@ import torch
 from tensordict import TensorDict
 from torch.distributions import MultivariateNormal
 
-from erl.bbrl import BBRLLoss
-from erl.loss import loss_total
-from erl.policy import make_policy
-from erl.projections import make_projection
-from erl.trust_region import TrustRegion
-from erl.value import make_value_net
+from erl.algos.bbrl import BBRLLoss
+from erl.algos.loss import loss_total
+from erl.nets.policy import make_policy
+from erl.algos.projections import make_projection
+from erl.algos.trust_region import TrustRegion
+from erl.nets.value import make_value_net
 
 torch.set_num_threads(1)
 N, C, P = 6, 3, 5

@@ -16,11 +16,11 @@ import pytest
 import torch
 from torchrl.envs import check_env_specs
 
-from erl.checkpoint import load_checkpoint
-from erl.collection import IterationSeeds, close_collector, ShardFactory, make_collector, shard_sizes, sync_weights
-from erl.episodic_env import EpisodicEnv, episodes
-from erl.metrics import read_metrics
-from erl.policy import WeightSampler, make_policy
+from erl.run.checkpoint import load_checkpoint
+from erl.collect.collection import IterationSeeds, close_collector, ShardFactory, make_collector, shard_sizes, sync_weights
+from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.run.metrics import read_metrics
+from erl.nets.policy import WeightSampler, make_policy
 from mp.bmp import BMP
 from tasks.sharding import check_shard
 from tasks.via_point import ViaPointEnv
@@ -150,7 +150,7 @@ ARGS = ["task=via_point", "algo=tce", "mp=bmp", "progress=false", "eval_every=2"
 
 
 def _train(run_dir: Path, *extra: str, timeout: int = 400) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, "-m", "erl.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=timeout)
 

@@ -10,8 +10,8 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
 
-import erl.config  # noqa: F401  (registers the schemas)
-from erl.config import TrustRegionKind
+import erl.run.config  # noqa: F401  (registers the schemas)
+from erl.run.config import TrustRegionKind
 
 ROOT = Path(__file__).resolve().parents[2]
 CONF = str(ROOT / "conf")
@@ -113,8 +113,8 @@ def test_bad_keys_fail_naming_them(override, key):
 def test_appended_key_fails_validation():
     cfg = _compose("+task.num_dofs=3")
     with pytest.raises(KeyError, match="task.num_dofs"):
-        erl.config.validate(cfg)
-    erl.config.validate(_compose("logger=[csv,rerun]", "mp=prodmp"))
+        erl.run.config.validate(cfg)
+    erl.run.config.validate(_compose("logger=[csv,rerun]", "mp=prodmp"))
 
 
 def test_cli_bad_key_fails_before_any_work(tmp_path):
@@ -162,14 +162,14 @@ def test_schema_names_are_not_options():
 def test_values_out_of_range_are_named(override, key, allowed):
     cfg = _compose(*override.split())
     with pytest.raises(ValueError, match=f"config key '{key}' must be .*{allowed}"):
-        erl.config.validate(cfg)
+        erl.run.config.validate(cfg)
 
 
 def test_every_default_config_is_in_range():
     for algo in ("bbrl", "tce"):
         for task in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse"):
             for budget in ("small", "full"):
-                erl.config.validate(_compose(f"algo={algo}", f"task={task}", f"budget={budget}"))
+                erl.run.config.validate(_compose(f"algo={algo}", f"task={task}", f"budget={budget}"))
 
 
 # ---------------------------------------------------------------------- one source of defaults
@@ -180,7 +180,7 @@ def _signature_defaults(target: str, group: str) -> dict:
     obj = get_object(target)
     params = inspect.signature(obj.__init__ if isinstance(obj, type) else obj).parameters
     return {name: (list(p.default) if isinstance(p.default, tuple) else p.default)
-            for name, p in params.items() if name != "self" and name not in erl.config.TRAINER_GIVEN[group]}
+            for name, p in params.items() if name != "self" and name not in erl.run.config.TRAINER_GIVEN[group]}
 
 
 _CONSTRUCTED = [("mp", "mp", g) for g in ("bmp", "prodmp", "promp")] + \
@@ -210,23 +210,23 @@ def test_yaml_files_set_only_what_differs_from_the_code(group, kind, option):
         assert cfg[key] == expected, f"{group}={option}: {key} is {cfg[key]!r}, neither the YAML's nor the code's {default!r}"
 
 
-@pytest.mark.parametrize("algo,loss_target", [("bbrl", "erl.bbrl.BBRLLoss"), ("tce", "erl.tce.TCELoss")])
+@pytest.mark.parametrize("algo,loss_target", [("bbrl", "erl.algos.bbrl.BBRLLoss"), ("tce", "erl.algos.tce.TCELoss")])
 def test_algo_networks_and_losses_default_to_their_signatures(algo, loss_target):
     """policy, critic and loss come from make_policy, make_value_net and the LossModule's signature,
-    and the algo YAML files restate none of the trainer's own defaults (erl.config.AlgoConfig)."""
+    and the algo YAML files restate none of the trainer's own defaults (erl.run.config.AlgoConfig)."""
     from dataclasses import MISSING as NO_DEFAULT
     from dataclasses import fields
 
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.to_container(_compose(f"algo={algo}").algo, enum_to_str=True)
-    for sub, target, kind in (("policy", "erl.policy.make_policy", "policy"),
-                              ("critic", "erl.value.make_value_net", "critic"), ("loss", loss_target, "loss")):
+    for sub, target, kind in (("policy", "erl.nets.policy.make_policy", "policy"),
+                              ("critic", "erl.nets.value.make_value_net", "critic"), ("loss", loss_target, "loss")):
         defaults = _signature_defaults(target, kind)
         assert {k: v for k, v in cfg[sub].items() if k != "_target_"} == defaults, sub
     raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "algo" / f"{algo}.yaml"))
     raw.pop("defaults")
-    base = {f.name: f.default for f in fields(erl.config.AlgoConfig) if f.default is not NO_DEFAULT}
+    base = {f.name: f.default for f in fields(erl.run.config.AlgoConfig) if f.default is not NO_DEFAULT}
     for key, value in raw.items():
         old = base[key].value if hasattr(base[key], "value") else base[key]
         assert value != old, f"conf/algo/{algo}.yaml restates {key}={value!r}, AlgoConfig's default"

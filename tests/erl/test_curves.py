@@ -1,4 +1,4 @@
-"""erl.curves: the bootstrap interval against closed forms and scipy, and the alignment of seeds."""
+"""erl.run.curves: the bootstrap interval against closed forms and scipy, and the alignment of seeds."""
 
 import itertools
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from erl.curves import bootstrap_ci, format_interactions, summarize
+from erl.run.curves import bootstrap_ci, format_interactions, summarize
 
 
 def test_two_seeds_closed_form():

@@ -6,7 +6,7 @@ import sys
 import pytest
 import torch
 
-from erl.devices import resolve_device
+from erl.run.devices import resolve_device
 
 NO_CUDA = not torch.cuda.is_available()
 

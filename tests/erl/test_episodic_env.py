@@ -8,9 +8,9 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import check_env_specs
 
-from erl.episodic_env import EpisodicEnv, episodes
-from erl.execution import boundary_values
-from erl.policy import make_policy, weight_actor
+from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.collect.execution import boundary_values
+from erl.nets.policy import make_policy, weight_actor
 from mp import BMP, ProDMP
 from tasks.via_point import ViaPointEnv
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-import erl.config  # noqa: F401
+import erl.run.config  # noqa: F401
 from erl.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -63,7 +63,7 @@ def test_live_rerun_stream_is_a_schema_key_and_a_missing_viewer_does_not_stop_tr
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     cfg = _cfg("logger=rerun", f"logger.rerun.stream={url}", "logger.rerun.log_every=1", "logger.rerun.flush_timeout=0.5")
     assert cfg.logger.rerun.stream == url and cfg.logger.rerun.spawn is False
-    erl.config.validate(cfg)  # no `+` append needed
+    erl.run.config.validate(cfg)  # no `+` append needed
     with pytest.warns(Warning, match="Flush timed out|failed"):  # said, not raised
         train(cfg, tmp_path)
     assert (tmp_path / "rollouts.rrd").stat().st_size > 0 and (tmp_path / "metrics.csv").exists()

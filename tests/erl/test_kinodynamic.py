@@ -1,4 +1,4 @@
-"""Velocity bounds inside the losses (erl.kinodynamic): the penalty against a brute-force control-
+"""Velocity bounds inside the losses (erl.algos.kinodynamic): the penalty against a brute-force control-
 point computation, its same-noise weights, its gradient, the dense violation check, and errors."""
 
 from __future__ import annotations
@@ -7,13 +7,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from erl.bbrl import BBRLLoss
-from erl.execution import boundary_values
-from erl.kinodynamic import check_mode, same_noise_weights, velocity_penalty, velocity_violations
-from erl.loss import loss_total
-from erl.policy import make_policy
-from erl.trust_region import TrustRegion
-from erl.value import make_value_net
+from erl.algos.bbrl import BBRLLoss
+from erl.collect.execution import boundary_values
+from erl.algos.kinodynamic import check_mode, same_noise_weights, velocity_penalty, velocity_violations
+from erl.algos.loss import loss_total
+from erl.nets.policy import make_policy
+from erl.algos.trust_region import TrustRegion
+from erl.nets.value import make_value_net
 from mp import BMP, ProDMP
 
 F64 = torch.float64
@@ -119,7 +119,7 @@ def test_training_with_the_penalty_logs_the_term_and_the_violation_rate(tmp_path
 
     from hydra import compose, initialize_config_dir
 
-    from erl.metrics import read_metrics
+    from erl.run.metrics import read_metrics
     from erl.train import train, velocity_limits
     from tasks.box_pushing import BoxPushingEnv
 

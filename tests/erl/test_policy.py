@@ -7,9 +7,9 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from erl.normalization import RunningNorm
-from erl.policy import GaussianWeightPolicy, make_policy
-from erl.value import make_value_net
+from erl.nets.normalization import RunningNorm
+from erl.nets.policy import GaussianWeightPolicy, make_policy
+from erl.nets.value import make_value_net
 
 torch.set_num_threads(1)
 

@@ -1,4 +1,4 @@
-"""Tests of the trust-region projection layers (erl.projections), Otto et al., ICLR 2021.
+"""Tests of the trust-region projection layers (erl.algos.projections), Otto et al., ICLR 2021.
 
 Distances are recomputed independently of the library: KL with torch.distributions, W2 with
 scipy.linalg.sqrtm in NumPy, Frobenius with plain torch ops; the KL multiplier against scipy's brentq
@@ -16,7 +16,7 @@ import scipy.optimize
 import torch
 from torch.distributions import MultivariateNormal, kl_divergence
 
-from erl.projections import (
+from erl.algos.projections import (
     FrobeniusProjection,
     KLProjection,
     NoProjection,
@@ -241,7 +241,7 @@ def test_gradcheck(kind, mixed):
 
 def test_kl_multiplier_gradient_matches_finite_difference_of_eta():
     """dη/dL from the implicit function theorem against a central difference of the solver."""
-    from erl.projections.kl import _KLCovMultiplier
+    from erl.algos.projections.kl import _KLCovMultiplier
 
     mean, tril, old_mean, old_tril = _pair(8, batch=(2,), num_dim=3)
     num_dim = 3

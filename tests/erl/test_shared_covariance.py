@@ -12,13 +12,13 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from erl.bbrl import BBRLLoss
-from erl.execution import boundary_values
-from erl.loss import loss_total
-from erl.policy import make_policy
-from erl.tce import TCELoss
-from erl.trust_region import TrustRegion
-from erl.value import make_value_net
+from erl.algos.bbrl import BBRLLoss
+from erl.collect.execution import boundary_values
+from erl.algos.loss import loss_total
+from erl.nets.policy import make_policy
+from erl.algos.tce import TCELoss
+from erl.algos.trust_region import TrustRegion
+from erl.nets.value import make_value_net
 from mp.distribution import TrajectoryDistribution
 from test_tce import _mp  # the same MPs, on the same D, T and DT
 

@@ -10,13 +10,13 @@ import torch
 from tensordict import TensorDict
 from torch.distributions import MultivariateNormal
 
-from erl.execution import boundary_values
-from erl.loss import loss_total
-from erl.policy import make_policy
-from erl.projections import make_projection
-from erl.tce import TCELoss, alive_mask, segment_advantages, segment_times
-from erl.trust_region import TrustRegion
-from erl.value import make_value_net
+from erl.collect.execution import boundary_values
+from erl.algos.loss import loss_total
+from erl.nets.policy import make_policy
+from erl.algos.projections import make_projection
+from erl.algos.tce import TCELoss, alive_mask, segment_advantages, segment_times
+from erl.algos.trust_region import TrustRegion
+from erl.nets.value import make_value_net
 from mp.bmp import BMP
 from mp.prodmp import ProDMP
 

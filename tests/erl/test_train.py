@@ -8,11 +8,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-import erl.config  # noqa: F401
-from erl.checkpoint import load_checkpoint
-from erl.episodic_env import EpisodicEnv
-from erl.metrics import read_metrics
-from erl.optim import NonFiniteError
+import erl.run.config  # noqa: F401
+from erl.run.checkpoint import load_checkpoint
+from erl.collect.episodic_env import EpisodicEnv
+from erl.run.metrics import read_metrics
+from erl.run.optim import NonFiniteError
 from erl.train import train
 
 torch.set_num_threads(1)

@@ -10,9 +10,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-import erl.config  # noqa: F401
-from erl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from erl.metrics import read_metrics
+import erl.run.config  # noqa: F401
+from erl.run.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from erl.run.metrics import read_metrics
 from erl.train import train
 
 torch.set_num_threads(1)
@@ -153,7 +153,7 @@ def test_a_run_whose_checkpoint_went_missing_is_not_wiped(tmp_path):
 
 
 def test_a_checkpoint_from_before_an_added_key_resumes_when_the_key_has_its_old_behaviour():
-    from erl.checkpoint import config_diff
+    from erl.run.checkpoint import config_diff
 
     old = {"seed": 0, "algo": {"name": "tce", "policy_lr": 3e-4}}
     new = {"seed": 0, "algo": {"name": "tce", "policy_lr": 3e-4, "kinodynamic": "none", "kinodynamic_coeff": 1.0,

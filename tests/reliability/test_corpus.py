@@ -197,7 +197,7 @@ def test_via_point_episodes_bad_targets(bad, match):
     ("iteration,train/return\n,1.0\n", "a row has no 'iteration'"),
 ])
 def test_a_garbage_metrics_csv_names_the_file_and_resume_false(tmp_path, content, match):
-    from erl.metrics import MetricsLogger
+    from erl.run.metrics import MetricsLogger
 
     (tmp_path / "metrics.csv").write_text(content)
     with pytest.raises(ValueError, match=f"metrics.csv.*{match}.*resume=false"):

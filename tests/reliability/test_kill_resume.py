@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from erl.logging import read_mcap
-from erl.metrics import read_metrics
+from erl.run.metrics import read_metrics
 
 ROOT = Path(__file__).resolve().parents[2]
 ITERATIONS = 40

@@ -24,6 +24,8 @@ from typing import Any
 
 import torch
 
+from erl import moved_name
+
 __all__ = ["save_checkpoint", "load_checkpoint", "clean_stale_files", "config_diff", "CheckpointError",
            "CHECKPOINT_NAME", "CHECKPOINT_KEYS"]
 
@@ -117,7 +119,7 @@ def load_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
     return state
 
 
-#: temp files of atomic writes (this module's and erl.metrics'); a kill between write and rename leaves them
+#: temp files of atomic writes (this module's and erl.run.metrics'); a kill between write and rename leaves them
 STALE_NAMES = (CHECKPOINT_NAME + ".tmp", "metrics.csv.tmp")
 
 
@@ -175,6 +177,8 @@ def config_diff(old: dict, new: dict, prefix: str = "", ignore: tuple[str, ...] 
             continue
         if a == "<missing>" and _is_constructor_default(new.get("_target_"), key, b):
             continue  # a config from before the schema listed this argument ran with its default
+        if key == "_target_" and isinstance(a, str) and isinstance(b, str) and moved_name(a) == moved_name(b):
+            continue  # a checkpoint from before a module moved (erl.MOVED) names the same object
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_diff(a, b, name + ".", ignore)
         elif a != b:

@@ -27,7 +27,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
-from erl.loss import EpisodeKeys, EpisodicLoss
+from erl.algos.loss import EpisodeKeys, EpisodicLoss
 
 __all__ = ["BBRLLoss", "normalize"]
 
@@ -40,16 +40,16 @@ def normalize(x: Tensor, eps: float = 1e-8) -> Tensor:
 
 
 class BBRLLoss(EpisodicLoss):
-    """Policy and critic losses of BBRL, as a TorchRL ``LossModule`` (see :mod:`erl.loss`).
+    """Policy and critic losses of BBRL, as a TorchRL ``LossModule`` (see :mod:`erl.algos.loss`).
 
     Args:
         policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel: see
-            :class:`erl.loss.EpisodicLoss`; the critic reads the context (``critic_in_key``); ``mp``
+            :class:`erl.algos.loss.EpisodicLoss`; the critic reads the context (``critic_in_key``); ``mp``
             is only needed for a kinodynamic bound.
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
         entropy_coeff: coefficient of an entropy bonus (0 in [1]).
 
-    The batch is a collected batch in the layout of :func:`erl.episodic_env.episodes`; :meth:`prepare`
+    The batch is a collected batch in the layout of :func:`erl.collect.episodic_env.episodes`; :meth:`prepare`
     adds ``advantage`` ``[N]``, ``value_target`` ``[N]`` and ``sample_log_prob`` ``[N]``.
     """
 

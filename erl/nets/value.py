@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from erl.normalization import RunningNorm
-from erl.policy import mlp
+from erl.nets.normalization import RunningNorm
+from erl.nets.policy import mlp
 
 __all__ = ["ValueNet", "make_value_net", "VALUE_KEY"]
 

@@ -1,13 +1,13 @@
 """Episode collection through TorchRL's collectors: ``collector=local|multiprocess|ray``.
 
-One iteration's batch of ``N`` episodes is one step of :class:`erl.episodic_env.EpisodicEnv`.
+One iteration's batch of ``N`` episodes is one step of :class:`erl.collect.episodic_env.EpisodicEnv`.
 ``local`` steps it in this process with TorchRL's ``Collector``. ``multiprocess`` and ``ray`` split
 it into ``workers`` shards of consecutive episodes (tasks built with ``shard=(offset, N)``, see
 :mod:`tasks.sharding`), each an episodic env of its own run by TorchRL's ``MultiSyncCollector``
 (processes) or ``RayCollector`` (Ray actors) with a copy of the sampler. Shards draw the whole
-batch's contexts and keep their own rows, and :class:`erl.policy.WeightSampler` draws episode
+batch's contexts and keep their own rows, and :class:`erl.nets.policy.WeightSampler` draws episode
 ``i``'s noise as row ``i`` of the batch's, so every kind collects the same batch for the same seed
-(:func:`erl.episodic_env.episodes` puts the rows back in episode order).
+(:func:`erl.collect.episodic_env.episodes` puts the rows back in episode order).
 
 What erl adds to TorchRL here, and why: the shard factories (TorchRL splits frames over workers,
 not one env's episodes), :func:`sync_weights` (a sampler's normaliser buffers must travel with
@@ -28,7 +28,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 from torchrl.weight_update import MultiProcessWeightSyncScheme
 
-from erl.episodic_env import EpisodicEnv
+from erl.collect.episodic_env import EpisodicEnv
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
            "close_collector",
@@ -111,7 +111,7 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         kind: ``local`` (``env``, in this process), ``multiprocess`` or ``ray`` (``shards``).
         policy_device: where the local collector's sampler runs; workers sample on their CPU (the
             update may run on a GPU: :func:`sync_weights` sends them CPU copies).
-        sampler: the actor (:class:`erl.policy.WeightSampler`); workers get copies, kept current
+        sampler: the actor (:class:`erl.nets.policy.WeightSampler`); workers get copies, kept current
             with :func:`sync_weights`.
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
     """

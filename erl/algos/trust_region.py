@@ -1,9 +1,9 @@
 """The trust region of a policy update: a projection layer, PPO clipping, or nothing.
 
 ``algo.trust_region`` selects ``kl`` | ``w2`` | ``frobenius`` (differentiable projections of
-Otto et al. 2021 from :mod:`erl.projections`: the projected Gaussian enters the ratio and
+Otto et al. 2021 from :mod:`erl.algos.projections`: the projected Gaussian enters the ratio and
 a regression loss pulls the network toward it), ``clip`` (PPO's clipped ratio,
-:func:`erl.clip.surrogate`) or ``none`` (plain ratio). The entropy schedule (a lower
+:func:`erl.algos.clip.surrogate`) or ``none`` (plain ratio). The entropy schedule (a lower
 bound on the entropy decaying linearly to ``target_entropy``) is applied by the
 projection layer for every kind.
 """
@@ -14,9 +14,9 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from erl.clip import surrogate
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
-from erl.projections import make_projection
+from erl.algos.clip import surrogate
+from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
+from erl.algos.projections import make_projection
 
 __all__ = ["TrustRegion", "TRUST_REGIONS"]
 

@@ -35,10 +35,10 @@ References:
 
 from __future__ import annotations
 
-from erl.projections.base import BaseProjection, NoProjection, gaussian_entropy, gaussian_kl_parts, mahalanobis_sq
-from erl.projections.frobenius import FrobeniusProjection
-from erl.projections.kl import KLProjection
-from erl.projections.w2 import W2Projection
+from erl.algos.projections.base import BaseProjection, NoProjection, gaussian_entropy, gaussian_kl_parts, mahalanobis_sq
+from erl.algos.projections.frobenius import FrobeniusProjection
+from erl.algos.projections.kl import KLProjection
+from erl.algos.projections.w2 import W2Projection
 
 __all__ = [
     "BaseProjection",

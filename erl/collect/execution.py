@@ -1,6 +1,6 @@
 """Episodic execution helpers: the boundary values an MP takes from a task's start state.
 
-Episodes are collected by TorchRL's collectors over :class:`erl.episodic_env.EpisodicEnv`
+Episodes are collected by TorchRL's collectors over :class:`erl.collect.episodic_env.EpisodicEnv`
 (one step = one episode, action = the MP weights).
 """
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from erl.projections.base import PrecisionScaledProjection
+from erl.algos.projections.base import PrecisionScaledProjection
 
 __all__ = ["FrobeniusProjection"]
 

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from erl.projections.base import PrecisionScaledProjection
+from erl.algos.projections.base import PrecisionScaledProjection
 
 __all__ = ["W2Projection"]
 

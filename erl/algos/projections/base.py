@@ -160,7 +160,7 @@ class BaseProjection(nn.Module):
 
     Examples:
         >>> import torch
-        >>> from erl.projections import KLProjection
+        >>> from erl.algos.projections import KLProjection
         >>> proj = KLProjection(mean_bound=0.05, cov_bound=0.0005)
         >>> mean, old_mean = torch.randn(8, 3), torch.zeros(8, 3)
         >>> tril = old_tril = torch.eye(3).expand(8, 3, 3)

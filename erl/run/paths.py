@@ -11,7 +11,7 @@ from pathlib import Path
 
 __all__ = ["conf_dir"]
 
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parents[1]  # erl/
 
 
 def conf_dir() -> Path:

@@ -22,12 +22,12 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import Tensor, nn
 from torch.distributions import MultivariateNormal
 
-from erl.normalization import RunningNorm
+from erl.nets.normalization import RunningNorm
 
 __all__ = ["GaussianWeightPolicy", "make_policy", "weight_actor", "WeightSampler", "mlp", "CONTEXT_KEY", "MEAN_KEY", "SCALE_TRIL_KEY"]
 
 CONTEXT_KEY = "context"
-SAMPLING_KEY = "sampling"  # erl.episodic_env.SAMPLING_KEY: how to draw a batch split over processes
+SAMPLING_KEY = "sampling"  # erl.collect.episodic_env.SAMPLING_KEY: how to draw a batch split over processes
 MEAN_KEY = "weight_mean"
 SCALE_TRIL_KEY = "weight_scale_tril"
 
@@ -170,7 +170,7 @@ def make_policy(
 def weight_actor(policy: TensorDictModule):
     """``policy`` as TorchRL's ``ProbabilisticActor``: writes ``action`` = weights drawn from
     ``N(weight_mean, weight_scale_tril weight_scale_trilᵀ)`` (the mean under deterministic
-    exploration), for TorchRL's collectors on :class:`erl.episodic_env.EpisodicEnv`."""
+    exploration), for TorchRL's collectors on :class:`erl.collect.episodic_env.EpisodicEnv`."""
     from torch.distributions import MultivariateNormal
     from torchrl.modules import ProbabilisticActor
 
@@ -181,7 +181,7 @@ def weight_actor(policy: TensorDictModule):
 class WeightSampler(TensorDictModuleBase):
     """The policy as a collector's actor, drawing ``action = μ + L ε`` (the mean when ``deterministic``).
 
-    On :class:`erl.episodic_env.EpisodicEnv`'s observations, which carry ``"sampling"``, a batch is
+    On :class:`erl.collect.episodic_env.EpisodicEnv`'s observations, which carry ``"sampling"``, a batch is
     drawn the same way however its episodes are split over processes, as one process draws it:
 
     * ``ε`` is row ``episode_index`` of ``randn(episodes, P)`` from a generator seeded with the

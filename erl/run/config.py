@@ -17,7 +17,7 @@ Layout::
     conf/algo/{bbrl,tce}.yaml               -> BBRLConfig, TCEConfig
     conf/task/{via_point,box_pushing_*}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig
     conf/logger/{none,csv,rerun,mcap}.yaml  -> LoggersConfig (several at once: logger=[csv,rerun])
-    conf/collector/{local,multiprocess,ray}.yaml -> CollectorConfig (erl.collection)
+    conf/collector/{local,multiprocess,ray}.yaml -> CollectorConfig (erl.collect.collection)
     conf/budget/{small,full}.yaml           small default job (~1 min) | reference batch sizes (_global_)
     conf/specialize/<algo>_<task>.yaml      optional per-(algo, task) overrides (sparse rewards)
     conf/hydra/launcher/{local,slurm}.yaml  joblib / submitit_slurm launchers
@@ -61,7 +61,7 @@ __all__ = [
 
 
 class TrustRegionKind(Enum):
-    """``algo.trust_region``: a projection of erl.projections, PPO clipping, or none."""
+    """``algo.trust_region``: a projection of erl.algos.projections, PPO clipping, or none."""
 
     kl = "kl"
     w2 = "w2"
@@ -118,10 +118,10 @@ _MP_DURATION = {"duration": None}
 BMPConfig = _schema("mp.bmp.BMP", "mp", ":class:`mp.bmp.BMP`", **_MP_DURATION)
 ProMPConfig = _schema("mp.promp.ProMP", "mp", ":class:`mp.promp.ProMP`", **_MP_DURATION)
 ProDMPConfig = _schema("mp.prodmp.ProDMP", "mp", ":class:`mp.prodmp.ProDMP`", **_MP_DURATION)
-PolicyConfig = _schema("erl.policy.make_policy", "policy", ":func:`erl.policy.make_policy`")
-CriticConfig = _schema("erl.value.make_value_net", "critic", ":func:`erl.value.make_value_net`")
-BBRLLossConfig = _schema("erl.bbrl.BBRLLoss", "loss", ":class:`erl.bbrl.BBRLLoss`")
-TCELossConfig = _schema("erl.tce.TCELoss", "loss", ":class:`erl.tce.TCELoss`")
+PolicyConfig = _schema("erl.nets.policy.make_policy", "policy", ":func:`erl.nets.policy.make_policy`")
+CriticConfig = _schema("erl.nets.value.make_value_net", "critic", ":func:`erl.nets.value.make_value_net`")
+BBRLLossConfig = _schema("erl.algos.bbrl.BBRLLoss", "loss", ":class:`erl.algos.bbrl.BBRLLoss`")
+TCELossConfig = _schema("erl.algos.tce.TCELoss", "loss", ":class:`erl.algos.tce.TCELoss`")
 ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
 BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
 
@@ -153,7 +153,7 @@ class AlgoConfig:
     #: None or "linear": entropy lower bound decaying to target_entropy over the run
     entropy_schedule: Optional[EntropySchedule] = None
     target_entropy: float = 0.0
-    #: none | penalty (erl.kinodynamic: a loss on BMP's velocity control points beyond max_vel)
+    #: none | penalty (erl.algos.kinodynamic: a loss on BMP's velocity control points beyond max_vel)
     kinodynamic: str = "none"
     kinodynamic_coeff: float = 1.0
     #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
@@ -182,9 +182,9 @@ class TCEConfig(AlgoConfig):
 # ---------------------------------------------------------------------- logger
 @dataclass
 class CSVLoggerConfig:
-    """:class:`erl.metrics.MetricsLogger`: one row per iteration in ``<run dir>/metrics.csv``."""
+    """:class:`erl.run.metrics.MetricsLogger`: one row per iteration in ``<run dir>/metrics.csv``."""
 
-    _target_: str = "erl.metrics.MetricsLogger"
+    _target_: str = "erl.run.metrics.MetricsLogger"
     filename: str = "metrics.csv"
 
 
@@ -249,7 +249,7 @@ class LoggersConfig:
 # ---------------------------------------------------------------------- collector
 @dataclass
 class CollectorConfig:
-    """How the episodes of an iteration are collected (:func:`erl.collection.make_collector`): in
+    """How the episodes of an iteration are collected (:func:`erl.collect.collection.make_collector`): in
     this process, split over ``workers`` processes, or over ``workers`` Ray actors. Every kind
     collects the same batches for the same seed."""
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from erl.execution import boundary_values
+from erl.collect.execution import boundary_values
 
 __all__ = ["KINODYNAMIC_MODES", "check_mode", "same_noise_weights", "velocity_penalty", "velocity_violations"]
 

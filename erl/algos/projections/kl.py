@@ -1,6 +1,6 @@
 r"""KL trust-region projection layer of [1] for full-covariance Gaussians, solved in torch.
 
-The mean is projected in closed form (see :mod:`erl.projections.base`). The covariance projection
+The mean is projected in closed form (see :mod:`erl.algos.projections.base`). The covariance projection
 
 .. math::
     \tilde\Sigma = \arg\min_{\tilde\Sigma} \mathrm{KL}_\Sigma(\tilde\Sigma \,\|\, \Sigma)
@@ -58,7 +58,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from erl.projections.base import BaseProjection, _kl_cov_part, mahalanobis_sq
+from erl.algos.projections.base import BaseProjection, _kl_cov_part, mahalanobis_sq
 
 __all__ = ["KLProjection"]
 

@@ -37,9 +37,9 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
-from erl.bbrl import normalize
-from erl.execution import boundary_values
-from erl.loss import EpisodeKeys, EpisodicLoss
+from erl.algos.bbrl import normalize
+from erl.collect.execution import boundary_values
+from erl.algos.loss import EpisodeKeys, EpisodicLoss
 from mp.base import unexpand
 
 __all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob"]
@@ -106,11 +106,11 @@ def segment_log_prob(dist, pos_des: Tensor, index: Tensor) -> Tensor:
 
 class TCELoss(EpisodicLoss):
     """Policy and critic losses of TCE as a TorchRL ``LossModule``; see the module docstring and
-    :mod:`erl.loss`.
+    :mod:`erl.algos.loss`.
 
     Args:
         policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel: see
-            :class:`erl.loss.EpisodicLoss`; the critic reads the step observations
+            :class:`erl.algos.loss.EpisodicLoss`; the critic reads the step observations
             (``critic_in_key``), with the phase appended.
         mp: the :class:`mp.base.MovementPrimitive` whose segment marginals give the ratios.
         times: ``[T]`` control times (s) of the desired trajectory (``env.control_times``).

@@ -3,7 +3,7 @@ MP weight vector and whose one step runs a whole episode.
 
 ``reset()`` gives the contexts and start states (``context``, ``init_pos``, ``init_vel``); ``step``
 with ``action`` = weights ``[N, P]`` turns them into desired trajectories with the MP (boundary
-conditions from the start state, :func:`erl.execution.boundary_values`), runs the task's
+conditions from the start state, :func:`erl.collect.execution.boundary_values`), runs the task's
 ``run_episodes`` and returns ``reward`` = the episode return, ``done`` = True, and under
 ``("next", "rollout")`` everything the task's ``run_episodes`` returns: the per-step data TCE needs
 (rewards, observations, desired positions and velocities, dones) and the task's statistics. TorchRL's
@@ -13,7 +13,7 @@ Every observation also carries ``"sampling"``: what a policy needs to draw this 
 same way however its episodes are split over processes (a task built with ``shard=``, see
 :mod:`tasks.sharding`): each episode's index in the whole batch, the batch's size and seed, the
 reset's number, and the mean and variance of the whole batch's contexts
-(:class:`erl.policy.WeightSampler` reads them).
+(:class:`erl.nets.policy.WeightSampler` reads them).
 
 Examples:
     >>> from torchrl.collectors import Collector
@@ -32,8 +32,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from erl.execution import WEIGHTS_KEY, boundary_values
-from erl.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
+from erl.collect.execution import WEIGHTS_KEY, boundary_values
+from erl.nets.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
 
 __all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY"]
 
@@ -130,7 +130,7 @@ class EpisodicEnv(EnvBase):
 
     def _sampling_of(self, seed: int) -> TensorDict:
         """This reset's ``"sampling"`` entry; the context moments are those of the whole batch
-        (``task.batch_contexts``), as :meth:`erl.normalization.RunningNorm.update` computes them."""
+        (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update` computes them."""
         n, task = self.batch_size[0], self.task
         offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
         contexts = getattr(task, "batch_contexts", None) if total != n else None

@@ -1,4 +1,4 @@
-"""Shared base of :class:`erl.bbrl.BBRLLoss` and :class:`erl.tce.TCELoss`: a TorchRL ``LossModule``
+"""Shared base of :class:`erl.algos.bbrl.BBRLLoss` and :class:`erl.algos.tce.TCELoss`: a TorchRL ``LossModule``
 over episodes whose action is the MP weight vector.
 
 A loss holds the policy (context → Gaussian over weights), the critic and the trust region, and
@@ -24,11 +24,11 @@ from torch import Tensor, nn
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from erl.execution import WEIGHTS_KEY
+from erl.collect.execution import WEIGHTS_KEY
 
-from erl.kinodynamic import check_mode, same_noise_weights, velocity_penalty
-from erl.policy import MEAN_KEY, SCALE_TRIL_KEY
-from erl.value import VALUE_KEY
+from erl.algos.kinodynamic import check_mode, same_noise_weights, velocity_penalty
+from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
+from erl.nets.value import VALUE_KEY
 
 __all__ = ["EpisodeKeys", "EpisodicLoss", "loss_total"]
 
@@ -65,13 +65,13 @@ class EpisodicLoss(LossModule):
 
     Args:
         policy: a TensorDictModule reading ``"context"`` and writing the weight mean and
-            Cholesky factor (:mod:`erl.policy`).
-        critic: a TensorDictModule writing ``"state_value"`` (:mod:`erl.value`).
-        trust_region: :class:`erl.trust_region.TrustRegion`.
+            Cholesky factor (:mod:`erl.nets.policy`).
+        critic: a TensorDictModule writing ``"state_value"`` (:mod:`erl.nets.value`).
+        trust_region: :class:`erl.algos.trust_region.TrustRegion`.
         shared_cov: whether the policy's covariance is context-free (one factor for the batch);
             None reads it from the policy network's ``contextual_cov``.
         mp: the movement primitive (needed by TCE's marginals and by a kinodynamic bound).
-        kinodynamic: ``none`` or ``penalty`` (:mod:`erl.kinodynamic`: a ``loss_kinodynamic``
+        kinodynamic: ``none`` or ``penalty`` (:mod:`erl.algos.kinodynamic`: a ``loss_kinodynamic``
             term on BMP's velocity control points of the executed weights).
         kinodynamic_coeff: weight of that term.
         max_vel: velocity limits, one per DoF (or one for all), for the kinodynamic bound.

@@ -1,0 +1,3 @@
+"""The algorithms: BBRL and TCE as TorchRL ``LossModule`` (:mod:`.bbrl`, :mod:`.tce`, their base
+:mod:`.loss`), the trust regions (:mod:`.trust_region` over the projections of :mod:`.projections`,
+PPO clipping in :mod:`.clip`) and the kinodynamic penalty (:mod:`.kinodynamic`)."""
