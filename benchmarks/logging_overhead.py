@@ -22,11 +22,12 @@ import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic episodes (no MuJoCo)
 
 import torch  # noqa: E402
 
 from erl.logging import McapLogger, MultiLogger, RerunLogger  # noqa: E402
-from erl.logging.episode import synthetic_episodes  # noqa: E402
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes  # noqa: E402
 
 SCALARS = ["train/success_rate", "train/return", "train/episode_length", "loss/policy", "loss/critic",
            "loss/entropy", "diag/entropy", "diag/kl_mean", "diag/kl_max", "diag/trust_region_mean",
@@ -56,7 +57,7 @@ def measure(make, episodes, names, geoms, dt, args) -> dict:
     std = 0.05 * torch.rand(N, T, D)
     with tempfile.TemporaryDirectory() as tmp:
         logger = make(tmp, dt)
-        kw = dict(geoms=geoms, body_names=names, pos_std=std, vel_std=std, force=True)
+        kw = dict(geoms=geoms, body_names=names, pos_std=std, vel_std=std, force=True, render=SYNTHETIC_RENDER)
         logger.log_episodes(0, episodes, **kw)  # warm-up (first-call imports, scene)
         ep_ms, sc_ms = [], []
         for it in range(1, args.repeats + 1):

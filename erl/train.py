@@ -418,6 +418,7 @@ def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times) -> None:
         dist = mp.distribution(batch[MEAN_KEY], batch[SCALE_TRIL_KEY], times, **bv)
         geoms = env.render_geoms() if hasattr(env, "render_geoms") else None
         logger.log_episodes(it, batch, geoms=geoms, body_names=getattr(env, "body_names", None),
+                            render=getattr(env, "render_spec", None),
                             pos_std=dist.std, vel_std=dist.vel_std, pos_mean=dist.mean, vel_mean=dist.vel_mean,
                             dt=env.dt)
 

@@ -245,6 +245,20 @@ class ViaPointEnv(EnvBase):
         return pos, step
 
     # ------------------------------------------------------------------ episodic API
+    @property
+    def render_spec(self) -> dict:
+        """What the rollout loggers draw (erl.logging's ``render_spec``): the point mass's path and the
+        via-points, in 3D for ``D <= 3``; nothing beyond the joint plots for more DoFs."""
+        if self.num_dof > 3:
+            return {}
+        return {"paths": {"mass": "mass_pos"}, "points": {"via": "via_points"}}
+
+    def _render_keys(self, pos: Tensor, via_pos: Tensor) -> dict[str, Tensor]:
+        if self.num_dof > 3:
+            return {}
+        pad = (0, 3 - self.num_dof)
+        return {"mass_pos": torch.nn.functional.pad(pos, pad), "via_points": torch.nn.functional.pad(via_pos, pad)}
+
     def run_episodes(self, pos_des: Tensor, vel_des: Tensor) -> TensorDict:
         """Track desired trajectories from the current reset state for a whole episode.
 
@@ -257,7 +271,8 @@ class ViaPointEnv(EnvBase):
             ``[N, T+1, O]``, ``reward`` ``[N, T]``, ``done``, ``pos``, ``vel``, ``pos_des``,
             ``vel_des``, ``action``, ``episode_return``, ``success``, ``unstable``,
             ``context``) plus ``via_error`` ``[N]`` (m, worst via-point) and
-            ``final_vel`` ``[N]`` (m/s).
+            ``final_vel`` ``[N]`` (m/s); for ``D <= 3`` also what :attr:`render_spec` draws,
+            ``mass_pos`` ``[N, T+1, 3]`` and ``via_points`` ``[N, V, 3]`` (zero-padded to 3D).
         """
         n, t, d = self.num_envs, self.num_steps, self.num_dof
         expected = (n, t, d)
@@ -314,6 +329,7 @@ class ViaPointEnv(EnvBase):
                 "context": self._context.clone(),
                 "via_error": via_err.amax(-1),
                 "final_vel": final_vel,
+                **self._render_keys(pos, via_pos),
             },
             batch_size=[n],
             device=self.device,

@@ -168,6 +168,7 @@ class RolloutLogger(Logger):
         dt: float | None = None,
         episode_indices: Sequence[int] | None = None,
         force: bool = False,
+        render: Mapping | None = None,
     ) -> bool:
         """Log ``num_episodes`` episodes of the batch if ``iteration`` is a logging iteration.
 
@@ -182,6 +183,8 @@ class RolloutLogger(Logger):
             dt (float, optional): control step (s); defaults to the constructor's ``dt``.
             episode_indices (list[int], optional): which episodes of the batch; default the first ones.
             force (bool): log even if ``iteration % log_every != 0``.
+            render (dict, optional): the task's ``render_spec``: which episode keys are moving frames,
+                targets, paths and points (:data:`erl.logging.episode.RENDER_SECTIONS`); remembered.
 
         Returns:
             bool: ``True`` if episodes were written.
@@ -194,9 +197,10 @@ class RolloutLogger(Logger):
             return False
         if self.failed:
             return False
-        if geoms is not None or body_names is not None:
+        if geoms is not None or body_names is not None or render is not None:
             self._scene = Scene.build(body_names if body_names is not None else self._scene.body_names,
-                                      geoms if geoms is not None else self._scene.geoms)
+                                      geoms if geoms is not None else self._scene.geoms,
+                                      render if render is not None else self._scene.render)
         record = make_record(
             iteration,
             episodes,

@@ -4,18 +4,20 @@ A task's ``run_episodes`` returns a TensorDict ``[N]`` (see ``docs/interfaces.md
 of its ``N`` episodes and every leaf of them, classified by its time axis:
 
 * ``"state"`` keys have ``T + 1`` entries along dim 1 (index 0 = after reset, time ``s * dt``):
-  ``pos``, ``vel``, ``observation``, ``box_pos``, ``box_quat``, ``rod_tip_pos``, ``body_pos``, ``body_quat``.
+  ``pos``, ``vel``, ``observation``, ``body_pos``, ``body_quat`` and a task's own (a box's pose, ...).
 * ``"control"`` keys have ``T`` entries (control step ``t`` at time ``(t + 1) * dt``): ``pos_des``,
   ``vel_des``, ``action``, ``reward``, ``done`` and the MP statistics ``pos_std``, ``vel_std``,
   ``pos_mean``, ``vel_mean`` that the logger accepts next to the episodes.
-* ``"episode"`` keys are everything else (``success``, ``episode_return``, ``goal_pos``, ``context``, ...);
+* ``"episode"`` keys are everything else (``success``, ``episode_return``, ``context``, a task's goal pose, ...);
   undocumented ones with more than ``MAX_EXTRA_ELEMENTS`` (256) entries per episode are not logged (a training
   batch's ``weight_scale_tril`` ``[N, P, P]``), small ones are (``init_pos``, ``weight_mean``, log-probs).
 
 Keys not listed above are classified by their dim 1 (``T + 1`` → state, ``T`` → control, else episode);
 nested keys are flattened with ``"."``. :class:`EpisodeRecord` holds the selected episodes as NumPy arrays
-so that both loggers convert each tensor once; :class:`Scene` holds the geometry description
-(``env.body_names`` and ``env.render_geoms()``).
+so that both loggers convert each tensor once; :class:`Scene` holds what to draw: the geometry
+(``env.body_names``, ``env.render_geoms()``) and the task's ``render_spec``, which names the episode keys
+that are moving frames, targets and paths. Nothing here knows a task: a new one logs its episodes by
+declaring them (see :data:`RENDER_SECTIONS`).
 """
 
 from __future__ import annotations
@@ -39,16 +41,15 @@ __all__ = [
     "json_float",
     "json_floats",
     "make_record",
-    "synthetic_episodes",
 ]
 
-STATE_KEYS = ("pos", "vel", "observation", "box_pos", "box_quat", "rod_tip_pos", "body_pos", "body_quat")
+STATE_KEYS = ("pos", "vel", "observation", "body_pos", "body_quat")
 CONTROL_KEYS = ("pos_des", "vel_des", "action", "reward", "done", "pos_std", "vel_std", "pos_mean", "vel_mean")
 MP_KEYS = ("pos_std", "vel_std", "pos_mean", "vel_mean")
 REQUIRED_KEYS = ("pos", "vel", "pos_des", "vel_des", "reward")
 #: per-episode keys of docs/interfaces.md, always logged
-EPISODE_KEYS = ("episode_return", "success", "unstable", "context", "goal_pos", "goal_quat", "final_pos_error",
-                "final_rot_error", "energy", "jerk")
+EPISODE_KEYS = ("episode_return", "success", "unstable", "context", "final_pos_error", "final_rot_error", "energy",
+                "jerk")
 #: other per-episode keys (e.g. the policy's ``weight_mean`` in a training batch) are logged up to this size
 MAX_EXTRA_ELEMENTS = 256
 GEOM_TYPES = ("box", "capsule", "cylinder", "sphere", "ellipsoid")
@@ -130,22 +131,70 @@ def from_json_floats(value: Any, dtype: torch.dtype, shape: Sequence[int]) -> to
     return torch.from_numpy(array.reshape(tuple(shape))).to(dtype)
 
 
+#: sections of a task's ``render_spec`` (plain data, so that tasks import nothing from erl):
+#:
+#: * ``frames``: ``{name: {"position": state key [T+1, 3], "orientation": state key [T+1, 4] (w, x, y, z) or None}}``,
+#:   a moving frame (drawn unless ``name`` is a body; geoms of body ``name`` follow it);
+#: * ``targets``: ``{name: {"position": episode key [3], "orientation": episode key [4] or None,
+#:   "marker": [hx, hy, hz] or None}}``, a fixed frame per episode with a wireframe box marker;
+#: * ``paths``: ``{name: state key [T+1, 3]}``, a point's path over the episode and the point moving along it;
+#: * ``points``: ``{name: episode key [K, 3]}``, fixed points of an episode (e.g. via-points).
+RENDER_SECTIONS = ("frames", "targets", "paths", "points")
+
+
+def check_render_spec(spec: Mapping | None) -> dict:
+    """A ``render_spec`` in its normal form (every section present); raises ``ValueError`` naming a bad entry."""
+    spec = dict(spec or {})
+    unknown = sorted(set(spec) - set(RENDER_SECTIONS))
+    if unknown:
+        raise ValueError(f"render_spec has sections {unknown}; allowed: {list(RENDER_SECTIONS)}")
+    out = {}
+    for section in RENDER_SECTIONS:
+        entries = dict(spec.get(section) or {})
+        norm = {}
+        for name, entry in entries.items():
+            if section in ("paths", "points"):
+                if not isinstance(entry, str):
+                    raise ValueError(f"render_spec[{section!r}][{name!r}] must be a key name, got {entry!r}")
+                norm[str(name)] = entry
+                continue
+            if not isinstance(entry, Mapping) or not isinstance(entry.get("position"), str):
+                raise ValueError(f"render_spec[{section!r}][{name!r}] must be a dict with a 'position' key name, "
+                                 f"got {entry!r}")
+            allowed = {"position", "orientation"} | ({"marker"} if section == "targets" else set())
+            extra = sorted(set(entry) - allowed)
+            if extra:
+                raise ValueError(f"render_spec[{section!r}][{name!r}] has {extra}; allowed: {sorted(allowed)}")
+            item = {"position": entry["position"], "orientation": entry.get("orientation")}
+            if section == "targets":
+                marker = entry.get("marker")
+                item["marker"] = None if marker is None else [float(v) for v in marker]
+                if item["marker"] is not None and len(item["marker"]) != 3:
+                    raise ValueError(f"render_spec['targets'][{name!r}]['marker'] must be 3 half sizes, got {marker!r}")
+            norm[str(name)] = item
+        out[section] = norm
+    return out
+
+
 @dataclass
 class Scene:
-    """The geometry a logger draws: the task's ``body_names`` and ``render_geoms()``.
+    """What a logger draws: the task's ``body_names``, ``render_geoms()`` and ``render_spec``.
 
     Args:
         body_names (list[str]): ``B`` names matching dim 2 of ``body_pos`` / ``body_quat``.
         geoms (list[dict]): ``{"name", "body", "type", "size", "pos", "quat" (w, x, y, z), "rgba"}`` in the body
             frame, MuJoCo size convention (m). Missing ``pos``/``quat``/``rgba`` get defaults.
+        render (dict): the task's ``render_spec`` (see :data:`RENDER_SECTIONS`), normalised.
     """
 
     body_names: list[str] = field(default_factory=list)
     geoms: list[dict] = field(default_factory=list)
+    render: dict = field(default_factory=lambda: check_render_spec(None))
 
     @classmethod
-    def build(cls, body_names: Iterable[str] | None, geoms: Iterable[Mapping] | None) -> "Scene":
-        """Validate and normalise; raises ``ValueError`` naming the first bad geom."""
+    def build(cls, body_names: Iterable[str] | None, geoms: Iterable[Mapping] | None,
+              render: Mapping | None = None) -> "Scene":
+        """Validate and normalise; raises ``ValueError`` naming the first bad geom or render entry."""
         names = [str(n) for n in (body_names or [])]
         out = []
         for i, geom in enumerate(geoms or []):
@@ -169,17 +218,17 @@ class Scene:
                     "rgba": _floats(geom.get("rgba"), [0.6, 0.6, 0.6, 1.0], 4, i, "rgba"),
                 }
             )
-        return cls(body_names=names, geoms=out)
+        return cls(body_names=names, geoms=out, render=check_render_spec(render))
 
     def to_json(self) -> dict:
-        return {"body_names": list(self.body_names), "geoms": [dict(g) for g in self.geoms]}
+        return {"body_names": list(self.body_names), "geoms": [dict(g) for g in self.geoms], "render": self.render}
 
     @classmethod
     def from_json(cls, obj: Mapping) -> "Scene":
-        return cls.build(obj.get("body_names"), obj.get("geoms"))
+        return cls.build(obj.get("body_names"), obj.get("geoms"), obj.get("render"))
 
     def __bool__(self) -> bool:
-        return bool(self.body_names or self.geoms)
+        return bool(self.body_names or self.geoms or any(self.render.values()))
 
 
 def _floats(value, default, n, i, what) -> list[float]:
@@ -355,84 +404,3 @@ def make_record(
 def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     """MuJoCo's (w, x, y, z) -> rerun's / Foxglove's (x, y, z, w), any leading shape."""
     return np.concatenate([q[..., 1:4], q[..., :1]], axis=-1)
-
-
-def synthetic_episodes(
-    num_envs: int = 2,
-    num_steps: int = 100,
-    num_dof: int = 7,
-    num_bodies: int = 10,
-    *,
-    obs_dim: int = 12,
-    context_dim: int = 4,
-    seed: int = 0,
-) -> tuple[TensorDict, list[str], list[dict]]:
-    """A box-pushing-shaped episode TensorDict ``[N]`` with its body names and render geoms.
-
-    For tests and benchmarks when the MuJoCo task is not at hand; shapes follow docs/interfaces.md.
-
-    Returns:
-        (episodes, body_names, geoms).
-    """
-    g = torch.Generator().manual_seed(seed)
-    N, T, D, B = num_envs, num_steps, num_dof, num_bodies
-
-    def randn(*shape):
-        return torch.randn(*shape, generator=g)
-
-    def unit_quat(*shape):
-        q = randn(*shape, 4)
-        return q / q.norm(dim=-1, keepdim=True)
-
-    t = torch.linspace(0, 1, T + 1)
-    pos = 0.3 * torch.sin(2 * math.pi * t)[None, :, None] * randn(N, 1, D) + 0.01 * randn(N, T + 1, D)
-    vel = torch.gradient(pos, dim=1)[0] * T
-    reward = -randn(N, T).abs()
-    done = torch.zeros(N, T, dtype=torch.bool)
-    done[:, -1] = True
-    episodes = TensorDict(
-        {
-            "observation": randn(N, T + 1, obs_dim),
-            "reward": reward,
-            "done": done,
-            "pos": pos,
-            "vel": vel,
-            "pos_des": pos[:, 1:] + 0.01 * randn(N, T, D),
-            "vel_des": vel[:, 1:] + 0.01 * randn(N, T, D),
-            "action": randn(N, T, D),
-            "episode_return": reward.sum(-1),
-            "success": torch.arange(N) % 2 == 0,
-            "unstable": torch.zeros(N, dtype=torch.bool),
-            "context": randn(N, context_dim),
-            "box_pos": torch.tensor([0.5, 0.0, 0.02]) + 0.05 * randn(N, T + 1, 3),
-            "box_quat": unit_quat(N, T + 1),
-            "goal_pos": torch.tensor([0.6, 0.2, 0.02]) + 0.05 * randn(N, 3),
-            "goal_quat": unit_quat(N),
-            "rod_tip_pos": torch.cumsum(0.01 * randn(N, T + 1, 3), dim=1),
-            "final_pos_error": randn(N).abs(),
-            "final_rot_error": randn(N).abs(),
-            "energy": randn(N).abs(),
-            "jerk": randn(N).abs(),
-            "body_pos": randn(N, T + 1, B, 3),
-            "body_quat": unit_quat(N, T + 1, B),
-        },
-        batch_size=[N],
-    )
-    body_names = [f"link{b}" for b in range(B - 2)] + ["rod", "box"][: max(0, B - (B - 2))]
-    body_names = body_names[:B]
-    geoms = [
-        {"name": f"link{b}_geom", "body": f"link{b}", "type": "capsule", "size": [0.05, 0.1],
-         "pos": [0.0, 0.0, 0.1], "quat": [1.0, 0.0, 0.0, 0.0], "rgba": [0.8, 0.8, 0.8, 1.0]}
-        for b in range(min(B - 2, 3))
-    ]
-    geoms += [
-        {"name": "rod_geom", "body": "rod", "type": "cylinder", "size": [0.01, 0.1],
-         "pos": [0.0, 0.0, 0.0], "quat": [1.0, 0.0, 0.0, 0.0], "rgba": [0.2, 0.2, 0.9, 1.0]},
-        {"name": "box_geom", "body": "box", "type": "box", "size": [0.05, 0.05, 0.01],
-         "pos": [0.0, 0.0, 0.0], "quat": [1.0, 0.0, 0.0, 0.0], "rgba": [0.9, 0.3, 0.2, 1.0]},
-        {"name": "tip", "body": "rod", "type": "sphere", "size": [0.015],
-         "pos": [0.0, 0.0, 0.1], "quat": [1.0, 0.0, 0.0, 0.0], "rgba": [0.1, 0.1, 0.1, 1.0]},
-        {"name": "table", "body": "world", "type": "box", "size": [0.5, 0.5, 0.01],
-         "pos": [0.5, 0.0, -0.01], "quat": [1.0, 0.0, 0.0, 0.0], "rgba": [0.7, 0.6, 0.5, 1.0]},
-    ]
-    return episodes, body_names, geoms

@@ -7,11 +7,10 @@ topic                        schema                     one message per
 ===========================  =========================  ==============================================================
 ``/erl/joint_state``         ``erl.JointState``         state step ``s = 0..T``: actual ``position``/``velocity`` [D]; for
                                                         ``s >= 1`` the desired (control step ``s - 1``) and MP std/mean
-``/erl/box_pose``            ``erl.BoxPose``            state step: box pose (``foxglove.Pose`` layout) and rod tip
 ``/erl/body_poses``          ``erl.BodyPoses``          state step: ``[B, 3]`` positions, ``[B, 4]`` quaternions (w, x, y, z)
 ``/erl/reward``              ``erl.Reward``             control step ``s = 1..T``: ``reward``, ``done``
-``/erl/step_data``           ``erl.StepData``           state step: other time-indexed keys (``observation``, ``action``)
-``/erl/goal_pose``           ``erl.GoalPose``           episode: goal pose (``foxglove.Pose`` layout)
+``/erl/step_data``           ``erl.StepData``           state step: other time-indexed keys (``observation``, ``action``,
+                                                        and a task's own, e.g. a box pose)
 ``/erl/episode_summary``     ``erl.EpisodeSummary``     episode, written last: success, return, final errors, every
                                                         per-episode key and the layout (kind, dtype, shape) of all keys
 ``/erl/scene``               ``erl.Scene``              change of ``body_names`` / ``render_geoms()``
@@ -19,7 +18,8 @@ topic                        schema                     one message per
 ``/erl/histogram``           ``erl.Histogram``          ``log_histogram`` call: counts and bin edges
 ``/erl/hparams``             ``erl.HParams``            ``log_hparams`` call (also an MCAP metadata record ``hparams``)
 ``/tf``                      ``foxglove.FrameTransform`` state step and body: ``world -> ep{k} -> ep{k}/{body}``; also
-                                                        ``ep{k}/box`` and ``ep{k}/goal`` when they are not bodies
+                                                        the task's ``render_spec`` frames, paths and targets
+                                                        (``ep{k}/{name}``) that are not bodies
 ``/scene``                   ``foxglove.SceneUpdate``   episode: ``render_geoms()`` as frame-locked cubes, spheres and
                                                         cylinders in the body frames (capsule = cylinder + 2 spheres)
 ===========================  =========================  ==============================================================
@@ -59,11 +59,9 @@ __all__ = ["McapLogger", "TOPICS"]
 
 TOPICS = {
     "joint_state": "/erl/joint_state",
-    "box_pose": "/erl/box_pose",
     "body_poses": "/erl/body_poses",
     "reward": "/erl/reward",
     "step_data": "/erl/step_data",
-    "goal_pose": "/erl/goal_pose",
     "summary": "/erl/episode_summary",
     "scene": "/erl/scene",
     "train": "/erl/train",
@@ -86,7 +84,6 @@ JOINT_FIELDS = {
 }
 REWARD_FIELDS = {"reward": "reward", "done": "done"}
 BODY_FIELDS = {"body_pos": "position", "body_quat": "orientation"}
-BOX_KEYS = ("box_pos", "box_quat", "rod_tip_pos")
 
 # ---------------------------------------------------------------------------------------------- schemas
 _NUM = {"type": "number"}
@@ -111,8 +108,6 @@ def _obj(title: str, description: str, props: dict) -> dict:
 SCHEMAS: dict[str, tuple[str, dict]] = {
     "joint_state": ("erl.JointState", _obj("erl.JointState", "Actual and desired joint state (rad, rad/s)", {
         **_HEAD, **{f: _NUMS for f in JOINT_FIELDS.values()}})),
-    "box_pose": ("erl.BoxPose", _obj("erl.BoxPose", "Box pose and rod-tip position (m)", {
-        **_HEAD, "box": _POSE, "rod_tip": {**_VEC3, "type": ["object", "null"]}})),
     "body_poses": ("erl.BodyPoses", _obj("erl.BodyPoses", "Body poses in the world, quaternions (w, x, y, z)", {
         **_HEAD, "position": {"type": "array", "items": _NUMS},
         "orientation": {"type": "array", "items": _NUMS}})),
@@ -120,8 +115,6 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
         **_HEAD, "reward": _NUM, "done": {"type": "boolean"}})),
     "step_data": ("erl.StepData", _obj("erl.StepData", "Other time-indexed keys at a state step", {
         **_HEAD, "state": {"type": "object"}, "control": {"type": "object"}})),
-    "goal_pose": ("erl.GoalPose", _obj("erl.GoalPose", "Goal pose of an episode", {
-        "iteration": _INT, "episode": _INT, "pose": _POSE})),
     "summary": ("erl.EpisodeSummary", _obj("erl.EpisodeSummary", "Outcome, per-episode keys and layout", {
         "iteration": _INT, "episode": _INT, "batch_index": _INT, "num_steps": _INT, "dt": _NUM,
         "success": {"type": ["boolean", "null"]}, "episode_return": {"type": ["number", "null"]},
@@ -383,16 +376,24 @@ class McapLogger(RolloutLogger):
 
         kinds = record.kinds
         other_state = [k for k, kind in kinds.items()
-                       if kind == "state" and k not in JOINT_FIELDS and k not in BODY_FIELDS and k not in BOX_KEYS]
+                       if kind == "state" and k not in JOINT_FIELDS and k not in BODY_FIELDS]
         other_control = [k for k, kind in kinds.items()
                          if kind == "control" and k not in JOINT_FIELDS and k not in REWARD_FIELDS]
         body_names = scene.body_names
+        render = scene.render
+        # the task's moving frames and paths (/tf children of ep{k}) and targets (fixed per episode)
+        moving = {name: (e["position"], e["orientation"]) for name, e in render["frames"].items()
+                  if name not in body_names and e["position"] in record.arrays}
+        moving.update({name: (key, None) for name, key in render["paths"].items()
+                       if name not in body_names and key in record.arrays and name not in moving})
+        targets = {name: e for name, e in render["targets"].items()
+                   if name not in body_names and e["position"] in record.arrays}
+        pose_keys = {"body_pos", "body_quat"} | {key for pair in moving.values() for key in pair if key}
 
         frame_json = {}
         for k in range(record.num_episodes):
             lists = {key: json_floats(a[k]) for key, a in record.arrays.items() if kinds[key] != "episode"}
-            finite = all(np.isfinite(a[k]).all() for key, a in record.arrays.items()
-                         if key in ("body_pos", "body_quat", "box_pos", "box_quat"))
+            finite = all(np.isfinite(a[k]).all() for key, a in record.arrays.items() if key in pose_keys)
 
             fast_bodies = finite and "body_pos" in lists and "body_quat" in lists
             if fast_bodies:
@@ -405,18 +406,13 @@ class McapLogger(RolloutLogger):
             frame = f"ep{k}"
             sink.write("tf", base, self._tf(base, "world", frame, [0.0, k * self.episode_spacing, 0.0],
                                             [1.0, 0.0, 0.0, 0.0]))
-            goal_pos, goal_quat = record.get("goal_pos", k), record.get("goal_quat", k)
-            if goal_pos is not None:
-                gq = [1.0, 0.0, 0.0, 0.0] if goal_quat is None else json_floats(goal_quat)
-                gp = json_floats(goal_pos)
-                sink.write("goal_pose", base, {"iteration": it, "episode": k,
-                                               "pose": {"position": _vec3(gp), "orientation": _quat_wxyz(gq)}})
-                if "goal" not in body_names:
-                    sink.write("tf", base, self._tf(base, frame, f"{frame}/goal", gp, gq))
+            for name, entry in targets.items():
+                quat = record.get(entry["orientation"] or "", k)
+                sink.write("tf", base, self._tf(base, frame, f"{frame}/{name}", json_floats(record.get(entry["position"], k)),
+                                                _IDENTITY if quat is None else json_floats(quat)))
             if scene.geoms:
-                frames = set(body_names) | ({"box"} if "box_pos" in lists else set()) | (
-                    {"goal"} if goal_pos is not None else set())
-                sink.write("scene_update", base, _scene_update(base, frame, scene, frames))
+                sink.write("scene_update", base, _scene_update(base, frame, scene,
+                                                               set(body_names) | set(moving) | set(targets)))
 
             for s in range(T + 1):
                 t_ns = stamp[s]
@@ -429,16 +425,9 @@ class McapLogger(RolloutLogger):
                             msg[fld] = lists[key][s - 1] if s >= 1 else None
                 sink.write("joint_state", t_ns, msg)
 
-                if any(key in lists for key in BOX_KEYS):
-                    box = None
-                    if "box_pos" in lists:
-                        bq = lists["box_quat"][s] if "box_quat" in lists else [1.0, 0.0, 0.0, 0.0]
-                        box = {"position": _vec3(lists["box_pos"][s]), "orientation": _quat_wxyz(bq)}
-                        if "box" not in body_names:
-                            self._write_tf(t_ns, *self._frames(frame_json, frame, "box"), lists["box_pos"][s], bq,
-                                           finite)
-                    tip = _vec3(lists["rod_tip_pos"][s]) if "rod_tip_pos" in lists else None
-                    sink.write("box_pose", t_ns, {**head(s), "box": box, "rod_tip": tip})
+                for name, (pos_key, quat_key) in moving.items():
+                    q = lists[quat_key][s] if quat_key in lists else _IDENTITY
+                    self._write_tf(t_ns, *self._frames(frame_json, frame, name), lists[pos_key][s], q, finite)
 
                 if fast_bodies:  # format each float once, for /erl/body_poses and /tf
                     ps, qs = pstr[s], qstr[s]

@@ -15,10 +15,13 @@ Entity layout (``{i}`` = iteration, zero-padded to 6 digits; ``{k}`` = logged-ep
         scene/<body>                                Transform3D per state step (body_pos, body_quat)
         scene/<body>/<geom>                         static Transform3D (geom pose in the body) + Boxes3D /
                                                     Capsules3D / Cylinders3D / Ellipsoids3D (render_geoms())
-        scene/box                                   Transform3D from box_pos/box_quat if "box" is not a body
-        scene/goal                                  static Transform3D (goal_pos/goal_quat) + wireframe goal marker
-        scene/rod_tip_path                          static LineStrips3D, the rod tip's path over the episode
-        scene/rod_tip                               Points3D, the rod tip at each state step
+        scene/<frame>                               Transform3D per state step of a render_spec frame that is not
+                                                    a body (box pushing: the box); its geoms below it
+        scene/<target>                              static Transform3D of a render_spec target + wireframe marker
+                                                    unless geoms draw it (box pushing: the goal)
+        scene/<path>_path, scene/<path>             static LineStrips3D of a render_spec path, and Points3D moving
+                                                    along it (box pushing: the rod tip)
+        scene/<points>                              static Points3D of render_spec points (via-point: the via-points)
         joints/pos/q{d}/actual                      Scalars, actual joint position (rad) at the T+1 states
         joints/pos/q{d}/mp                          Scalars [desired, mean + 2σ, mean - 2σ] at the T controls
         joints/vel/q{d}/actual, joints/vel/q{d}/mp  the same for velocities (rad/s)
@@ -259,51 +262,57 @@ def _log_scene(rec, root: str, record: EpisodeRecord, k: int, scene: Scene, idx_
             if quat is not None:
                 cols["quaternion"] = quat[:, b]
             rec.send_columns(path, indexes=idx_state, columns=rr.Transform3D.columns(**cols))
-    box_pos, box_quat = record.get("box_pos", k), record.get("box_quat", k)
-    if box_pos is not None and "box" not in frames:
-        frames["box"] = f"{root}/box"
-        cols = {"translation": box_pos.astype(np.float64)}
-        if box_quat is not None:
-            cols["quaternion"] = quat_wxyz_to_xyzw(box_quat.astype(np.float64))
-        rec.send_columns(frames["box"], indexes=idx_state, columns=rr.Transform3D.columns(**cols))
-    goal_pos, goal_quat = record.get("goal_pos", k), record.get("goal_quat", k)
-    if goal_pos is not None and "goal" not in frames:
-        frames["goal"] = f"{root}/goal"
-        q = [0.0, 0.0, 0.0, 1.0] if goal_quat is None else quat_wxyz_to_xyzw(goal_quat.astype(np.float64)).tolist()
-        rec.log(frames["goal"], rr.Transform3D(translation=goal_pos.astype(np.float64).tolist(),
-                                               quaternion=rr.Quaternion(xyzw=q)), static=True)
+    render = scene.render
+    for name, entry in render["frames"].items():  # the task's moving frames that are not bodies
+        pos, quat = record.get(entry["position"], k), record.get(entry["orientation"] or "", k)
+        if pos is None or name in frames:
+            continue
+        frames[name] = f"{root}/{_part(name)}"
+        cols = {"translation": pos.astype(np.float64)}
+        if quat is not None:
+            cols["quaternion"] = quat_wxyz_to_xyzw(quat.astype(np.float64))
+        rec.send_columns(frames[name], indexes=idx_state, columns=rr.Transform3D.columns(**cols))
+    targets = {}
+    for name, entry in render["targets"].items():  # fixed frames of the episode (a goal)
+        pos, quat = record.get(entry["position"], k), record.get(entry["orientation"] or "", k)
+        if pos is None or name in frames:
+            continue
+        frames[name] = targets[name] = f"{root}/{_part(name)}"
+        q = [0.0, 0.0, 0.0, 1.0] if quat is None else quat_wxyz_to_xyzw(quat.astype(np.float64)).tolist()
+        rec.log(frames[name], rr.Transform3D(translation=pos.astype(np.float64).tolist(),
+                                             quaternion=rr.Quaternion(xyzw=q)), static=True)
 
-    goal_has_geom = False
-    box_half = None
+    with_geoms = set()
     for geom in scene.geoms:
-        body = geom["body"]
-        parent = frames.get(body)
-        if parent is None:
-            low = body.lower()
-            parent = frames.get("goal") if ("goal" in low or "target" in low) else (
-                frames.get("box") if "box" in low else None)
-        parent = parent or root  # world
-        if parent == frames.get("goal"):
-            goal_has_geom = True
-        if geom["type"] == "box" and parent == frames.get("box") and box_half is None:
-            box_half = geom["size"]
+        parent = frames.get(geom["body"], root)  # a body or a declared frame, else the world
+        with_geoms.add(geom["body"])
         path = f"{parent}/{_part(geom['name'])}"
         rec.log(path, rr.Transform3D(translation=geom["pos"], quaternion=rr.Quaternion(
             xyzw=quat_wxyz_to_xyzw(np.asarray(geom["quat"], dtype=np.float64)).tolist())),
             _shape(geom, _rgba(geom["rgba"])), static=True)
-    if "goal" in frames and not goal_has_geom:
-        half = box_half or [0.05, 0.05, 0.05]
-        rec.log(f"{frames['goal']}/marker", rr.Boxes3D(half_sizes=[half], colors=[[40, 200, 80, 255]],
-                                                       fill_mode="MajorWireframe", radii=[0.003],
-                                                       labels=["goal"], show_labels=False),
+    for name, path in targets.items():
+        if name in with_geoms:
+            continue
+        half = render["targets"][name]["marker"] or [0.05, 0.05, 0.05]
+        rec.log(f"{path}/marker", rr.Boxes3D(half_sizes=[half], colors=[[40, 200, 80, 255]],
+                                             fill_mode="MajorWireframe", radii=[0.003], labels=[name],
+                                             show_labels=False),
                 rr.TransformAxes3D(0.1), static=True)
 
-    tip = record.get("rod_tip_pos", k)
-    if tip is not None:  # the whole path, and the tip moving along it
-        tip = tip.astype(np.float32)
-        rec.log(f"{root}/rod_tip_path", rr.LineStrips3D([tip], colors=[[255, 140, 0]], radii=[0.002]), static=True)
-        rec.log(f"{root}/rod_tip", rr.Points3D.from_fields(colors=[[255, 90, 0]], radii=[0.008]), static=True)
-        rec.send_columns(f"{root}/rod_tip", indexes=idx_state, columns=rr.Points3D.columns(positions=tip))
+    for name, key in render["paths"].items():  # the whole path, and the point moving along it
+        path = record.get(key, k)
+        if path is None:
+            continue
+        path = path.astype(np.float32)
+        rec.log(f"{root}/{_part(name)}_path", rr.LineStrips3D([path], colors=[[255, 140, 0]], radii=[0.002]),
+                static=True)
+        rec.log(f"{root}/{_part(name)}", rr.Points3D.from_fields(colors=[[255, 90, 0]], radii=[0.008]), static=True)
+        rec.send_columns(f"{root}/{_part(name)}", indexes=idx_state, columns=rr.Points3D.columns(positions=path))
+    for name, key in render["points"].items():
+        points = record.get(key, k)
+        if points is not None:
+            rec.log(f"{root}/{_part(name)}", rr.Points3D(points.reshape(-1, 3).astype(np.float32),
+                                                         colors=[[40, 200, 80]], radii=[0.015]), static=True)
 
 
 # ------------------------------------------------------------------------------------------ logger

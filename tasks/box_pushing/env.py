@@ -133,6 +133,13 @@ class BoxPushingEnv(EnvBase):
     dt = CONTROL_DT
     duration = NUM_STEPS * CONTROL_DT
     obs_dim = OBS_DIM
+    #: what the rollout loggers draw besides the bodies (erl.logging's render_spec): the rod tip's path
+    #: (the box and the goal are bodies, drawn with their geoms)
+    render_spec = {
+        "frames": {"box": {"position": "box_pos", "orientation": "box_quat"}},
+        "targets": {"goal": {"position": "goal_pos", "orientation": "goal_quat"}},
+        "paths": {"rod_tip": "rod_tip_pos"},
+    }
 
     def __init__(
         self,

@@ -17,7 +17,7 @@ from erl.logging import (
     McapLogger,
     read_mcap,
 )
-from erl.logging.episode import synthetic_episodes
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
 
 N, T, D, B = 2, 100, 7, 10
 DT = 0.02
@@ -39,7 +39,7 @@ def _log_run(run_dir, scene_episodes, iterations=(0, 1, 2), **kw):
     for it in iterations:
         td = episodes.clone()
         td["pos"] = td["pos"] + it  # distinct per iteration
-        assert logger.log_episodes(it, td, geoms=geoms, body_names=body_names, pos_std=pos_std, vel_std=vel_std)
+        assert logger.log_episodes(it, td, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER, pos_std=pos_std, vel_std=vel_std)
         logger.log_scalar("train/success_rate", 0.25 * it, step=it)
         logger.log_scalar("loss/policy", torch.tensor(1.0 / (it + 1)), step=it)
         expected = td.clone()
@@ -89,7 +89,7 @@ def test_non_finite_values_round_trip(tmp_path, scene_episodes):
     td["body_pos"][0, 3, 2, 0] = -float("inf")
     td["episode_return"][1] = float("nan")
     with McapLogger(tmp_path, log_every=1, num_episodes=N, dt=DT) as logger:
-        logger.log_episodes(0, td, geoms=geoms, body_names=body_names)
+        logger.log_episodes(0, td, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
     # every message is standard JSON (no NaN/Infinity tokens), as Foxglove requires
     with open(logger.path, "rb") as f:
         for _, _, message in mcap.reader.make_reader(f).iter_messages():
@@ -100,7 +100,7 @@ def test_non_finite_values_round_trip(tmp_path, scene_episodes):
 def test_log_every_and_episode_selection(tmp_path, scene_episodes):
     episodes, body_names, geoms, _, _ = scene_episodes
     logger = McapLogger(tmp_path, log_every=5, num_episodes=4, dt=DT)  # more than N: clipped to N
-    written = [logger.log_episodes(it, episodes, geoms=geoms, body_names=body_names) for it in range(11)]
+    written = [logger.log_episodes(it, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER) for it in range(11)]
     assert written == [it % 5 == 0 for it in range(11)]
     assert logger.log_episodes(3, episodes, episode_indices=[1], force=True)
     logger.close()
@@ -171,7 +171,7 @@ def test_foreign_mcap_and_empty_run_dir(tmp_path):
 def test_disk_failure_warns_keeps_training_and_data(tmp_path, scene_episodes):
     episodes, body_names, geoms, _, _ = scene_episodes
     logger = McapLogger(tmp_path, log_every=1, num_episodes=N, dt=DT)
-    assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names)
+    assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
 
     def full(_data):
         raise OSError(28, "No space left on device")
@@ -216,7 +216,7 @@ def test_torchrl_logger_interface_and_foxglove_layout(tmp_path, scene_episodes):
     assert isinstance(logger, Logger)
     logger.log_metrics({"train/return": torch.tensor(3.0), "diag/kl_mean": 0.01}, step=4)
     logger.log_histogram("diag/entropy", torch.randn(100), step=4)
-    logger.log_episodes(4, episodes, geoms=geoms, body_names=body_names, pos_std=pos_std, vel_std=vel_std)
+    logger.log_episodes(4, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER, pos_std=pos_std, vel_std=vel_std)
     logger.close()
 
     with open(logger.path, "rb") as f:
@@ -259,7 +259,7 @@ def test_real_box_pushing_episodes_round_trip(tmp_path):
     pos_des = td["init_pos"][:, None, :].expand(-1, env.num_steps, -1).contiguous()
     out = env.run_episodes(pos_des, torch.zeros_like(pos_des))
     with McapLogger(tmp_path, log_every=1, num_episodes=2, dt=env.dt) as logger:
-        assert logger.log_episodes(0, out, geoms=env.render_geoms(), body_names=env.body_names)
+        assert logger.log_episodes(0, out, geoms=env.render_geoms(), body_names=env.body_names, render=env.render_spec)
     (it,) = read_mcap(tmp_path).iterations()
     _assert_equal_td(out, it.data)
     assert it.scene.body_names == list(env.body_names)

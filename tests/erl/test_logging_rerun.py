@@ -8,7 +8,7 @@ from rerun.chunk import RrdReader
 from torchrl.record.loggers import Logger
 
 from erl.logging import LogFileError, RerunLogger, read_rrd
-from erl.logging.episode import synthetic_episodes
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
 from erl.logging.rerun_logger import rollout_path
 
 N, T, D, B = 2, 100, 7, 10
@@ -24,7 +24,7 @@ def logged_run(tmp_path_factory):
     vel_std = 0.2 * torch.rand(N, T, D, generator=g)
     logger = RerunLogger(run_dir, log_every=2, num_episodes=N, dt=DT)
     for it in range(3):  # episodes at 0 and 2
-        logger.log_episodes(it, episodes, geoms=geoms, body_names=body_names, pos_std=pos_std, vel_std=vel_std)
+        logger.log_episodes(it, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER, pos_std=pos_std, vel_std=vel_std)
         logger.log_scalar("train/success_rate", 0.1 * it, step=it)
         logger.log_metrics({"loss/policy": torch.tensor(2.0 - it), "diag/kl_mean": 0.01 * it}, step=it)
     logger.log_hparams({"lr": 3e-4, "mp": {"num_basis": 9}})
@@ -180,7 +180,7 @@ def test_write_failures_warn_and_never_raise(tmp_path, logged_run):
 
     logger.experiment = Broken()
     with pytest.warns(LoggingFailedWarning, match="sink is gone"):
-        assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names) is False
+        assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER) is False
     with pytest.warns(LoggingFailedWarning):
         assert logger.log_scalar("train/return", 1.0, step=0) is False
     with pytest.warns(LoggingFailedWarning, match="flush failed"):

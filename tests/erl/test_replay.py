@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from erl.logging import McapLogger, MultiLogger, RerunLogger, make_logger, read_rrd
-from erl.logging.episode import synthetic_episodes
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
 from erl.logging.rerun_logger import rollout_path
 from erl.replay import main
 
@@ -28,7 +28,7 @@ def run(tmp_path_factory):
     for it in range(11):
         td = episodes.clone()
         td["pos"] = td["pos"] + 0.01 * it
-        logger.log_episodes(it, td, geoms=geoms, body_names=body_names, pos_std=pos_std, vel_std=pos_std)
+        logger.log_episodes(it, td, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER, pos_std=pos_std, vel_std=pos_std)
         logger.log_scalar("train/success_rate", it / 10, step=it)
     logger.close()
     return run_dir, episodes, pos_std

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from erl.logging import LogFileError, McapLogger, read_mcap
-from erl.logging.episode import synthetic_episodes
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
 from erl.logging.reader import LogTruncatedWarning
 
 N, T, D, B = 2, 100, 7, 10
@@ -27,7 +27,7 @@ def mcap(tmp_path_factory):
     for it in range(ITERATIONS):
         td = episodes.clone()
         td["pos"] = td["pos"] + it
-        logger.log_episodes(it, td, geoms=geoms, body_names=body_names)
+        logger.log_episodes(it, td, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
         logger.log_scalar("train/return", float(it), step=it)
         logged[it] = td
     logger.close()
