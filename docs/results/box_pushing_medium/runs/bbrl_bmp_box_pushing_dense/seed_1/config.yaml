@@ -1,13 +1,15 @@
 mp:
   _target_: mp.bmp.BMP
-  duration: null
   num_basis: 9
   degree: 3
+  duration: null
   start: pos+vel
   end: vel
   baseline: auto
   goal: learned
   weights_scale: 0.5
+  t0: 0.0
+  clamp_times: false
 algo:
   name: bbrl
   num_envs: 38
@@ -32,7 +34,7 @@ algo:
   kinodynamic_coeff: 1.0
   max_vel: null
   policy:
-    _target_: erl.policy.make_policy
+    _target_: erl.nets.policy.make_policy
     hidden:
     - 128
     - 128
@@ -44,7 +46,7 @@ algo:
     normalize_context: true
     full_cov: true
   critic:
-    _target_: erl.value.make_value_net
+    _target_: erl.nets.value.make_value_net
     hidden:
     - 256
     - 256
@@ -52,7 +54,7 @@ algo:
     normalize_input: true
     output_gain: 1.0
   loss:
-    _target_: erl.bbrl.BBRLLoss
+    _target_: erl.algos.bbrl.BBRLLoss
     normalize_advantages: true
     entropy_coeff: 0.0
 task:
@@ -60,14 +62,22 @@ task:
   reward: dense
   random_start: false
   num_threads: 1
+  action_mode: pd
+  clip_torque: true
+  settle_steps: 5
 logger:
   csv:
-    _target_: erl.metrics.MetricsLogger
+    _target_: erl.run.metrics.MetricsLogger
     filename: metrics.csv
   rerun: null
   mcap: null
   tensorboard: null
   wandb: null
+collector:
+  kind: local
+  workers: 2
+  threads_per_worker: 1
+  address: null
 name: experiments_box_pushing
 seed: 1
 device: cpu

@@ -1,7 +1,7 @@
 mp:
   _target_: mp.prodmp.ProDMP
-  duration: null
   num_basis: 8
+  duration: null
   alpha: 10.0
   alpha_phase: 3.0
   width_factor: 3.0
@@ -10,6 +10,9 @@ mp:
   weights_scale: 0.3
   goal_scale: 0.3
   auto_scale_basis: true
+  num_grid_steps: 10000
+  t0: 0.0
+  clamp_times: false
 algo:
   name: tce
   num_envs: 38
@@ -34,7 +37,7 @@ algo:
   kinodynamic_coeff: 1.0
   max_vel: null
   policy:
-    _target_: erl.policy.make_policy
+    _target_: erl.nets.policy.make_policy
     hidden:
     - 128
     - 128
@@ -46,7 +49,7 @@ algo:
     normalize_context: true
     full_cov: true
   critic:
-    _target_: erl.value.make_value_net
+    _target_: erl.nets.value.make_value_net
     hidden:
     - 256
     - 256
@@ -54,7 +57,7 @@ algo:
     normalize_input: true
     output_gain: 1.0
   loss:
-    _target_: erl.tce.TCELoss
+    _target_: erl.algos.tce.TCELoss
     num_points: 25
     interval: 4
     gamma: 1.0
@@ -69,14 +72,22 @@ task:
   reward: dense
   random_start: false
   num_threads: 1
+  action_mode: pd
+  clip_torque: true
+  settle_steps: 5
 logger:
   csv:
-    _target_: erl.metrics.MetricsLogger
+    _target_: erl.run.metrics.MetricsLogger
     filename: metrics.csv
   rerun: null
   mcap: null
   tensorboard: null
   wandb: null
+collector:
+  kind: local
+  workers: 2
+  threads_per_worker: 1
+  address: null
 name: experiments_box_pushing
 seed: 1
 device: cpu
