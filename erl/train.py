@@ -17,6 +17,7 @@ Examples::
 
 from __future__ import annotations
 
+import copy
 import importlib
 import inspect
 import logging
@@ -41,7 +42,7 @@ from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, 
 from erl.run.devices import resolve_device
 from erl.collect.episodic_env import EpisodicEnv, episodes
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
-from erl.algos.kinodynamic import velocity_violations
+from erl.algos.kinodynamic import VelocityBound, velocity_violations
 from erl.algos.loss import loss_total
 from erl.run.metrics import MetricsLogger, read_metrics
 from erl.run.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -181,7 +182,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     times = env.control_times.to(device)
     limits = velocity_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
-    eval_episodic = EpisodicEnv(eval_env, mp) if eval_env is not None else None
+    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound
+    weight_map = (VelocityBound(mp, limits).to(device) if cfg.algo.get("kinodynamic", "none") == "hard" else None)
+    eval_episodic = EpisodicEnv(eval_env, mp, weight_map=weight_map) if eval_env is not None else None
     eval_actor = WeightSampler(policy, deterministic=True)
 
     # ---------------------------------------------------------------- optimisers
@@ -262,7 +265,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     # episode, sampled as μ + L·ε; the k-th reset (the collector's first, then its reset after each
     # batch's done) draws the contexts and noise of iteration start_iter + k from that iteration's seed
     sampler = WeightSampler(policy)
-    collector = _make_collector(cfg, env, mp, sampler, device, IterationSeeds(cfg.seed, start_iter))
+    collector = _make_collector(cfg, env, mp, sampler, device, IterationSeeds(cfg.seed, start_iter), weight_map)
     batches = iter(collector)
 
     # ---------------------------------------------------------------- loop
@@ -347,8 +350,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             if key in batch.keys():
                 metrics[f"train/{key}"] = batch[key].float().mean().item()
         if vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
+            executed = batch[WEIGHTS_KEY]
+            if weight_map is not None:
+                executed = weight_map(executed, batch["init_pos"], batch["init_vel"])
             metrics["train/vel_violation_rate"] = velocity_violations(
-                mp, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"], vel_limits).float().mean().item()
+                mp, executed, batch["init_pos"], batch["init_vel"], vel_limits).float().mean().item()
         metrics.update(_mean(policy_stats))
         metrics.update(_mean(critic_stats))
         metrics.update({f"diag/{k}": float(v) for k, v in tr_stats.items()})
@@ -377,7 +383,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         for lg in loggers:
             lg.log_metrics(metrics, step=it)
             if hasattr(lg, "log_episodes") and getattr(lg, "should_log", lambda i: True)(it):
-                _log_episodes(lg, it, batch, env, mp, times)
+                _log_episodes(lg, it, batch, env, mp, times, band=weight_map is None)
         bar.set_postfix(success=f"{metrics['train/success_rate']:.2f}", ret=f"{metrics['train/return']:.3g}",
                         ips=f"{metrics['perf/interactions_per_s']:.0f}")
 
@@ -394,33 +400,39 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     return metrics
 
 
-def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, reset_seed: IterationSeeds):
+def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, reset_seed: IterationSeeds,
+                    weight_map=None):
     """``cfg.collector``'s collector: the training task itself in this process, or shards of the
     batch (the task's config with ``shard=``) in worker processes or Ray actors."""
     kind = cfg.collector.kind
     if kind == "local":
-        return make_collector("local", sampler, env=EpisodicEnv(env, mp, reset_seed=reset_seed), policy_device=device)
+        return make_collector("local", sampler, env=EpisodicEnv(env, mp, reset_seed=reset_seed, weight_map=weight_map),
+                              policy_device=device)
     total = env.batch_size[0]
     sizes = shard_sizes(total, cfg.collector.workers)
     task_cfg = OmegaConf.to_container(cfg.task, resolve=True)
     factory = hydra.utils.get_class(task_cfg.pop("_target_"))
     threads = cfg.collector.threads_per_worker
-    shards = [ShardFactory(factory, mp, sum(sizes[:w]), size, total, reset_seed, threads, seed=cfg.seed, **task_cfg)
+    cpu_map = None if weight_map is None else copy.deepcopy(weight_map).cpu()  # the workers run on their CPU
+    shards = [ShardFactory(factory, mp, sum(sizes[:w]), size, total, reset_seed, threads, cpu_map, seed=cfg.seed,
+                           **task_cfg)
               for w, size in enumerate(sizes)]
     return make_collector(kind, sampler, shards=shards, policy_device=device, address=cfg.collector.address,
                           threads_per_worker=threads)
 
 
-def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times) -> None:
-    """Episodes with the MP distribution's ±σ band for loggers that draw them (rerun, mcap)."""
+def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool = True) -> None:
+    """Episodes with the MP distribution's ±σ band for loggers that draw them (rerun, mcap); no band
+    for ``algo.kinodynamic=hard``, whose executed trajectories are not Gaussian."""
     with torch.no_grad():
-        bv = boundary_values(mp, batch["init_pos"], batch["init_vel"])
-        dist = mp.distribution(batch[MEAN_KEY], batch[SCALE_TRIL_KEY], times, **bv)
+        stats = {}
+        if band:
+            bv = boundary_values(mp, batch["init_pos"], batch["init_vel"])
+            dist = mp.distribution(batch[MEAN_KEY], batch[SCALE_TRIL_KEY], times, **bv)
+            stats = dict(pos_std=dist.std, vel_std=dist.vel_std, pos_mean=dist.mean, vel_mean=dist.vel_mean)
         geoms = env.render_geoms() if hasattr(env, "render_geoms") else None
         logger.log_episodes(it, batch, geoms=geoms, body_names=getattr(env, "body_names", None),
-                            render=getattr(env, "render_spec", None),
-                            pos_std=dist.std, vel_std=dist.vel_std, pos_mean=dist.mean, vel_mean=dist.vel_mean,
-                            dt=env.dt)
+                            render=getattr(env, "render_spec", None), dt=env.dt, **stats)
 
 
 def _remove_if_only_hydra_files(run_dir: Path) -> None:

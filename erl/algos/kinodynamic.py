@@ -1,5 +1,6 @@
 """Joint velocity bounds inside BBRL and TCE: a differentiable penalty on BMP's velocity control
-points, and a dense check of what was executed.
+points (``penalty``), a bounded bijection of the weights that every executed trajectory satisfies
+by construction (``hard``), and a dense check of what was executed.
 
 By the convex-hull property of B-splines, each velocity ``ẏ_d(t)`` lies in the hull of the
 velocity control points ``c'_{i,d} / T``, so ``max_i |c'_{i,d}| / T ≤ v_max,d`` bounds the whole
@@ -14,6 +15,28 @@ adds to the policy loss
 the current policy's version of each executed weight vector (the same noise; at ``θ = θ_old``
 it is the executed vector), so the gradient moves the mean and the covariance out of violation.
 
+``mode="hard"`` (:class:`VelocityBound`): the policy's Gaussian stays over BMP weights ``w̃`` (the
+*latent plan*), and the episode executes ``w = h(w̃)``, which squashes each free velocity control
+point into the bound,
+
+.. math::
+    v = A w̃ + b \\;\\mapsto\\; v' = v_{max} \\tanh(v / v_{max}), \\qquad h(w̃) = w̃ + A^{-1} (v' - v),
+
+per DoF (``v_max`` less a margin of 1e-3 of it, against float32 rounding of the executed
+trajectory), where ``A`` (square, invertible) maps the weights to the velocity control points that
+the boundary conditions leave free and ``b`` holds the fixed ones' contribution (start and end
+velocity). ``h`` is a bijection onto the weights whose free velocity control points lie in
+``(-v_max, v_max)``; with a start velocity inside the bound, every velocity control point does,
+so by the convex hull ``|ẏ(t)| < v_max`` at every ``t`` of every executed trajectory. The
+likelihoods stay exact: ``h`` does not depend on the policy, so the density of the executed
+weights, ``p(w) = N(w̃; μ, Σ) / |det ∂h/∂w̃|`` with ``log|det ∂h/∂w̃| = Σ log sech²(v / v_max)``
+(``∂h/∂w̃ = A⁻¹ diag(sech²(v/v_max)) A``), has the Jacobian cancel in every ratio of a new and
+an old policy. BBRL's ratio of whole parameter vectors and TCE's segment ratios are therefore the
+ratios of the latent plan's Gaussian (whole vector, or the marginals of its trajectory at the
+segment points), and the latent plan is a function of the executed one (``w̃ = h⁻¹(w)``), so both
+trainers run unchanged on it. tests/erl/test_kinodynamic_hard.py checks the bound on dense grids,
+the log-determinant against autograd, and the density against Monte Carlo.
+
 References:
     [1] Liao, W. et al. (2024). BMP: Bridging the Gap between B-Spline and Movement Primitives.
         arXiv:2411.10336.
@@ -21,16 +44,18 @@ References:
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from erl.collect.execution import boundary_values
 
-__all__ = ["KINODYNAMIC_MODES", "check_mode", "same_noise_weights", "velocity_penalty", "velocity_violations"]
+__all__ = ["KINODYNAMIC_MODES", "VelocityBound", "check_mode", "same_noise_weights", "velocity_penalty",
+           "velocity_violations"]
 
-#: ``none``: no bound; ``penalty``: the loss term above (a bijective bounded map with an exact
-#: likelihood, ``hard``, is not built yet)
-KINODYNAMIC_MODES = ("none", "penalty")
+#: ``none``: no bound; ``penalty``: the loss term above; ``hard``: :class:`VelocityBound`
+KINODYNAMIC_MODES = ("none", "penalty", "hard")
 
 
 def check_mode(mode: str, mp, max_vel) -> Tensor | None:
@@ -72,3 +97,68 @@ def velocity_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor,
     times = torch.linspace(mp.t0, mp.t0 + mp.duration, num, dtype=weights.dtype, device=weights.device)
     vel = mp.trajectory(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights))).vel
     return (vel.abs() > max_vel.to(weights)).flatten(1).any(-1)
+
+
+class VelocityBound(torch.nn.Module):
+    """``mode="hard"``: ``h(w̃)``, the weights whose free velocity control points are those of ``w̃``
+    squashed by ``v_max tanh(· / v_max)`` (see the module docstring).
+
+    Args:
+        mp: a BMP whose free velocity control points are as many as its weights per DoF (start
+            ``pos+vel`` with end ``vel`` or ``pos+vel``, or no end condition with one more fixed
+            start; any baseline without a learned goal).
+        max_vel: ``[D]`` or one bound for all DoFs (units/s).
+        margin: the control points are squashed into ``(1 - margin) v_max``, so that float32
+            rounding of the executed trajectory (~1e-6 of it) cannot reach ``v_max`` itself.
+    """
+
+    def __init__(self, mp, max_vel, margin: float = 1e-3):
+        super().__init__()
+        limit = check_mode("hard", mp, max_vel)
+        self.mp = mp
+        W = mp.num_weights
+        coef = mp._coef[:, :W].to(torch.float64)  # control points per unit weight (one DoF)
+        A = mp._d1.to(torch.float64) @ coef / mp.duration  # velocity control points per unit weight [n-1, W]
+        rows = torch.nonzero(A.abs().sum(1) > 0).flatten()
+        A_free = A[rows]
+        if A_free.shape[0] != W or torch.linalg.matrix_rank(A_free) < W:
+            raise ValueError(f"algo.kinodynamic='hard' needs a BMP whose free velocity control points are as many as "
+                             f"its {W} weights per DoF, got {A_free.shape[0]} (start={mp.start!r}, end={mp.end!r}, "
+                             f"baseline={mp.baseline!r}); use start=pos+vel with end=vel")
+        self.register_buffer("rows", rows)
+        self.register_buffer("A_inv", torch.linalg.inv(A_free))  # [W, W]
+        if not 0.0 <= margin < 1.0:
+            raise ValueError(f"margin must be in [0, 1), got {margin!r}")
+        self.register_buffer("max_vel", limit.expand(mp.num_dof).clone())  # [D], the bound checked
+        self.register_buffer("squash_vel", self.max_vel * (1.0 - margin))  # [D], the bound the squash reaches
+
+    def _free_velocity(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """``v`` ``[*B, D, W]``: the free velocity control points of ``params``."""
+        bv = boundary_values(self.mp, init_pos.to(params), init_vel.to(params))
+        vcp = self.mp.velocity_control_points(params, **bv)  # [*B, n-1, D]
+        return vcp[..., self.rows, :].transpose(-1, -2)
+
+    def forward(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """The executed weights ``h(params)`` ``[*B, P]`` of latent weights ``params``."""
+        v = self._free_velocity(params, init_pos, init_vel)
+        vmax = self.squash_vel.to(v).unsqueeze(-1)  # [D, 1]
+        dv = vmax * torch.tanh(v / vmax) - v
+        # a weight changes a control point by weights_scale; A maps weights (already scaled) to v
+        return params + (dv @ self.A_inv.to(v).T).flatten(-2)
+
+    def inverse(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """``h⁻¹``: the latent weights of executed weights ``params`` (free velocity control points strictly inside the bound)."""
+        v = self._free_velocity(params, init_pos, init_vel)
+        vmax = self.squash_vel.to(v).unsqueeze(-1)
+        if (v.abs() >= vmax).any():
+            raise ValueError("inverse() needs weights whose free velocity control points lie strictly inside "
+                             "(1 - margin) max_vel")
+        dv = vmax * torch.atanh(v / vmax) - v
+        return params + (dv @ self.A_inv.to(v).T).flatten(-2)
+
+    def log_abs_det_jacobian(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        """``log|det ∂h/∂w̃|`` ``[*B]`` at latent weights ``params``: ``Σ log sech²(v / v_max)``."""
+        v = self._free_velocity(params, init_pos, init_vel)
+        x = v / self.squash_vel.to(v).unsqueeze(-1)
+        # log sech² x = 2 (log 2 - |x| - log(1 + e^{-2|x|})), stable for large |x|
+        return (2.0 * (math.log(2.0) - x.abs() - torch.nn.functional.softplus(-2.0 * x.abs()))).sum(dim=(-1, -2))

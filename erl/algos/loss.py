@@ -71,8 +71,10 @@ class EpisodicLoss(LossModule):
         shared_cov: whether the policy's covariance is context-free (one factor for the batch);
             None reads it from the policy network's ``contextual_cov``.
         mp: the movement primitive (needed by TCE's marginals and by a kinodynamic bound).
-        kinodynamic: ``none`` or ``penalty`` (:mod:`erl.algos.kinodynamic`: a ``loss_kinodynamic``
-            term on BMP's velocity control points of the executed weights).
+        kinodynamic: ``none``, ``penalty`` or ``hard`` (:mod:`erl.algos.kinodynamic`): ``penalty`` adds a
+            ``loss_kinodynamic`` term on BMP's velocity control points of the executed weights;
+            ``hard`` adds nothing here (the episodes execute :class:`~erl.algos.kinodynamic.VelocityBound`
+            of the weights, and the likelihoods are those of the weights).
         kinodynamic_coeff: weight of that term.
         max_vel: velocity limits, one per DoF (or one for all), for the kinodynamic bound.
 
@@ -103,8 +105,8 @@ class EpisodicLoss(LossModule):
 
     def _kinodynamic(self, tensordict: TensorDictBase, mean_p: Tensor, tril_p: Tensor) -> Tensor | None:
         """``loss_kinodynamic`` of the projected policy's version of the executed weights (or None)."""
-        if self.max_vel is None:
-            return None
+        if self.max_vel is None or self.kinodynamic != "penalty":
+            return None  # hard: the episodes executed h(w), bounded by construction (VelocityBound)
         k = self.tensor_keys
         w = same_noise_weights(tensordict.get(k.weights), tensordict.get(k.loc), tensordict.get(k.scale_tril), mean_p, tril_p)
         return self.kinodynamic_coeff * velocity_penalty(self.mp, w, tensordict.get(k.init_pos),

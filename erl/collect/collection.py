@@ -71,12 +71,12 @@ def shard_sizes(num_episodes: int, workers: int) -> list[int]:
 class ShardFactory:
     """Builds, in a worker, the episodic env of episodes ``offset .. offset + size - 1`` of a batch of
     ``total``: ``task_factory(batch_size=[size], shard=(offset, total), **task_kwargs)`` seen by
-    :class:`EpisodicEnv` with ``reset_seed``. Torch (and, where the task takes ``num_threads``,
+    :class:`EpisodicEnv` with ``reset_seed`` (and ``weight_map``). Torch (and, where the task takes ``num_threads``,
     the physics) run on ``threads`` threads."""
 
     def __init__(self, task_factory: Callable[..., EnvBase], mp, offset: int, size: int, total: int,
-                 reset_seed: Callable[[int], int] | None, threads: int = 1, **task_kwargs: Any):
-        self.task_factory, self.mp = task_factory, mp
+                 reset_seed: Callable[[int], int] | None, threads: int = 1, weight_map=None, **task_kwargs: Any):
+        self.task_factory, self.mp, self.weight_map = task_factory, mp, weight_map
         self.offset, self.size, self.total = offset, size, total
         self.reset_seed, self.threads, self.task_kwargs = reset_seed, threads, task_kwargs
 
@@ -89,7 +89,7 @@ class ShardFactory:
             raise ValueError(f"{self.task_factory!r} takes no shard=(offset, total), so its episodes cannot be "
                              "split over workers; use collector=local")
         task = self.task_factory(batch_size=[self.size], shard=(self.offset, self.total), **kwargs)
-        return EpisodicEnv(task, self.mp, reset_seed=self.reset_seed)
+        return EpisodicEnv(task, self.mp, reset_seed=self.reset_seed, weight_map=self.weight_map)
 
 
 def _accepts(factory, name: str) -> bool:

@@ -70,9 +70,13 @@ class EpisodicEnv(EnvBase):
         reset_seed: ``k -> seed``: the task is seeded with ``reset_seed(k)`` before its ``k``-th
             reset (k = 0, 1, ...), so that a collector's own resets draw reproducible contexts
             (erl.train: the seed of iteration ``start + k``); None leaves the task's stream alone.
+        weight_map: ``(weights, init_pos, init_vel) -> executed weights``: the episode runs the MP
+            trajectory of the mapped weights (``algo.kinodynamic=hard``:
+            :class:`erl.algos.kinodynamic.VelocityBound`); the action stays the policy's sample.
     """
 
-    def __init__(self, task, mp, reset_seed: Callable[[int], int] | None = None):
+    def __init__(self, task, mp, reset_seed: Callable[[int], int] | None = None,
+                 weight_map: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None):
         if abs(float(task.control_times[-1]) - (mp.t0 + mp.duration)) > 1e-6:
             raise ValueError(f"the MP lasts {mp.duration} s from t0={mp.t0} but the task's control times end at "
                              f"{float(task.control_times[-1])} s; set the MP's duration to {task.duration} s")
@@ -99,6 +103,7 @@ class EpisodicEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)
         self._start: TensorDictBase | None = None
         self.reset_seed, self._resets = reset_seed, 0
+        self.weight_map = weight_map
 
     @property
     def control_times(self) -> torch.Tensor:
@@ -156,8 +161,11 @@ class EpisodicEnv(EnvBase):
             raise RuntimeError("EpisodicEnv.step() needs reset() first")
         start, self._start = self._start, None
         weights = tensordict.get("action")
+        init_pos, init_vel = start["init_pos"].to(weights), start["init_vel"].to(weights)
+        if self.weight_map is not None:
+            weights = self.weight_map(weights, init_pos, init_vel)
         traj = self.mp.trajectory(weights, self.task.control_times.to(weights),
-                                  **boundary_values(self.mp, start["init_pos"].to(weights), start["init_vel"].to(weights)))
+                                  **boundary_values(self.mp, init_pos, init_vel))
         out = self.task.run_episodes(traj.pos, traj.vel)
         n = self.batch_size[0]
         rollout = TensorDict({k: out[k] for k in self.observation_spec["rollout"].keys()}, batch_size=self.batch_size,

@@ -153,7 +153,8 @@ class AlgoConfig:
     #: None or "linear": entropy lower bound decaying to target_entropy over the run
     entropy_schedule: Optional[EntropySchedule] = None
     target_entropy: float = 0.0
-    #: none | penalty (erl.algos.kinodynamic: a loss on BMP's velocity control points beyond max_vel)
+    #: none | penalty (a loss on BMP's velocity control points beyond max_vel) | hard (the episodes
+    #: execute the weights with those control points squashed into max_vel: erl.algos.kinodynamic)
     kinodynamic: str = "none"
     kinodynamic_coeff: float = 1.0
     #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
@@ -346,7 +347,7 @@ RANGES: dict[str, tuple[str, Any]] = {
     "algo.cov_bound": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.trust_region_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
     "algo.clip_eps": ("a finite number > 0", lambda v: _finite(v) and v > 0),
-    "algo.kinodynamic": ("none or penalty", lambda v: v in ("none", "penalty")),
+    "algo.kinodynamic": ("none, penalty or hard", lambda v: v in ("none", "penalty", "hard")),
     "algo.kinodynamic_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
     "algo.target_entropy": ("a finite number", _finite),
     "algo.policy.init_std": ("a finite number > 0", lambda v: _finite(v) and v > 0),

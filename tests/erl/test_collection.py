@@ -220,3 +220,15 @@ def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path)
     full = _train(tmp_path / "full", f"iterations={iterations}")
     assert full.returncode == 0, full.stderr[-3000:]
     assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(tmp_path / "full" / "metrics.csv"))
+
+
+def test_hard_velocity_bound_on_two_processes_equals_local(tmp_path):
+    """The workers execute the bounded weights (algo.kinodynamic=hard) exactly as the local collector does."""
+    hard = ["iterations=2", "algo=bbrl", "algo.kinodynamic=hard", "algo.max_vel=[1.0]"]
+    local, split = tmp_path / "local", tmp_path / "mp"
+    for run, extra in ((local, []), (split, ["collector=multiprocess"])):
+        res = _train(run, *hard, *extra)
+        assert res.returncode == 0, res.stderr[-3000:]
+    rows = read_metrics(split / "metrics.csv")
+    assert _strip(rows) == _strip(read_metrics(local / "metrics.csv"))
+    assert [r["train/vel_violation_rate"] for r in rows] == [0.0, 0.0]

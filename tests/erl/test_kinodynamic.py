@@ -103,8 +103,8 @@ def test_bbrl_penalty_term_pulls_the_policy_inside_the_bound():
 
 
 def test_settings_are_checked():
-    with pytest.raises(ValueError, match="must be one of \\['none', 'penalty'\\], got 'hard'"):
-        check_mode("hard", _bmp(), [1.0, 1.0])
+    with pytest.raises(ValueError, match="must be one of \\['none', 'penalty', 'hard'\\], got 'soft'"):
+        check_mode("soft", _bmp(), [1.0, 1.0])
     with pytest.raises(ValueError, match="ProDMP has none"):
         check_mode("penalty", ProDMP(2, 5, duration=2.0), [1.0, 1.0])
     with pytest.raises(ValueError, match="needs velocity limits"):

@@ -1,0 +1,134 @@
+"""algo.kinodynamic=hard: the bounded bijection h of BMP weights (erl.algos.kinodynamic.VelocityBound).
+
+References are independent of the map's own formulas: a dense evaluation of the executed
+trajectory, autograd's Jacobian, and Monte Carlo for the density of the executed weights."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from erl.algos.kinodynamic import VelocityBound, velocity_violations
+from erl.run.metrics import read_metrics
+from mp import BMP, ProDMP
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[2]
+PANDA = [2.175] * 4 + [2.61] * 3
+
+
+def _box_pushing_bmp():
+    return BMP(7, 9, 3, duration=2.0, start="pos+vel", end="vel", weights_scale=0.5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("scale", [0.3, 3.0, 30.0])
+def test_every_executed_trajectory_is_within_the_bound(dtype, scale):
+    """Checked at 5,000 points per second (250x the control rate), far beyond the bound in latent space."""
+    g = torch.Generator().manual_seed(int(scale * 10))
+    mp = _box_pushing_bmp()
+    bound = VelocityBound(mp, PANDA)
+    n = 500
+    latent = scale * torch.randn(n, mp.num_params, generator=g, dtype=dtype)
+    init_pos = torch.randn(n, 7, generator=g, dtype=dtype)
+    init_vel = 0.5 * torch.rand(n, 7, generator=g, dtype=dtype) * torch.tensor(PANDA, dtype=dtype)  # inside
+    executed = bound(latent, init_pos, init_vel)
+    limits = torch.tensor(PANDA, dtype=torch.float64)
+    assert not velocity_violations(mp, executed, init_pos, init_vel, limits, times_per_second=5000).any()
+    if scale >= 3.0:  # the latent plans themselves violate: the map is what bounds them
+        assert velocity_violations(mp, latent, init_pos, init_vel, limits).float().mean() > 0.5
+    # the executed plan keeps the boundary conditions: start position and velocity, end velocity 0
+    times = torch.tensor([0.0, 2.0], dtype=dtype)
+    from erl.collect.execution import boundary_values
+
+    traj = mp.trajectory(executed, times, **boundary_values(mp, init_pos, init_vel))
+    tol = 1e-9 if dtype == torch.float64 else 1e-4
+    assert torch.allclose(traj.pos[:, 0], init_pos, atol=tol) and torch.allclose(traj.vel[:, 0], init_vel, atol=tol)
+    assert traj.vel[:, -1].abs().max() < tol
+
+
+def test_map_is_a_bijection_and_near_identity_inside():
+    g = torch.Generator().manual_seed(1)
+    mp = _box_pushing_bmp()
+    bound = VelocityBound(mp, PANDA)
+    latent = torch.randn(64, mp.num_params, generator=g, dtype=torch.float64)
+    init_pos = torch.randn(64, 7, generator=g, dtype=torch.float64)
+    init_vel = torch.zeros(64, 7, dtype=torch.float64)
+    executed = bound(latent, init_pos, init_vel)
+    assert torch.allclose(bound.inverse(executed, init_pos, init_vel), latent, atol=1e-10)
+    # tanh(x) = x - x^3/3 + ...: small plans pass through changed only at third order
+    change = [(bound(s * latent, init_pos, init_vel) - s * latent).abs().max() for s in (1e-2, 1e-3)]
+    assert 500 < change[0] / change[1] < 2000 and change[1] < 1e-7
+
+
+def test_log_det_jacobian_matches_autograd():
+    g = torch.Generator().manual_seed(2)
+    mp = _box_pushing_bmp()
+    bound = VelocityBound(mp, PANDA)
+    init_pos, init_vel = torch.randn(1, 7, generator=g, dtype=torch.float64), torch.zeros(1, 7, dtype=torch.float64)
+    for scale in (0.1, 1.0, 4.0):
+        w = scale * torch.randn(mp.num_params, generator=g, dtype=torch.float64)
+        jac = torch.autograd.functional.jacobian(lambda x: bound(x[None], init_pos, init_vel)[0], w)
+        expected = torch.linalg.slogdet(jac)[1]
+        assert torch.allclose(bound.log_abs_det_jacobian(w[None], init_pos, init_vel)[0], expected, atol=1e-9)
+
+
+def test_density_of_executed_weights_matches_monte_carlo():
+    """P(h(w̃) ∈ B) for w̃ ~ N(μ, Σ), by sampling, against ∫_B N(h⁻¹(w); μ, Σ) / |det ∂h/∂w̃| dw on a grid."""
+    mp = BMP(1, 5, 3, duration=1.0, start="pos+vel", end="vel")  # 2 weights: a 2-D density
+    bound = VelocityBound(mp, [1.5])
+    mean = torch.tensor([0.10, -0.05], dtype=torch.float64)
+    tril = torch.tensor([[0.25, 0.0], [0.1, 0.2]], dtype=torch.float64)
+    init_pos, init_vel = torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64)
+    gauss = torch.distributions.MultivariateNormal(mean, scale_tril=tril)
+    g = torch.Generator().manual_seed(3)
+    n = 400_000
+    latent = mean + (torch.randn(n, 2, generator=g, dtype=torch.float64) @ tril.T)
+    executed = bound(latent, init_pos.expand(n, 1), init_vel.expand(n, 1))
+    centre = bound(mean[None], init_pos, init_vel)[0]
+    half = torch.tensor([0.12, 0.08], dtype=torch.float64)
+    inside = ((executed - centre).abs() <= half).all(-1).double()
+    p_mc, se = inside.mean().item(), inside.std().item() / math.sqrt(n)
+    # the analytic density on a 300 x 300 midpoint grid over B
+    k = 300
+    axes = [centre[i] - half[i] + (torch.arange(k, dtype=torch.float64) + 0.5) * (2 * half[i] / k) for i in range(2)]
+    grid = torch.cartesian_prod(*axes)
+    z = bound.inverse(grid, init_pos.expand(len(grid), 1), init_vel.expand(len(grid), 1))
+    log_p = gauss.log_prob(z) - bound.log_abs_det_jacobian(z, init_pos.expand(len(grid), 1),
+                                                           init_vel.expand(len(grid), 1))
+    p_grid = (log_p.exp().sum() * (2 * half[0] / k) * (2 * half[1] / k)).item()
+    assert 0.1 < p_mc < 0.9, p_mc  # a box that matters
+    assert abs(p_grid - p_mc) < 4 * se + 1e-4, (p_grid, p_mc, se)
+
+
+def test_hard_mode_is_refused_where_it_cannot_hold():
+    with pytest.raises(ValueError, match="BMP's velocity control points; ProDMP"):
+        VelocityBound(ProDMP(2, 5, duration=1.0), [1.0])
+    with pytest.raises(ValueError, match="free velocity control points are as many as its"):
+        VelocityBound(BMP(2, 6, 3, duration=1.0, start="pos+vel", end="pos+vel"), [1.0])  # end position fixed
+    with pytest.raises(ValueError, match="margin must be in"):
+        VelocityBound(_box_pushing_bmp(), PANDA, margin=1.0)
+
+
+ARGS = ["task=via_point", "mp=bmp", "progress=false", "eval_every=0", "num_threads=1", "algo.num_envs=8",
+        "algo.episodes_per_env=2", "algo.policy_epochs=2", "algo.critic_epochs=2", "algo.critic.hidden=[16]",
+        "algo.max_vel=[1.0]", "iterations=3"]
+
+
+@pytest.mark.parametrize("algo", ["tce", "bbrl"])
+def test_training_in_hard_mode_never_executes_a_violation(tmp_path, algo):
+    """Both trainers, a few via-point iterations with a bound the unbounded plans exceed."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    rates = {}
+    for mode in ("none", "hard"):
+        run = tmp_path / mode
+        res = subprocess.run([sys.executable, "-m", "erl.train", *ARGS, f"algo={algo}", f"algo.kinodynamic={mode}",
+                              f"hydra.run.dir={run}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-3000:]
+        rates[mode] = [r["train/vel_violation_rate"] for r in read_metrics(run / "metrics.csv")]
+    assert rates["hard"] == [0.0] * 3
+    assert min(rates["none"]) > 0.5
