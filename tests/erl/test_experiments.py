@@ -145,3 +145,55 @@ def test_experiment_configs_compose(name, size):
     assert cfg.hydra.run.dir == f"logs/experiments/{name}/{size}"
     flat = settings(cfg)
     assert flat["size"] == size and "sizes" not in flat
+
+
+# ---------------------------------------------------------------------- kinodynamic modes (issue 13)
+def test_kinodynamic_sweep_command_puts_each_mode_in_its_own_directory():
+    from erl.experiments import kinodynamic
+
+    cmd = " ".join(kinodynamic.sweep_command(load_config("kinodynamic", "medium"), Path("/tmp/k")))
+    for part in ("-m erl.train -m", "seed=0,1,2,3", "algo.kinodynamic=none,penalty,hard", "algo=tce", "mp=bmp",
+                 "task=box_pushing_dense", "iterations=329", "hydra.sweep.subdir=${algo.kinodynamic}/seed_${seed}",
+                 "budget=full", "hydra/launcher=local"):
+        assert part in cmd, part
+
+
+@pytest.mark.parametrize("size", ["short", "medium"])
+def test_kinodynamic_config_composes(size):
+    from hydra import compose, initialize_config_dir
+
+    from erl.experiments.common import CONF_DIR
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="kinodynamic", overrides=[f"size={size}"], return_hydra_config=True)
+    assert settings(cfg)["modes"] == ["none", "penalty", "hard"]
+
+
+def test_kinodynamic_replot_from_metrics(tmp_path):
+    """skip_train=true: curves and the per-mode table from the runs' metrics.csv (written here)."""
+    from erl.experiments import kinodynamic
+    from erl.run.metrics import MetricsLogger
+
+    rng = np.random.default_rng(0)
+    written = {}
+    for mode in ("none", "penalty", "hard"):
+        for seed in (0, 1):
+            run_dir = tmp_path / "sweep" / mode / f"seed_{seed}"
+            logger = MetricsLogger(run_dir)
+            shares = [0.0] * 5 if mode == "hard" else list(rng.uniform(0.2, 1.0, 5))
+            written[(mode, seed)] = shares
+            for it, share in enumerate(shares):
+                logger.log_metrics({"train/interactions": 1000 * (it + 1), "train/vel_violation_rate": share,
+                                    "train/success_rate": 0.1 * it}, step=it)
+            logger.flush()
+    s = load_config("kinodynamic", "short", skip_train=True, sweep_dir=str(tmp_path / "sweep"))
+    out = kinodynamic.run(s, tmp_path / "out")
+    table = {row["mode"]: row for row in out["table"]}
+    assert table["hard"]["max_violation_share"] == 0.0
+    for mode in ("none", "penalty"):
+        values = written[(mode, 0)] + written[(mode, 1)]
+        assert table[mode]["max_violation_share"] == pytest.approx(max(values))
+        assert table[mode]["mean_violation_share"] == pytest.approx(sum(values) / len(values))
+    assert table["none"]["final_success"] == pytest.approx(0.4)
+    for name in ("kinodynamic.png", "kinodynamic_curves.csv", "kinodynamic_table.csv", "kinodynamic.json"):
+        assert (tmp_path / "out" / name).exists()

@@ -1,0 +1,35 @@
+# Kinodynamic bounds inside RL (issue 13): TCE + BMP on dense box pushing with
+# algo.kinodynamic=none|penalty|hard on the same seeds and budget; the share of executed
+# trajectories beyond the Panda's joint velocity limits, and success, vs interactions.
+#   python -m erl.experiments.kinodynamic size=short|medium
+#   python -m erl.experiments.kinodynamic size=medium skip_train=true   # re-plot
+size: short
+modes: [none, penalty, hard]
+algo: tce
+mp: bmp
+task: box_pushing_dense
+seeds: [0]
+run_name: experiments_kinodynamic
+launcher: null
+skip_train: false
+sweep_dir: null
+results_dir: null
+success_column: train/success_rate
+violation_column: train/vel_violation_rate
+sizes:
+  short:
+    iterations: 10
+    overrides: [budget=small, eval_every=0, progress=false]
+  medium:                 # the box-pushing sweep's budget (docs/results/box_pushing_medium)
+    iterations: 329
+    seeds: [0, 1, 2, 3]
+    launcher: local
+    sweep_dir: docs/results/kinodynamic_medium/runs
+    results_dir: docs/results/kinodynamic_medium
+    success_column: eval/success_rate
+    overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
+hydra:
+  run:
+    dir: logs/experiments/kinodynamic/${size}
+  job:
+    chdir: false

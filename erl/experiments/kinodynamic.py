@@ -1,0 +1,166 @@
+"""Kinodynamic bounds inside RL: ``algo.kinodynamic=none|penalty|hard`` on box pushing.
+
+``python -m erl.experiments.kinodynamic size=short|medium [skip_train=true]``
+
+1. Launches ``python -m erl.train -m seed=… algo.kinodynamic=none,penalty,hard algo=tce mp=bmp
+   task=box_pushing_dense …`` (one run directory per mode and seed, ``<mode>/seed_<k>``; rerunning
+   resumes and skips finished runs, as every erl sweep does).
+2. Plots, per mode, the share of each iteration's executed trajectories that exceed the Panda's joint
+   velocity limits (``train/vel_violation_rate``: erl.train checks the executed desired trajectory
+   at 500 points per second) and the success rate against interactions, mean and 95 % bootstrap CI
+   over seeds (:mod:`erl.run.curves`); writes the curves (``kinodynamic_curves.csv``) and a summary
+   per mode (``kinodynamic_table.csv``: the largest violation share over all iterations and seeds,
+   which must be exactly 0 for ``hard``, and the final success).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import hydra
+
+from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
+
+__all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "main"]
+
+NAME = "kinodynamic"
+MODE_NAMES = {"none": "none", "penalty": "penalty (loss on velocity control points)",
+              "hard": "hard (squashed velocity control points)"}
+
+
+def sweep_command(s: dict, sweep_dir: Path) -> list[str]:
+    """The ``erl.train`` multirun command line: seed first, then the modes."""
+    cmd = [sys.executable, "-m", "erl.train", "-m", f"seed={','.join(str(x) for x in s['seeds'])}",
+           f"algo.kinodynamic={','.join(s['modes'])}", f"algo={s['algo']}", f"mp={s['mp']}", f"task={s['task']}",
+           f"iterations={int(s['iterations'])}", f"hydra.sweep.dir={sweep_dir}",
+           "hydra.sweep.subdir=${algo.kinodynamic}/seed_${seed}", f"name={s['run_name']}"]
+    if s.get("launcher"):
+        cmd.append(f"hydra/launcher={s['launcher']}")
+    return cmd + [str(o) for o in (s.get("overrides") or [])]
+
+
+def find_runs(sweep_dir: Path, modes) -> dict[str, dict[int, Path]]:
+    """``{mode: {seed: run dir}}`` of the runs under ``sweep_dir`` that have a ``metrics.csv``."""
+    runs: dict[str, dict[int, Path]] = {}
+    for mode in modes:
+        for metrics in sorted(Path(sweep_dir).glob(f"{mode}/seed_*/metrics.csv")):
+            runs.setdefault(mode, {})[int(metrics.parent.name.split("_")[-1])] = metrics.parent
+    return runs
+
+
+def mode_curves(runs: dict, column: str) -> dict:
+    """:class:`erl.run.curves.Curve` of ``column`` vs interactions per mode (NaN cells dropped)."""
+    from erl.run.curves import summarize
+    from erl.run.metrics import read_metrics
+
+    out = {}
+    for mode, seeds in runs.items():
+        per_seed = {}
+        for seed, run_dir in sorted(seeds.items()):
+            rows = read_metrics(run_dir / "metrics.csv")
+            if not any(column in r for r in rows):
+                raise KeyError(f"{run_dir / 'metrics.csv'} has no column {column!r}")
+            per_seed[seed] = ([r["train/interactions"] for r in rows], [r.get(column, math.nan) for r in rows])
+        out[mode] = summarize(per_seed)
+    return out
+
+
+def summary_table(runs: dict, violation_column: str, success: dict) -> list[dict]:
+    """Per mode: the largest and the mean violation share over every iteration of every seed, and the
+    final success (mean and CI over seeds)."""
+    from erl.run.metrics import read_metrics
+
+    rows = []
+    for mode, seeds in runs.items():
+        values = [r[violation_column] for d in seeds.values() for r in read_metrics(d / "metrics.csv")]
+        c = success[mode]
+        rows.append({"mode": mode, "seeds": len(seeds), "iterations": len(values) // max(len(seeds), 1),
+                     "max_violation_share": max(values), "mean_violation_share": sum(values) / len(values),
+                     "final_interactions": int(c.x[-1]), "final_success": float(c.mean[-1]),
+                     "final_success_ci95_low": float(c.lo[-1]), "final_success_ci95_high": float(c.hi[-1])})
+    return rows
+
+
+def plot(violations: dict, success: dict, success_column: str, path: Path, s: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from erl.run.curves import format_interactions
+
+    fig, axes = plt.subplots(1, 2, figsize=(12.4, 4.4))
+    for ax, curves, label in ((axes[0], violations, "share of executed trajectories beyond the joint velocity limits"),
+                              (axes[1], success, {"eval/success_rate": "evaluation success rate (mean policy)",
+                                                  "train/success_rate": "training success rate"}.get(success_column,
+                                                                                                       success_column))):
+        for k, (mode, c) in enumerate(sorted(curves.items())):
+            ax.plot(c.x, c.mean, color=f"C{k}", label=f"{MODE_NAMES.get(mode, mode)} ({c.num_seeds} seed"
+                    f"{'s' * (c.num_seeds != 1)})")
+            ax.fill_between(c.x, c.lo, c.hi, color=f"C{k}", alpha=0.18, lw=0)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel(label, fontsize=9)
+        ax.set_xlabel("environment interactions")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: format_interactions(v) if v else "0"))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{s['algo'].upper()} + {s['mp'].upper()}, {s['task'].replace('_', ' ')}: algo.kinodynamic "
+                 "modes, mean and 95 % bootstrap CI over seeds")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def run(cfg, out_dir) -> dict:
+    """Run (or re-plot) the sweep; writes ``kinodynamic.png``, its CSVs and ``kinodynamic.json``."""
+    s = settings(cfg)
+    out_dir = Path(s.get("results_dir") or out_dir).resolve()
+    sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
+    results: dict = {}
+    if not s.get("skip_train", False):
+        cmd = sweep_command(s, sweep_dir)
+        print(f"[{NAME}] launching: {' '.join(cmd)}", flush=True)
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=REPO_ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        if proc.returncode != 0:
+            raise RuntimeError(f"the erl.train sweep failed with exit code {proc.returncode}; command: {' '.join(cmd)}")
+        results["sweep_seconds"] = time.perf_counter() - t0
+    runs = find_runs(sweep_dir, s["modes"])
+    if not runs:
+        raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
+    violations = mode_curves(runs, s["violation_column"])
+    success = mode_curves(runs, s["success_column"])
+    paths = [plot(violations, success, s["success_column"], out_dir / "kinodynamic.png", s)]
+    rows = []
+    for column, curves in ((s["violation_column"], violations), (s["success_column"], success)):
+        for mode, c in sorted(curves.items()):
+            rows += [{"mode": mode, "metric": column, "interactions": int(x), "mean": float(c.mean[i]),
+                      "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
+                     for i, x in enumerate(c.x)]
+    paths.append(save_table(out_dir / "kinodynamic_curves.csv", rows))
+    table = summary_table(runs, s["violation_column"], success)
+    paths.append(save_table(out_dir / "kinodynamic_table.csv", table))
+    results["table"] = table
+    paths.append(save_json(out_dir / "kinodynamic.json", results))
+    results["paths"] = [str(p) for p in paths]
+    return results
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name=NAME)
+def main(cfg) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    out = run(cfg, HydraConfig.get().runtime.output_dir)
+    for row in out["table"]:
+        print(f"[{NAME}] {row['mode']}: violation share max {row['max_violation_share']:.3f} "
+              f"mean {row['mean_violation_share']:.3f} over {row['iterations']} iterations x {row['seeds']} seeds; "
+              f"final success {row['final_success']:.3f} at {row['final_interactions']:,} interactions")
+    report(NAME, out["paths"])
+
+
+if __name__ == "__main__":
+    main()
