@@ -109,11 +109,14 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
 
     Args:
         kind: ``local`` (``env``, in this process), ``multiprocess`` or ``ray`` (``shards``).
-        policy_device: where the local collector's sampler runs; workers sample on their CPU (the
-            update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         sampler: the actor (:class:`erl.nets.policy.WeightSampler`); workers get copies, kept current
             with :func:`sync_weights`.
+        env: the episodic env of ``local``.
+        shards: the workers' env factories of ``multiprocess`` and ``ray``, one per worker.
+        policy_device: where the local collector's sampler runs; workers sample on their CPU (the
+            update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
+        threads_per_worker: torch threads (and Ray CPUs) of each worker.
     """
     if kind not in KINDS:
         raise ValueError(f"collector.kind must be one of {KINDS}, got {kind!r}")

@@ -66,6 +66,13 @@ def test_shard_errors_name_the_value():
     with pytest.raises(ValueError, match=r"workers must be in \[1, 4\].*got 5"):
         shard_sizes(4, 5)
     assert shard_sizes(7, 3) == [3, 2, 2]
+    mp = BMP(num_dof=2, duration=2.0, num_basis=4)
+    uneven = [ShardFactory(ViaPointEnv, mp, 0, 3, 5, None), ShardFactory(ViaPointEnv, mp, 3, 2, 5, None)]
+    sampler = WeightSampler(make_policy(3, mp.num_params))
+    with pytest.raises(ValueError, match="5 episodes to split evenly over collector.workers=2"):
+        make_collector("ray", sampler, shards=uneven)
+    with pytest.raises(ValueError, match="collector.kind must be one of"):
+        make_collector("mpi", sampler, shards=uneven)
 
 
 def test_shard_env_passes_check_env_specs():
