@@ -259,6 +259,18 @@ class ViaPointEnv(EnvBase):
         pad = (0, 3 - self.num_dof)
         return {"mass_pos": torch.nn.functional.pad(pos, pad), "via_points": torch.nn.functional.pad(via_pos, pad)}
 
+    def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
+        T, D, V, f = self.num_steps, self.num_dof, self.num_via, torch.float32
+        spec = {"observation": ((T + 1, self.obs_dim), f), "reward": ((T,), f), "done": ((T,), torch.bool),
+                "pos": ((T + 1, D), f), "vel": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f),
+                "action": ((T, D), f), "episode_return": ((), f), "success": ((), torch.bool),
+                "unstable": ((), torch.bool), "context": ((self.context_dim,), f), "via_error": ((), f),
+                "final_vel": ((), f)}
+        if D <= 3:
+            spec.update({"mass_pos": ((T + 1, 3), f), "via_points": ((V, 3), f)})
+        return spec
+
     def run_episodes(self, pos_des: Tensor, vel_des: Tensor) -> TensorDict:
         """Track desired trajectories from the current reset state for a whole episode.
 

@@ -42,22 +42,27 @@ ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_
 
 
 def _rollout_spec(task, mp) -> Composite:
-    """The spec of everything ``task.run_episodes`` returns, from one probe episode of the MP's
-    zero-weight trajectory (the tasks declare their episodic outputs only in docstrings)."""
-    start = task.reset()
-    zeros = torch.zeros(task.batch_size[0], mp.num_params)
-    traj = mp.trajectory(zeros, task.control_times.to(zeros),
-                         **boundary_values(mp, start["init_pos"].to(zeros), start["init_vel"].to(zeros)))
-    out = task.run_episodes(traj.pos, traj.vel)
-    missing = [k for k in ROLLOUT_KEYS if k not in out.keys()]
+    """The spec of everything ``task.run_episodes`` returns: from the task's ``episode_spec()``
+    (``{key: (shape per episode, dtype)}``), or else from one probe episode of the MP's zero-weight
+    trajectory (a task that declares nothing)."""
+    n = task.batch_size[0]
+    if hasattr(task, "episode_spec"):
+        layout = {key: ((n, *shape), dtype) for key, (shape, dtype) in task.episode_spec().items()}
+    else:
+        start = task.reset()
+        zeros = torch.zeros(n, mp.num_params)
+        traj = mp.trajectory(zeros, task.control_times.to(zeros),
+                             **boundary_values(mp, start["init_pos"].to(zeros), start["init_vel"].to(zeros)))
+        layout = {key: (tuple(v.shape), v.dtype) for key, v in task.run_episodes(traj.pos, traj.vel).items()}
+    missing = [k for k in ROLLOUT_KEYS if k not in layout]
     if missing:
         raise ValueError(f"{type(task).__name__}.run_episodes does not return {missing}; an episodic env needs {list(ROLLOUT_KEYS)}")
     specs = {}
-    for key, value in out.items():
-        if value.dtype == torch.bool:
-            specs[key] = Binary(shape=value.shape, dtype=torch.bool, device=task.device)
+    for key, (shape, dtype) in layout.items():
+        if dtype == torch.bool:
+            specs[key] = Binary(shape=shape, dtype=torch.bool, device=task.device)
         else:
-            specs[key] = Unbounded(shape=value.shape, dtype=value.dtype, device=task.device)
+            specs[key] = Unbounded(shape=shape, dtype=dtype, device=task.device)
     return Composite(specs, shape=task.batch_size, device=task.device)
 
 

@@ -428,6 +428,18 @@ class BoxPushingEnv(EnvBase):
         return bool(np.any(d.warning.number[_BAD_WARNINGS]))
 
     # ------------------------------------------------------------------ episodic hot path
+    def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
+        T, D, B, f, b = NUM_STEPS, NUM_DOF, self.model.nbody, torch.float32, torch.bool
+        spec = {"observation": ((T + 1, OBS_DIM), f), "reward": ((T,), f), "done": ((T,), b), "pos": ((T + 1, D), f),
+                "vel": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f), "action": ((T, D), f),
+                "pd_torque": ((T, D), f), "episode_return": ((), f), "success": ((), b), "unstable": ((), b),
+                "context": ((self.context_dim,), f), "box_pos": ((T + 1, 3), f), "box_quat": ((T + 1, 4), f),
+                "goal_pos": ((3,), f), "goal_quat": ((4,), f), "rod_tip_pos": ((T + 1, 3), f),
+                "rod_axis_z": ((T + 1,), f), "body_pos": ((T + 1, B, 3), f), "body_quat": ((T + 1, B, 4), f)}
+        spec.update({k: ((), f) for k in ("final_pos_error", "final_rot_error", "energy", "jerk")})
+        return spec
+
     def run_episodes(self, pos_des, vel_des) -> TensorDictBase:
         """Track desired joint trajectories for whole episodes, all envs in parallel.
 

@@ -96,3 +96,29 @@ def test_a_context_free_covariance_stays_one_factor_through_the_collector(contex
     collector.shutdown()
     tril = batch["weight_scale_tril"]
     assert (tril.stride(0) == 0) == (not contextual)  # the losses' shared path needs the stride-0 view
+
+
+def _episode_tasks():
+    from tasks.box_pushing import BoxPushingEnv
+    from tasks.via_point import ViaPointEnv
+
+    return {
+        "via_point_2d": lambda: ViaPointEnv(batch_size=[3], num_dof=2, num_via=2),
+        "via_point_5d": lambda: ViaPointEnv(batch_size=[3], num_dof=5),
+        "box_pushing": lambda: BoxPushingEnv(batch_size=[3], num_threads=1),
+        "box_pushing_random_start": lambda: BoxPushingEnv(batch_size=[2], random_start=True, num_threads=1),
+    }
+
+
+@pytest.mark.parametrize("name", ["via_point_2d", "via_point_5d", "box_pushing", "box_pushing_random_start"])
+def test_declared_episode_spec_is_what_run_episodes_returns(name):
+    """The spec EpisodicEnv takes from episode_spec() (no probe episode) against a real episode."""
+    task = _episode_tasks()[name]()
+    start = task.reset()
+    n, T, D = task.batch_size[0], task.num_steps, task.num_dof
+    pos = start["init_pos"][:, None].expand(n, T, D)
+    out = task.run_episodes(pos, torch.zeros_like(pos))
+    declared = task.episode_spec()
+    assert set(declared) == set(out.keys())
+    for key, (shape, dtype) in declared.items():
+        assert (tuple(out[key].shape[1:]), out[key].dtype) == (tuple(shape), dtype), key
