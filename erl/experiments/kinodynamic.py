@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import hydra
 
+from erl.experiments.box_pushing import learning_curves
 from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "main"]
@@ -54,20 +54,9 @@ def find_runs(sweep_dir: Path, modes) -> dict[str, dict[int, Path]]:
 
 
 def mode_curves(runs: dict, column: str) -> dict:
-    """:class:`erl.run.curves.Curve` of ``column`` vs interactions per mode (NaN cells dropped)."""
-    from erl.run.curves import summarize
-    from erl.run.metrics import read_metrics
-
-    out = {}
-    for mode, seeds in runs.items():
-        per_seed = {}
-        for seed, run_dir in sorted(seeds.items()):
-            rows = read_metrics(run_dir / "metrics.csv")
-            if not any(column in r for r in rows):
-                raise KeyError(f"{run_dir / 'metrics.csv'} has no column {column!r}")
-            per_seed[seed] = ([r["train/interactions"] for r in rows], [r.get(column, math.nan) for r in rows])
-        out[mode] = summarize(per_seed)
-    return out
+    """:class:`erl.run.curves.Curve` of ``column`` vs interactions per mode (box pushing's
+    :func:`~erl.experiments.box_pushing.learning_curves`, keyed by mode)."""
+    return learning_curves(runs, column)
 
 
 def summary_table(runs: dict, violation_column: str, success: dict) -> list[dict]:
