@@ -89,13 +89,15 @@ def _bare_steps(net, params, x, steps: int, lr: float, weight_decay: float) -> f
 
 
 def _erl(role: str, name: str):
-    """``erl.<role>.<name>``, or ``erl.<name>`` in a checkout from before the layout by role (a --baseline)."""
+    """``erl.<role>.<name>``, or ``erl.<name>`` in a checkout from before the layout by role (a --baseline);
+    decided by the files of the checkout ``erl`` was imported from (an editable install of another
+    checkout could otherwise answer the new path)."""
     import importlib
 
-    try:
-        return importlib.import_module(f"erl.{role}.{name}")
-    except ModuleNotFoundError:
-        return importlib.import_module(f"erl.{name}")
+    import erl
+
+    moved = (Path(erl.__file__).resolve().parent / role / f"{name}.py").exists()
+    return importlib.import_module(f"erl.{role}.{name}" if moved else f"erl.{name}")
 
 
 def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, float]:
