@@ -28,6 +28,7 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal
 
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
+from mp.base import unexpand
 
 __all__ = ["BBRLLoss", "normalize"]
 
@@ -85,7 +86,7 @@ class BBRLLoss(EpisodicLoss):
         adv = ret - self._value(tensordict.get(k.context))  # A = R − V(c) [1]
         tensordict.set(k.advantage, normalize(adv) if self.normalize_advantages else adv)
         tensordict.set(k.value_target, ret)
-        old = MultivariateNormal(tensordict.get(k.loc), scale_tril=tensordict.get(k.scale_tril))
+        old = MultivariateNormal(tensordict.get(k.loc), scale_tril=unexpand(tensordict.get(k.scale_tril), 2))
         tensordict.set(k.sample_log_prob, old.log_prob(tensordict.get(k.weights)))
         return tensordict
 
@@ -94,7 +95,9 @@ class BBRLLoss(EpisodicLoss):
         on (a minibatch of) prepared episodes."""
         k = self.tensor_keys
         mean, tril, mean_p, tril_p = self._policy_and_projection(tensordict)
-        new = MultivariateNormal(mean_p, scale_tril=tril_p)
+        # a shared factor once ([1, P, P], not 152 expanded copies): one solve with every episode as a
+        # right-hand side, and a backward that does not materialise the batch of factors
+        new = MultivariateNormal(mean_p, scale_tril=unexpand(tril_p, 2))
         log_ratio = new.log_prob(tensordict.get(k.weights)) - tensordict.get(k.sample_log_prob)  # whole weight vectors
         objective, stats = self.trust_region.surrogate(log_ratio, tensordict.get(k.advantage))
         tr_loss = self.trust_region.regression_loss(mean, tril, mean_p, tril_p)
