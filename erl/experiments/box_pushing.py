@@ -74,11 +74,12 @@ def sweep_command(s: dict, sweep_dir: Path) -> list[str]:
     return cmd
 
 
-def launch_sweep(s: dict, sweep_dir: Path) -> float:
-    """Run the sweep in a subprocess from the repository root; returns its wall time in s."""
+def launch_sweep(s: dict, sweep_dir: Path, command=None, name: str = NAME) -> float:
+    """Run the sweep (``command(s, sweep_dir)``, default :func:`sweep_command`) in a subprocess from
+    the repository root; returns its wall time in s."""
     check_trainer()
-    cmd = sweep_command(s, sweep_dir)
-    print(f"[{NAME}] launching: {' '.join(cmd)}", flush=True)
+    cmd = (command or sweep_command)(s, sweep_dir)
+    print(f"[{name}] launching: {' '.join(cmd)}", flush=True)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=REPO_ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     if proc.returncode != 0:

@@ -15,16 +15,13 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import hydra
 
-from erl.experiments.box_pushing import learning_curves
-from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
+from erl.experiments.box_pushing import launch_sweep, learning_curves
+from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "main"]
 
@@ -111,13 +108,7 @@ def run(cfg, out_dir) -> dict:
     sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
     results: dict = {}
     if not s.get("skip_train", False):
-        cmd = sweep_command(s, sweep_dir)
-        print(f"[{NAME}] launching: {' '.join(cmd)}", flush=True)
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, cwd=REPO_ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        if proc.returncode != 0:
-            raise RuntimeError(f"the erl.train sweep failed with exit code {proc.returncode}; command: {' '.join(cmd)}")
-        results["sweep_seconds"] = time.perf_counter() - t0
+        results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=sweep_command, name=NAME)
     runs = find_runs(sweep_dir, s["modes"])
     if not runs:
         raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
