@@ -278,7 +278,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     for it in bar:
         t_iter = time.perf_counter()
         seed = iteration_seed(cfg.seed, it)
-        torch.manual_seed(seed)  # the task's seed for this iteration is set by its reset (above)
+        torch.manual_seed(seed)  # the task's and the noise's seeds come with the collector's reset (reset_seed)
         gen = torch.Generator().manual_seed(seed + 1)
 
         # 1. collect: contexts → normaliser → weights w ~ π(·|c) → MP trajectory → task

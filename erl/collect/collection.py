@@ -16,8 +16,6 @@ its parameters), and the error a dead Ray actor raises (:class:`CollectorError`)
 
 from __future__ import annotations
 
-import functools
-import inspect
 import logging
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -29,6 +27,7 @@ from torchrl.envs import EnvBase
 from torchrl.weight_update import MultiProcessWeightSyncScheme
 
 from erl.collect.episodic_env import EpisodicEnv
+from erl.run.signatures import parameters
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
            "close_collector",
@@ -93,12 +92,8 @@ class ShardFactory:
 
 
 def _accepts(factory, name: str) -> bool:
-    while isinstance(factory, functools.partial):
-        factory = factory.func
-    if isinstance(factory, type):  # TorchRL's env metaclass hides the signature of __init__
-        factory = factory.__init__
     try:
-        return name in inspect.signature(factory).parameters
+        return name in parameters(factory)
     except (TypeError, ValueError):
         return False
 

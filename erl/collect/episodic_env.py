@@ -143,8 +143,8 @@ class EpisodicEnv(EnvBase):
         (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update` computes them."""
         n, task = self.batch_size[0], self.task
         offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
-        contexts = getattr(task, "batch_contexts", None) if total != n else None
-        if contexts is None:
+        contexts = getattr(task, "batch_contexts", None)  # tasks.sharding: left by every full reset
+        if contexts is None:  # a task that cannot be sharded: its reset's contexts are the batch's
             contexts = self._start["context"]
         contexts = contexts.reshape(total, -1).float()
 

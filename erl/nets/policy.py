@@ -212,11 +212,11 @@ class WeightSampler(TensorDictModuleBase):
         sampling = tensordict.get(SAMPLING_KEY, None)
         if not self.update_norm or sampling is None:
             return
-        reset = int(sampling.get("reset_index").reshape(-1)[0])
+        reset = int(_batch_value(sampling, "reset_index"))
         if reset > int(self.merged_reset):
             self.merged_reset.fill_(reset)
-            first = sampling[(0,) * sampling.ndim]
-            self.policy.module.norm.merge(first.get("context_mean"), first.get("context_var"), int(first.get("episodes")))
+            self.policy.module.norm.merge(_batch_value(sampling, "context_mean"), _batch_value(sampling, "context_var"),
+                                          int(_batch_value(sampling, "episodes")))
 
     def forward(self, tensordict):
         self.observe(tensordict)
@@ -234,10 +234,15 @@ class WeightSampler(TensorDictModuleBase):
         sampling = tensordict.get(SAMPLING_KEY, None)
         if sampling is None:
             return torch.randn_like(mean)
-        seed = int(sampling.get("seed").reshape(-1)[0])
+        seed = int(_batch_value(sampling, "seed"))
         if seed < 0:
             return torch.randn_like(mean)
-        total = int(sampling.get("episodes").reshape(-1)[0])
+        total = int(_batch_value(sampling, "episodes"))
         gen = torch.Generator().manual_seed(seed)
         eps = torch.randn(total, mean.shape[-1], generator=gen, dtype=mean.dtype)
         return eps[sampling.get("episode_index").reshape(-1).cpu()].reshape(mean.shape).to(mean.device)
+
+
+def _batch_value(sampling, key: str) -> Tensor:
+    """An entry of ``"sampling"`` that is one value for the whole batch (every episode holds it): the first's."""
+    return sampling.get(key)[(0,) * sampling.ndim]

@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from erl import moved_name
+from erl.run.signatures import parameters
 
 __all__ = ["save_checkpoint", "load_checkpoint", "clean_stale_files", "config_diff", "CheckpointError",
            "CHECKPOINT_NAME", "CHECKPOINT_KEYS"]
@@ -154,8 +155,7 @@ def _is_constructor_default(target, name: str, value) -> bool:
     try:
         from hydra.utils import get_object
 
-        obj = get_object(target)
-        param = inspect.signature(obj.__init__ if isinstance(obj, type) else obj).parameters.get(name)
+        param = parameters(get_object(target)).get(name)
     except (ImportError, AttributeError, ValueError, TypeError):
         return False
     if param is None or param.default is inspect.Parameter.empty:

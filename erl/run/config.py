@@ -34,6 +34,8 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from erl.run.signatures import parameters
+
 __all__ = [
     "TrustRegionKind",
     "EntropySchedule",
@@ -100,9 +102,8 @@ def _schema(target: str, group: str, doc: str, **overrides):
     from hydra_zen import builds
 
     obj = get_object(target)
-    init = obj.__init__ if isinstance(obj, type) else obj  # TorchRL's env metaclass hides __init__'s signature
     # a required argument is a MISSING ("???") value that the YAML file must set
-    required = {name: MISSING for name, p in inspect.signature(init).parameters.items()
+    required = {name: MISSING for name, p in parameters(obj).items()
                 if p.default is inspect.Parameter.empty and p.kind is p.POSITIONAL_OR_KEYWORD
                 and name not in ("self", *TRAINER_GIVEN[group])}
     cls = builds(obj, populate_full_signature=True, zen_exclude=TRAINER_GIVEN[group], **{**required, **overrides})
