@@ -1,11 +1,16 @@
 """SIGKILL a training run at random moments (12 kills: 3 during start-up, 9 inside iterations), relaunch
 the same command each time, and check what the run directory holds at the end: every metrics.csv
-row once, equal to an uninterrupted run; every logged MCAP episode and scalar once, none lost."""
+row once, equal to an uninterrupted run; every logged MCAP episode and scalar once, none lost.
+
+The kill moments are drawn in units of the reference run's own start-up time and iteration time, so
+the schedule means the same on a fast machine and a loaded one (absolute delays let a fast CI machine
+finish the run after 9 kills)."""
 
 from __future__ import annotations
 
 import os
 import random
+import statistics
 import signal
 import subprocess
 import sys
@@ -47,25 +52,33 @@ def _strip(rows):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    """An uninterrupted run, its start-up time (launch to the first metrics row) and its median
+    iteration time (between consecutive rows' wall times)."""
     run = tmp_path_factory.mktemp("reference")
+    start = time.monotonic()
     proc = _launch(run)
+    while _rows(run) == 0 and proc.poll() is None:
+        time.sleep(0.01)
+    startup = time.monotonic() - start
     assert proc.wait(timeout=300) == 0, proc.stderr.read()
-    return run
+    wall = [float(r["perf/wall_time"]) for r in read_metrics(run / "metrics.csv")]
+    return run, startup, statistics.median(b - a for a, b in zip(wall, wall[1:]))
 
 
 def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
+    reference, startup, iteration = reference
     rng = random.Random(0)
     run = tmp_path / "run"
     kills = 0
     while kills < KILLS:
         proc = _launch(run)
         if kills < 3:  # during start-up: before or just after the loggers open
-            time.sleep(rng.uniform(0.5, 3.0))
+            time.sleep(rng.uniform(0.2, 1.0) * startup)
         else:  # inside the iterations: after 0-2 more metrics rows, at a random moment of the next
             target = _rows(run) + rng.randint(0, 2)
             while _rows(run) <= target and proc.poll() is None:
-                time.sleep(0.02)
-            time.sleep(rng.uniform(0.0, 0.3))
+                time.sleep(0.005)
+            time.sleep(rng.uniform(0.0, 1.0) * iteration)
         if proc.poll() is not None:
             break
         proc.send_signal(signal.SIGKILL)
