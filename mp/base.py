@@ -183,16 +183,48 @@ class MovementPrimitive(ABC):
         if times.dim() < 1:
             raise ValueError("times must have shape [*B, T], got a scalar")
         check_finite("times", times)
-        lo, hi = self.t0, self.t0 + self.duration
+        lo, hi = self.condition_time, self.t0 + self.duration
         tol = 1e-6 * max(1.0, abs(hi))
         if self.clamp_times:
             return times.clamp(lo, hi)
         if (times < lo - tol).any() or (times > hi + tol).any():
+            what = "[t0, t0 + duration]" if lo == self.t0 else "[condition_time, t0 + duration]"
             raise ValueError(
-                f"times must lie in [t0, t0 + duration] = [{lo}, {hi}] s, got values in "
+                f"times must lie in {what} = [{lo}, {hi}] s, got values in "
                 f"[{times.min().item():.6g}, {times.max().item():.6g}]; pass clamp_times=True to clamp"
             )
         return times.clamp(lo, hi)
+
+    # ------------------------------------------------------------------ replanning
+    @property
+    def condition_time(self) -> float:
+        """Time (s) of the initial conditions ``init_pos`` / ``init_vel``: ``t0``, or the time an MP
+        from :meth:`replanned` was re-planned at. Valid times are ``[condition_time, t0 + T]``."""
+        return self.t0
+
+    @property
+    def end_time(self) -> float:
+        """``t0 + T`` (s), the end of the valid times."""
+        return self.t0 + self.duration
+
+    def replanned(self, at: float) -> "MovementPrimitive":
+        """This MP re-planned at time ``at`` (s): an MP with the same weights' layout, valid on
+        ``[at, t0 + T]``, whose trajectories meet ``init_pos`` and ``init_vel`` (the state at ``at``)
+        exactly, so that a plan from the measured (or the previously desired) state continues it with
+        position and velocity continuity. MPs that cannot meet boundary conditions raise."""
+        raise ValueError(
+            f"{type(self).__name__} cannot meet boundary conditions, so it cannot re-plan with position and "
+            "velocity continuity; use BMP (start='pos+vel') or ProDMP"
+        )
+
+    def _check_replan_time(self, at: float) -> float:
+        if isinstance(at, bool) or not (isinstance(at, (int, float)) and math.isfinite(at)):
+            raise ValueError(f"the replanning time must be a finite number of seconds, got {at!r}")
+        lo, hi = self.condition_time, self.end_time
+        tol = 1e-9 * max(1.0, abs(hi))
+        if not lo - tol <= at < hi - tol:
+            raise ValueError(f"the replanning time must lie in [{lo}, {hi}) s (condition time to end), got {at!r}")
+        return float(max(at, lo))
 
     def boundary_values(self, **values: Tensor | None) -> BoundaryValues:
         """Build and validate :class:`BoundaryValues` (``[*B, D]`` each) for this MP."""

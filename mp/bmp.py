@@ -243,6 +243,20 @@ class BMP(MovementPrimitive):
         vcp = self.velocity_control_points(params, **values)
         return torch.relu(vcp.abs() - max_vel).square().sum(dim=(-1, -2))
 
+    def replanned(self, at: float) -> "BMP":
+        """A BMP over the rest of the interval, ``[at, t0 + T]``, with this one's settings: the same
+        number of control points on the shorter phase, ``c_0 = y(at)`` and ``c_1 = c_0 + Δ/p · T' ẏ(at)``
+        (``T' = t0 + T - at``), so position and velocity continue exactly; the end condition stays at
+        ``t0 + T``. B-splines re-plan this way because a clamped spline's start depends on its first
+        ``p`` control points only (Sec. I of [1]). Needs ``start="pos+vel"``."""
+        if self.start != "pos+vel":
+            raise ValueError(f"replanning a BMP needs start='pos+vel' (position and velocity continuity), got "
+                             f"start={self.start!r}")
+        at = self._check_replan_time(at)
+        return BMP(self.num_dof, self.num_basis, self.degree, duration=self.end_time - at, start=self.start,
+                   end=self.end, baseline=self.baseline, goal=self.goal, weights_scale=self.weights_scale,
+                   t0=at, clamp_times=self.clamp_times)
+
     def extra_repr(self) -> str:
         return (f"num_dof={self.num_dof}, num_basis={self.num_basis}, degree={self.degree}, "
                 f"duration={self.duration}, start={self.start!r}, end={self.end!r}, "

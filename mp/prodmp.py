@@ -39,6 +39,7 @@ References:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
@@ -174,6 +175,7 @@ class ProDMP(MovementPrimitive):
             self._bandwidth_x = self.width_factor / (centers_x[1:] - centers_x[:-1]) ** 2  # [N]
         self._precompute()
         self._cache: dict = {}
+        self._condition_s = 0.0  # scaled time of the initial conditions (replanned: > 0)
 
     # ------------------------------------------------------------------ precomputation
     def _forcing_basis(self, s: Tensor, centers: Tensor, bandwidth: Tensor) -> Tensor:
@@ -225,6 +227,29 @@ class ProDMP(MovementPrimitive):
         """Column scales :math:`\\kappa` ``[num_basis + 1]`` (float64): learned θ times κ = DMP weights, goal."""
         return self._col_scale.clone()
 
+    @property
+    def condition_time(self) -> float:
+        return self.t0 + self._condition_s * self.duration
+
+    def replanned(self, at: float) -> "ProDMP":
+        """This ProDMP with its initial conditions at ``at`` instead of ``t0`` (the smooth replanning of [1],
+        as ``mp_pytorch`` conditions a ProDMP at an ``init_time``). The basis, phase and goal
+        keep their global time, so a weight means the same before and after; only ``c_1, c_2`` are solved
+        at :math:`s_c = (at - t_0)/\\tau`. With :math:`\\eta_1(s) = \\xi_1(s - s_c)` and
+        :math:`\\eta_2(s) = y_2(s - s_c)` (the homogeneous solutions with unit position, resp. unit
+        velocity in s, at :math:`s_c`: the ODE's coefficients are constant),
+
+        .. math::
+            y(s) = \\eta_1(s)\\, y_c + \\eta_2(s)\\, \\tau \\dot y_c
+            + \\left(\\Phi(s) - \\eta_1(s)\\Phi(s_c) - \\eta_2(s)\\Phi'(s_c)\\right)^\\top \\operatorname{diag}(\\kappa)\\theta,
+
+        which meets :math:`y(s_c) = y_c`, :math:`\\dot y(s_c) = \\dot y_c` whatever the weights."""
+        at = self._check_replan_time(at)
+        mp = copy.copy(self)  # shares the read-only tables
+        mp._condition_s = (at - self.t0) / self.duration
+        mp._cache = self._cache
+        return mp
+
     def _scaled_time(self, times: Tensor) -> Tensor:
         if torch.is_tensor(times) and not times.is_floating_point():
             times = times.to(torch.get_default_dtype())
@@ -241,6 +266,31 @@ class ProDMP(MovementPrimitive):
             value, first and second time derivative (1/s, 1/s²).
         """
         s = self._scaled_time(times)
+        psi, dpsi, ddpsi = self._global_basis(s)
+        if self._condition_s == 0.0:
+            return psi, dpsi, ddpsi
+        # replanned: subtract η_1(s) Φ(s_c) + η_2(s) Φ'(s_c) (Φ' in s, so τ times the time derivative)
+        sc = torch.full((1,), self._condition_s, dtype=s.dtype, device=s.device)
+        psi_c, dpsi_c, _ = self._global_basis(sc)  # [1, W]
+        tau = self.duration
+        (e1, de1, dde1), (e2, de2, dde2) = self._homogeneous(s - self._condition_s)
+        at_c = torch.stack([psi_c[0], tau * dpsi_c[0]])  # [2, W]
+        return tuple(b - torch.stack([f1, f2], dim=-1) @ at_c / tau**k
+                     for k, (b, f1, f2) in enumerate(((psi, e1, e2), (dpsi, de1, de2), (ddpsi, dde1, dde2))))
+
+    def _homogeneous(self, sigma: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+        """:math:`\\xi_1(\\sigma) = (1 + \\alpha\\sigma/2) e^{-\\alpha\\sigma/2}` and :math:`y_2(\\sigma) = \\sigma
+        e^{-\\alpha\\sigma/2}` with their first two derivatives in s: the homogeneous solutions with
+        (position, velocity) = (1, 0), resp. (0, 1), at :math:`\\sigma = 0`."""
+        a = self.alpha
+        decay = torch.exp(-0.5 * a * sigma)
+        xi1 = ((1.0 + 0.5 * a * sigma) * decay, -0.25 * a * a * sigma * decay,
+               -0.25 * a * a * (1.0 - 0.5 * a * sigma) * decay)
+        y2 = (sigma * decay, (1.0 - 0.5 * a * sigma) * decay, (0.25 * a * a * sigma - a) * decay)
+        return xi1, y2
+
+    def _global_basis(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The basis at scaled times ``s`` with the initial conditions at ``t0``."""
         a, tau = self.alpha, self.duration
         table, col_scale, centers, bandwidth = self._tensors(s.dtype, s.device)
         # linear interpolation in the uniform grid
@@ -279,15 +329,12 @@ class ProDMP(MovementPrimitive):
         if values.goal is not None:
             raise ValueError("ProDMP learns its goal (the last weight per DoF); do not pass goal=")
         s = self._scaled_time(times)
-        a, tau = self.alpha, self.duration
-        decay = torch.exp(-0.5 * a * s)  # y1
-        y2, dy2, ddy2 = s * decay, (1.0 - 0.5 * a * s) * decay, (0.25 * a * a * s - a) * decay
+        tau = self.duration
+        # replanned at s_c: the same functions of σ = s - s_c (constant coefficients); with a relative goal
+        # the position's coefficient stays 1, since ξ_1(s) = ξ_1(s_c) η_1(s) + ξ_1'(s_c) η_2(s)
+        (xi1, dxi1, ddxi1), (y2, dy2, ddy2) = self._homogeneous(s - self._condition_s if self._condition_s else s)
         if self.relative_goal:  # ξ_1 + Φ_g = 1
             xi1, dxi1, ddxi1 = torch.ones_like(s), torch.zeros_like(s), torch.zeros_like(s)
-        else:  # ξ_1 = y1 + α/2 y2
-            xi1 = (1.0 + 0.5 * a * s) * decay
-            dxi1 = -0.25 * a * a * s * decay
-            ddxi1 = -0.25 * a * a * (1.0 - 0.5 * a * s) * decay
         # [ξ_1, τ y2] per order and time, times [y0; ẏ0]: one GEMM for all three orders
         # (12 elementwise ops over [*B, T, D] cost ~5x more at TCE's sizes)
         funcs = torch.stack(
