@@ -117,6 +117,7 @@ class ViaPointEnv(EnvBase):
         self._q = torch.zeros(n, d, device=self.device)
         self._dq = torch.zeros(n, d, device=self.device)
         self._t = torch.zeros(n, dtype=torch.long, device=self.device)
+        self._via_error = torch.zeros(n, device=self.device)  # worst via-point error so far (step API)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(n, self.obs_dim), device=self.device),
             context=Unbounded(shape=(n, self.context_dim), device=self.device),
@@ -195,6 +196,7 @@ class ViaPointEnv(EnvBase):
             self._context[mask], self._init_pos[mask] = context, start
             self._q[mask], self._dq[mask] = start, torch.zeros_like(start)
             self._t[mask] = 0
+            self._via_error[mask] = 0.0
         return TensorDict(
             {
                 "observation": self._observation(),
@@ -222,6 +224,7 @@ class ViaPointEnv(EnvBase):
         hit = via_step == self._t.unsqueeze(-1)  # [N, V]
         dist = (self._q.unsqueeze(1) - via_pos).norm(dim=-1)
         reward = reward - self.via_weight * (dist * hit).sum(-1)
+        self._via_error = torch.maximum(self._via_error, (dist * hit).amax(-1))
         done = self._t >= self.num_steps
         reward = reward - self.stop_weight * self._dq.norm(dim=-1) * done
         return TensorDict(
@@ -237,6 +240,18 @@ class ViaPointEnv(EnvBase):
             batch_size=self.batch_size,
             device=self.device,
         )
+
+    def joint_state(self) -> tuple[Tensor, Tensor]:
+        """The current positions and velocities ``[N, D]`` each: where a re-planned MP starts
+        (erl.collect.replanning_env)."""
+        return self._q.clone(), self._dq.clone()
+
+    def success(self) -> Tensor:
+        """``[N]`` bool: :meth:`run_episodes`' success test on the steps taken so far through ``step``
+        (every via-point passed within ``via_tol``, speed now below ``stop_tol``)."""
+        via_pos, via_step = self._via()
+        passed = (via_step <= self._t.unsqueeze(-1)).all(-1)
+        return passed & (self._via_error < self.via_tol) & (self._dq.norm(dim=-1) < self.stop_tol)
 
     def _via(self) -> tuple[Tensor, Tensor]:
         d, v = self.num_dof, self.num_via

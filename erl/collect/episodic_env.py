@@ -35,7 +35,7 @@ from torchrl.envs import EnvBase
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
 from erl.nets.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
 
-__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY"]
+__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY", "sampling_entry", "sampling_spec"]
 
 #: task outputs every rollout carries (the task's others ride along, see :func:`_rollout_spec`)
 ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
@@ -94,14 +94,7 @@ class EpisodicEnv(EnvBase):
             init_pos=Unbounded(shape=(n, D), device=dev),
             init_vel=Unbounded(shape=(n, D), device=dev),
             rollout=_rollout_spec(task, mp),
-            **{SAMPLING_KEY: Composite(
-                episode_index=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
-                episodes=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
-                seed=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
-                reset_index=Unbounded(shape=(n,), dtype=torch.int64, device=dev),
-                context_mean=Unbounded(shape=(n, task.context_dim), device=dev),
-                context_var=Unbounded(shape=(n, task.context_dim), device=dev),
-                shape=(n,), device=dev)},
+            **{SAMPLING_KEY: sampling_spec(n, task.context_dim, dev)},
             shape=(n,), device=dev,
         )
         self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
@@ -139,27 +132,7 @@ class EpisodicEnv(EnvBase):
         }, batch_size=self.batch_size, device=self.device)
 
     def _sampling_of(self, seed: int) -> TensorDict:
-        """This reset's ``"sampling"`` entry; the context moments are those of the whole batch
-        (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update` computes them."""
-        n, task = self.batch_size[0], self.task
-        offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
-        contexts = getattr(task, "batch_contexts", None)  # tasks.sharding: left by every full reset
-        if contexts is None:  # a task that cannot be sharded: its reset's contexts are the batch's
-            contexts = self._start["context"]
-        contexts = contexts.reshape(total, -1).float()
-
-        def rows(x):  # one value for every episode of this shard (a view, no copies)
-            return x.expand(n, *x.shape[1:]) if x.ndim and x.shape[0] == 1 else x
-
-        full = dict(dtype=torch.int64, device=self.device)
-        return TensorDict({
-            "episode_index": torch.arange(offset, offset + n, **full),
-            "episodes": rows(torch.full((1,), total, **full)),
-            "seed": rows(torch.full((1,), seed, **full)),
-            "reset_index": rows(torch.full((1,), self._resets, **full)),
-            "context_mean": rows(contexts.mean(0, keepdim=True)),
-            "context_var": rows(contexts.var(0, unbiased=False, keepdim=True)),
-        }, batch_size=self.batch_size, device=self.device)
+        return sampling_entry(self.task, self._start["context"], seed, self._resets, self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._start is None:
@@ -182,6 +155,41 @@ class EpisodicEnv(EnvBase):
             "done": torch.ones(n, 1, dtype=torch.bool, device=self.device),
             "terminated": torch.ones(n, 1, dtype=torch.bool, device=self.device),
         }, batch_size=self.batch_size, device=self.device)
+
+
+def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, device) -> TensorDict:
+    """A reset's ``"sampling"`` entry (see the module docstring); the context moments are those of
+    the whole batch (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update`
+    computes them. ``contexts`` are this reset's, used when the task cannot be sharded."""
+    n = task.batch_size[0]
+    offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
+    batch = getattr(task, "batch_contexts", None)  # tasks.sharding: left by every full reset
+    contexts = (contexts if batch is None else batch).reshape(total, -1).float()
+
+    def rows(x):  # one value for every episode of this shard (a view, no copies)
+        return x.expand(n, *x.shape[1:]) if x.ndim and x.shape[0] == 1 else x
+
+    full = dict(dtype=torch.int64, device=device)
+    return TensorDict({
+        "episode_index": torch.arange(offset, offset + n, **full),
+        "episodes": rows(torch.full((1,), total, **full)),
+        "seed": rows(torch.full((1,), seed, **full)),
+        "reset_index": rows(torch.full((1,), reset_index, **full)),
+        "context_mean": rows(contexts.mean(0, keepdim=True)),
+        "context_var": rows(contexts.var(0, unbiased=False, keepdim=True)),
+    }, batch_size=[n], device=device)
+
+
+def sampling_spec(n: int, context_dim: int, device) -> Composite:
+    """The spec of :func:`sampling_entry`."""
+    return Composite(
+        episode_index=Unbounded(shape=(n,), dtype=torch.int64, device=device),
+        episodes=Unbounded(shape=(n,), dtype=torch.int64, device=device),
+        seed=Unbounded(shape=(n,), dtype=torch.int64, device=device),
+        reset_index=Unbounded(shape=(n,), dtype=torch.int64, device=device),
+        context_mean=Unbounded(shape=(n, context_dim), device=device),
+        context_var=Unbounded(shape=(n, context_dim), device=device),
+        shape=(n,), device=device)
 
 
 def episodes(data: TensorDictBase) -> TensorDict:

@@ -615,6 +615,21 @@ class BoxPushingEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ step-level API
+    def joint_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The measured joint positions and velocities now, ``[N, 7]`` each (rad, rad/s), in the
+        physics' float64: where a re-planned MP starts (erl.collect.replanning_env)."""
+        q = np.stack([d.qpos[:NUM_DOF] for d in self._datas])
+        v = np.stack([d.qvel[:NUM_DOF] for d in self._datas])
+        return torch.as_tensor(q, device=self.device), torch.as_tensor(v, device=self.device)
+
+    def success(self) -> torch.Tensor:
+        """``[N]`` bool: the success test of an episode's last step on the state now (box within 0.05 m
+        and 0.5 rad of the goal pose) and no instability so far."""
+        bq = self._idx.box_qpos
+        box = np.stack([d.qpos[bq:bq + 7] for d in self._datas])
+        ok = R.is_success(box[:, :3], box[:, 3:], self._goal_pos, self._goal_quat) & ~self._unstable
+        return torch.as_tensor(ok, device=self.device)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.num_envs
         width = 2 * NUM_DOF if self.action_mode == "pd" else NUM_DOF

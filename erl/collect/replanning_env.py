@@ -1,0 +1,190 @@
+"""Episodes that re-plan: a TorchRL ``EnvBase`` whose one step is one replanning interval.
+
+Every ``replan_every`` control steps the MP is re-planned from the robot's state at that moment
+(:meth:`mp.base.MovementPrimitive.replanned`): BMP by its start boundary conditions, ProDMP by its
+initial conditions, so the new plan meets that state's position and velocity exactly. The policy
+sees the task's step observation at each replanning point and returns the next interval's weights.
+The interval is executed step by step through the task's own TorchRL ``step`` (desired position and
+velocity per control step, the task's "pd" action), the way fancy_gym's black-box wrapper re-plans
+ProDMPs. A whole episode is ``K = T / replan_every`` steps of this env; with ``replan_every = T`` it
+is one step, the black-box view of :class:`erl.collect.episodic_env.EpisodicEnv` (the same
+trajectories; the physics then goes through ``step`` instead of ``run_episodes``).
+
+Decision ``k`` starts at state time ``t_k = k · replan_every`` (``s_{t_k}``, after ``t_k`` control
+steps); its MP is conditioned at ``t_k · dt`` s and read at the control times
+``control_times[t_k : t_{k+1}]``, exactly as the one-shot plan reads ``control_times`` from
+``t0 = 0`` with the start state.
+
+``condition_on="measured"`` (the default) starts each plan at the measured joint state
+(``task.joint_state()``, float64); ``"desired"`` at the previous plan's desired state at ``t_k``
+(fancy_gym's ``condition_on_desired``), which makes the desired trajectory itself C1 across replanning
+points. Plans are computed in float64 and their start is returned (``("rollout", "plan_start_pos")``
+etc.), so the continuity is checked on what ran.
+
+Observations per decision: ``context``, ``observation`` (the task's at ``t_k``), ``init_pos`` /
+``init_vel`` (the state the plan starts from, float32 for the policy), ``replan_step`` (``t_k``) and
+``"sampling"`` (as in :mod:`erl.collect.episodic_env`; decision ``k > 0`` draws its noise from a seed
+derived from the batch's seed and ``k``). Under ``("next", "rollout")``: the interval's per-step
+``reward`` ``[N, R]``, ``done``, ``observation`` ``[N, R + 1, O]`` (``s_{t_k} .. s_{t_{k+1}}``),
+``pos_des`` / ``vel_des`` ``[N, R, D]``, the float64 ``plan_start_pos`` / ``plan_start_vel`` (the plan
+at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), and ``success``
+(the task's success test on the state at ``t_{k+1}``; the last decision's is the episode's).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec
+from erl.collect.execution import boundary_values
+
+__all__ = ["ReplanningEnv", "CONDITION_ON"]
+
+CONDITION_ON = ("measured", "desired")
+F64 = torch.float64
+
+
+def _decision_seed(seed: int, k: int) -> int:
+    """Decision ``k``'s sampling seed: the batch's for ``k = 0`` (so one decision per episode draws
+    what :class:`EpisodicEnv` draws), a distinct deterministic one after; -1 stays -1."""
+    if seed < 0 or k == 0:
+        return seed
+    return (seed * 1_000_003 + k * 7_919) % (2**62)
+
+
+class ReplanningEnv(EnvBase):
+    """A task (``reset``, step-level ``step`` with desired position and velocity, ``joint_state``,
+    ``success``, ``control_times``) whose episodes re-plan every ``replan_every`` control steps.
+
+    Args:
+        task: e.g. :class:`tasks.box_pushing.BoxPushingEnv` (``action_mode="pd"``) or
+            :class:`tasks.via_point.ViaPointEnv`.
+        mp: the MP the weights parameterise (BMP with ``start="pos+vel"`` or ProDMP); its duration
+            must match the task's.
+        replan_every: control steps per decision, a divisor of the task's ``num_steps``.
+        condition_on: ``"measured"`` or ``"desired"``, see the module docstring.
+        reset_seed: as :class:`erl.collect.episodic_env.EpisodicEnv`'s.
+    """
+
+    def __init__(self, task, mp, replan_every: int, condition_on: str = "measured",
+                 reset_seed: Callable[[int], int] | None = None):
+        T = int(task.num_steps)
+        if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1 or T % replan_every:
+            divisors = [r for r in range(1, T + 1) if T % r == 0]
+            raise ValueError(f"replan_every must be a divisor of the task's {T} control steps, one of {divisors}; "
+                             f"got {replan_every!r}")
+        if condition_on not in CONDITION_ON:
+            raise ValueError(f"condition_on must be one of {list(CONDITION_ON)}, got {condition_on!r}")
+        if abs(float(task.control_times[-1]) - mp.end_time) > 1e-6 or abs(mp.t0) > 1e-9:
+            raise ValueError(f"the MP spans [{mp.t0}, {mp.end_time}] s but the task's control times end at "
+                             f"{float(task.control_times[-1])} s; set t0=0 and duration={task.duration}")
+        if getattr(task, "action_mode", "pd") != "pd":
+            raise ValueError(f"replanning tracks desired positions and velocities: the task needs action_mode='pd', "
+                             f"got {task.action_mode!r}")
+        if T // replan_every > 1:
+            mp.replanned(float(task.dt) * replan_every)  # raises for MPs that cannot re-plan (ProMP, BMP without pos+vel)
+        super().__init__(device=task.device, batch_size=task.batch_size)
+        self.task, self.mp, self.replan_every, self.condition_on = task, mp, replan_every, condition_on
+        self.num_decisions = T // replan_every
+        self.reset_seed, self._resets = reset_seed, 0
+        self._mps = {0: mp}
+        self._times = task.control_times.to(F64)
+        n, D, R, dev = self.batch_size[0], task.num_dof, replan_every, self.device
+        obs_dim = task.observation_spec["observation"].shape[-1]
+        f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)
+        rollout = Composite(
+            reward=f(R), done=Binary(shape=(n, R), dtype=torch.bool, device=dev), observation=f(R + 1, obs_dim),
+            pos_des=f(R, D), vel_des=f(R, D), plan_start_pos=f(D, dtype=F64), plan_start_vel=f(D, dtype=F64),
+            start_pos=f(D, dtype=F64), start_vel=f(D, dtype=F64),
+            success=Binary(shape=(n,), dtype=torch.bool, device=dev), shape=(n,), device=dev)
+        self.observation_spec = Composite(
+            context=f(task.context_dim), observation=f(obs_dim), init_pos=f(D), init_vel=f(D),
+            replan_step=f(dtype=torch.int64), rollout=rollout,
+            **{SAMPLING_KEY: sampling_spec(n, task.context_dim, dev)}, shape=(n,), device=dev)
+        self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), device=dev)
+        self._k = None  # the next decision's index; None before a reset
+
+    @property
+    def control_times(self) -> torch.Tensor:
+        return self.task.control_times
+
+    def mp_at(self, k: int):
+        """The MP of decision ``k``: ``mp`` re-planned at ``k · replan_every · dt`` (``mp`` for k = 0)."""
+        if k not in self._mps:
+            self._mps[k] = self.mp.replanned(float(self._times[k * self.replan_every - 1]))
+        return self._mps[k]
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.task.set_seed(seed)
+
+    def _observation(self, obs: torch.Tensor, rollout: TensorDict) -> TensorDict:
+        n = self.batch_size[0]
+        sampling = self._sampling.clone()
+        sampling.set("seed", torch.full((n,), _decision_seed(self._seed, self._k), dtype=torch.int64, device=self.device))
+        return TensorDict({
+            "context": self._context, "observation": obs.float(),
+            "init_pos": self._start[0].float(), "init_vel": self._start[1].float(),
+            "replan_step": torch.full((n,), self._k * self.replan_every, dtype=torch.int64, device=self.device),
+            "rollout": rollout, SAMPLING_KEY: sampling,
+        }, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        seed = -1
+        if self.reset_seed is not None:
+            seed = int(self.reset_seed(self._resets))
+            self.task.set_seed(seed)
+        self._resets += 1
+        start = self.task.reset()
+        self._seed, self._k = seed, 0
+        self._context = start["context"]
+        self._start = (start["init_pos"].to(F64), start["init_vel"].to(F64))
+        self._sampling = sampling_entry(self.task, start["context"], seed, self._resets, self.device)
+        n = self.batch_size[0]
+        out = self._observation(start["observation"], self.observation_spec["rollout"].zero())
+        out.set("done", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
+        out.set("terminated", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._k is None or self._k >= self.num_decisions:
+            raise RuntimeError("ReplanningEnv.step() needs reset() first (the episode's last decision has run)")
+        k, R, task = self._k, self.replan_every, self.task
+        weights = tensordict.get("action").to(F64)
+        mp = self.mp_at(k)
+        start_pos, start_vel = self._start
+        rows = slice(k * R, (k + 1) * R)
+        here = torch.cat([torch.tensor([mp.condition_time], dtype=F64, device=weights.device), self._times[rows]])
+        plan = mp.trajectory(weights, here, **boundary_values(mp, start_pos, start_vel))
+        pos_des, vel_des = plan.pos[:, 1:], plan.vel[:, 1:]  # [N, R, D]
+        dtype = task.action_spec.dtype
+        obs, reward, done = [tensordict.get("observation")], [], []
+        for j in range(R):
+            action = torch.cat([pos_des[:, j], vel_des[:, j]], dim=-1).to(dtype)
+            step = task.step(TensorDict({"action": action}, batch_size=self.batch_size, device=self.device))["next"]
+            obs.append(step["observation"])
+            reward.append(step["reward"].reshape(-1))
+            done.append(step["done"].reshape(-1))
+        rollout = TensorDict({
+            "reward": torch.stack(reward, 1).float(), "done": torch.stack(done, 1),
+            "observation": torch.stack(obs, 1).float(), "pos_des": pos_des.float(), "vel_des": vel_des.float(),
+            "plan_start_pos": plan.pos[:, 0], "plan_start_vel": plan.vel[:, 0],
+            "start_pos": start_pos, "start_vel": start_vel, "success": task.success(),
+        }, batch_size=self.batch_size, device=self.device)
+        if self.condition_on == "measured":
+            self._start = tuple(x.to(F64) for x in task.joint_state())
+        else:
+            self._start = (plan.pos[:, -1], plan.vel[:, -1])
+        self._k = k + 1
+        last = self._k == self.num_decisions
+        out = self._observation(obs[-1], rollout)
+        n = self.batch_size[0]
+        out.set("reward", rollout["reward"].sum(1, keepdim=True))
+        out.set("done", torch.full((n, 1), last, dtype=torch.bool, device=self.device))
+        out.set("terminated", torch.full((n, 1), last, dtype=torch.bool, device=self.device))
+        return out

@@ -1,0 +1,145 @@
+"""ReplanningEnv: TorchRL specs, continuity at replanning points to 1e-9 in float64 (from the measured
+and from the desired state, BMP and ProDMP), one decision per episode equals the black-box episode,
+TorchRL's Collector over decisions, and errors that name the bad value."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from erl.collect.episodic_env import EpisodicEnv
+from erl.collect.replanning_env import ReplanningEnv
+from mp import BMP, ProDMP, ProMP
+from tasks.box_pushing import BoxPushingEnv
+from tasks.via_point import ViaPointEnv
+
+F64 = torch.float64
+
+
+def _mp(kind: str, num_dof: int, duration: float = 2.0):
+    if kind == "bmp":
+        return BMP(num_dof, 9, duration=duration, end="vel", weights_scale=0.5)
+    return ProDMP(num_dof, 8, duration, alpha=10.0, auto_scale_basis=True, weights_scale=0.3, goal_scale=0.3,
+                  relative_goal=True)
+
+
+def _run(env, weights_of):
+    """One episode, decision by decision through env.step: the list of step outputs."""
+    td, outs = env.reset(), []
+    for k in range(env.num_decisions):
+        td.set("action", weights_of(k, td))
+        td = env.step(td)
+        outs.append(td["next"].clone())
+        td = td["next"]
+    return outs
+
+
+@pytest.mark.parametrize("kind", ["bmp", "prodmp"])
+@pytest.mark.parametrize("condition_on", ["measured", "desired"])
+def test_plans_start_where_the_robot_is(kind, condition_on):
+    task = ViaPointEnv(batch_size=[6], seed=0, random_start=True)
+    mp = _mp(kind, task.num_dof)
+    env = ReplanningEnv(task, mp, replan_every=20, condition_on=condition_on)
+    gen = torch.Generator().manual_seed(0)
+    weights = [torch.randn(6, mp.num_params, generator=gen) for _ in range(env.num_decisions)]
+    outs = _run(env, lambda k, td: weights[k])
+    assert len(outs) == env.num_decisions == 5
+    for k, out in enumerate(outs):
+        roll = out["rollout"]
+        assert roll["plan_start_pos"].dtype == F64
+        assert (roll["plan_start_pos"] - roll["start_pos"]).abs().max() < 1e-9
+        assert (roll["plan_start_vel"] - roll["start_vel"]).abs().max() < 1e-9
+        if k == 0:
+            continue
+        prev = outs[k - 1]["rollout"]
+        if condition_on == "measured":  # the state the interval's first observation holds
+            q = roll["observation"][:, 0, : task.num_dof]
+            assert torch.equal(roll["start_pos"].float(), q)
+            assert torch.equal(prev["observation"][:, -1], roll["observation"][:, 0])
+        else:  # the previous plan, evaluated independently at t_k in float64, continues C1
+            here = torch.tensor([env.mp_at(k).condition_time], dtype=F64)
+            kw = dict(init_pos=prev["start_pos"], init_vel=prev["start_vel"])
+            if "end_vel" in mp.required_values:
+                kw["end_vel"] = torch.zeros_like(prev["start_pos"])
+            old = env.mp_at(k - 1).trajectory(weights[k - 1].to(F64), here, **kw)
+            assert (roll["plan_start_pos"] - old.pos[:, 0]).abs().max() < 1e-9
+            assert (roll["plan_start_vel"] - old.vel[:, 0]).abs().max() < 1e-9
+    assert [bool(o["done"].all()) for o in outs] == [False] * 4 + [True]
+
+
+@pytest.mark.parametrize("task_kind", ["via_point", "box_pushing"])
+def test_one_decision_is_the_black_box_episode(task_kind):
+    """replan_every = T: the desired trajectory of EpisodicEnv (computed there in float32, here in
+    float64), and the step-level physics gives run_episodes' rollout for that desired trajectory
+    (box pushing: bit for bit; its contacts would amplify float32 rounding of the input)."""
+    make = (lambda: ViaPointEnv(batch_size=[4], seed=3)) if task_kind == "via_point" else (
+        lambda: BoxPushingEnv(batch_size=[2], seed=3, num_threads=1))
+    task_a, task_b, task_c = make(), make(), make()
+    mp = _mp("bmp", task_a.num_dof)
+    weights = 0.3 * torch.randn(task_a.batch_size[0], mp.num_params, generator=torch.Generator().manual_seed(1))
+    (out,) = _run(ReplanningEnv(task_a, mp, replan_every=task_a.num_steps), lambda k, td: weights)
+    black = EpisodicEnv(task_b, mp)
+    td = black.reset()
+    td.set("action", weights)
+    torch.testing.assert_close(out["rollout", "pos_des"], black.step(td)["next", "rollout", "pos_des"], rtol=0, atol=1e-6)
+    roll = out["rollout"]
+    task_c.reset()
+    ref = task_c.run_episodes(roll["pos_des"], roll["vel_des"])
+    exact = dict(rtol=0, atol=0) if task_kind == "box_pushing" else dict(rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(roll["observation"], ref["observation"], **exact)
+    torch.testing.assert_close(roll["reward"], ref["reward"], rtol=1e-5, atol=1e-5)
+    assert torch.equal(roll["success"], ref["success"])
+    torch.testing.assert_close(out["reward"].reshape(-1), ref["episode_return"], rtol=1e-5, atol=1e-4)
+
+
+def test_box_pushing_replans_from_the_measured_state():
+    task = BoxPushingEnv(batch_size=[3], seed=0, num_threads=1)
+    env = ReplanningEnv(task, _mp("prodmp", 7), replan_every=25)
+    check_env_specs(env)
+    gen = torch.Generator().manual_seed(2)
+    outs = _run(env, lambda k, td: 0.5 * torch.randn(3, env.mp.num_params, generator=gen))
+    for k, out in enumerate(outs[1:], start=1):
+        roll = out["rollout"]
+        assert (roll["plan_start_pos"] - roll["start_pos"]).abs().max() < 1e-9
+        assert (roll["plan_start_vel"] - roll["start_vel"]).abs().max() < 1e-9
+        # the measured state: joint positions of the interval's first observation (float32 of it)
+        torch.testing.assert_close(roll["start_pos"].float(), roll["observation"][:, 0, :7], rtol=0, atol=0)
+        assert int(out["replan_step"][0]) == 25 * (k + 1)
+
+
+def test_specs_and_a_torchrl_collector_over_decisions():
+    task = ViaPointEnv(batch_size=[4], seed=0)
+    env = ReplanningEnv(task, _mp("bmp", task.num_dof), replan_every=25)
+    check_env_specs(env)
+
+    def policy(td):  # zero weights (the baseline plan) whatever the observation
+        td.set("action", torch.zeros(4, env.mp.num_params))
+        return td
+
+    collector = Collector(env, policy, frames_per_batch=4 * env.num_decisions, total_frames=8 * env.num_decisions)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    data = batches[0]
+    assert data.shape == torch.Size([4, env.num_decisions])  # episodes x decisions
+    assert data["next", "done"][:, -1].all() and not data["next", "done"][:, :-1].any()
+    assert data["replan_step"][0].tolist() == [0, 25, 50, 75]
+    assert data["next", "rollout", "reward"].shape == (4, env.num_decisions, 25)
+
+
+def test_errors_name_the_bad_value():
+    task = ViaPointEnv(batch_size=[2], seed=0)
+    with pytest.raises(ValueError, match=r"divisor of the task's 100 control steps, one of \[1, 2, 4, 5.*got 30"):
+        ReplanningEnv(task, _mp("bmp", task.num_dof), replan_every=30)
+    with pytest.raises(ValueError, match="condition_on must be one of"):
+        ReplanningEnv(task, _mp("bmp", task.num_dof), replan_every=25, condition_on="planned")
+    with pytest.raises(ValueError, match="ProMP cannot meet boundary conditions"):
+        ReplanningEnv(task, ProMP(task.num_dof, 5, duration=2.0), replan_every=25)
+    with pytest.raises(ValueError, match="duration=2.0"):
+        ReplanningEnv(task, _mp("bmp", task.num_dof, duration=1.0), replan_every=25)
+    ProMP_once = ReplanningEnv(task, ProMP(task.num_dof, 5, duration=2.0), replan_every=100)  # no replanning
+    assert ProMP_once.num_decisions == 1
+    env = ReplanningEnv(task, _mp("bmp", task.num_dof), replan_every=50)
+    with pytest.raises(RuntimeError, match="reset"):
+        env._step(TensorDict({"action": torch.zeros(2, env.mp.num_params)}, batch_size=[2]))
