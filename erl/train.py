@@ -41,6 +41,7 @@ from erl.collect.collection import (CollectorError, IterationSeeds, ShardFactory
 from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.run.devices import resolve_device
 from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.collect.replanning_env import ReplanningEnv, decisions
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
 from erl.algos.kinodynamic import VelocityBound, velocity_violations
 from erl.algos.loss import loss_total
@@ -81,9 +82,12 @@ def build(cfg: DictConfig) -> dict:
         eval_env = instantiate(cfg.task, batch_size=[cfg.num_eval], seed=cfg.seed + EVAL_SEED_OFFSET)
     mp = instantiate(cfg.mp, num_dof=env.num_dof, duration=cfg.mp.duration or env.duration)
     loss_cls = hydra.utils.get_class(cfg.algo.loss._target_)
-    policy = instantiate(cfg.algo.policy, context_dim=env.context_dim, num_params=mp.num_params)
-    # BBRL's critic reads the context, TCE's the step observations (and the phase)
-    critic_dim = env.context_dim if loss_cls.critic_in_key == "context" else env.obs_dim
+    replan_every = cfg.algo.get("replan_every")  # .get: a config of an earlier version has no such key
+    # re-planned decisions see the task's context, its observation at the replanning point and the phase
+    context_dim = env.context_dim + (0 if replan_every is None else env.obs_dim + 1)
+    policy = instantiate(cfg.algo.policy, context_dim=context_dim, num_params=mp.num_params)
+    # BBRL's critic reads the (decision's) context, TCE's the step observations (and the phase)
+    critic_dim = context_dim if loss_cls.critic_in_key == "context" else env.obs_dim
     if loss_cls.critic_in_key == "observation":
         critic_dim += loss_cls.critic_extra_dims(cfg.algo.loss.get("append_phase", True))
     critic = instantiate(cfg.algo.critic, in_dim=critic_dim, in_key=loss_cls.critic_in_key)
@@ -100,6 +104,8 @@ def build(cfg: DictConfig) -> dict:
     )
     params = inspect.signature(loss_cls).parameters
     task_parts = {k: v for k, v in (("mp", mp), ("times", env.control_times)) if k in params}
+    if replan_every is not None and "replan_every" in params:
+        task_parts["replan_every"] = replan_every
     # .get: a config from a checkpoint of an earlier version has no kinodynamic keys
     kinodynamic = cfg.algo.get("kinodynamic", "none")
     loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
@@ -148,11 +154,14 @@ def _gradient_step(name: str, loss, optimizer, module, net, max_grad_norm: float
     optimizer.step()
 
 
-def evaluate(eval_env: EpisodicEnv, actor, seed: int) -> dict[str, float]:
+def evaluate(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> dict[str, float]:
     """Mean policy on the held-out contexts of the evaluation task (same contexts every call)."""
     eval_env.set_seed(seed)
     with torch.no_grad():
-        out = episodes(eval_env.rollout(1, actor, auto_reset=True))
+        if isinstance(eval_env, ReplanningEnv):
+            out = decisions(eval_env.rollout(eval_env.num_decisions, actor, auto_reset=True))[1]
+        else:
+            out = episodes(eval_env.rollout(1, actor, auto_reset=True))
     metrics = {"eval/success_rate": out["success"].float().mean().item(), "eval/return": out["episode_return"].mean().item()}
     for key in _EPISODE_STATS:
         if key in out.keys():
@@ -163,6 +172,8 @@ def evaluate(eval_env: EpisodicEnv, actor, seed: int) -> dict[str, float]:
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     """Run (or resume) one training run into ``run_dir``; returns the last iteration's metrics."""
     erl.run.config.validate(cfg)  # unknown keys (also +key=value appends) fail before any work
+    if cfg.algo.get("replan_every") is not None:
+        _check_replanning(cfg)
     device = resolve_device(cfg.device)  # and so does a device this machine does not have
     run_dir = Path(run_dir)
     log.info("run directory: %s", run_dir.resolve())
@@ -184,7 +195,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
     # algo.kinodynamic=hard: every episode executes the weights squashed into the bound
     weight_map = (VelocityBound(mp, limits).to(device) if cfg.algo.get("kinodynamic", "none") == "hard" else None)
-    eval_episodic = EpisodicEnv(eval_env, mp, weight_map=weight_map) if eval_env is not None else None
+    replan_every = cfg.algo.get("replan_every")
+    if replan_every is not None:
+        eval_episodic = (ReplanningEnv(eval_env, mp, replan_every, cfg.algo.condition_on)
+                         if eval_env is not None else None)
+    else:
+        eval_episodic = EpisodicEnv(eval_env, mp, weight_map=weight_map) if eval_env is not None else None
     eval_actor = WeightSampler(policy, deterministic=True)
 
     # ---------------------------------------------------------------- optimisers
@@ -298,7 +314,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 f"({type(err).__name__}: {err}); the {it} finished iterations are checkpointed: rerun the "
                 "same command to resume") from err
         sampler.observe(data)  # the normaliser update the workers made on their copies
-        batch = episodes(data).to(device)
+        if replan_every is None:
+            batch = episodes(data).to(device)
+            whole = batch  # the episodes, for the metrics and the loggers
+        else:  # rows of decisions for the losses, whole episodes for the metrics
+            batch, whole = (td.to(device) for td in decisions(data))
         for key in ("reward", "episode_return", "weights"):
             check_finite(f"batch/{key}", batch[key])
         interactions += num_episodes * env.num_steps
@@ -315,7 +335,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         # 3. policy epochs: the loss module's loss_* terms
         policy_stats = []
         for _ in range(algo.policy_epochs):
-            for idx in minibatches(num_episodes, algo.policy_minibatches, gen):
+            for idx in minibatches(batch.shape[0], algo.policy_minibatches, gen):
                 out = loss_fn(batch[idx])
                 _gradient_step("policy", loss_total(out), policy_opt, policy, policy_net, algo.max_grad_norm)
                 policy_stats.append(_policy_stats(out))
@@ -341,15 +361,18 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         metrics = {
             "train/interactions": interactions,
             "train/episodes": (it + 1) * num_episodes,
-            "train/success_rate": batch["success"].float().mean().item(),
-            "train/return": batch["episode_return"].mean().item(),
-            "train/return_std": batch["episode_return"].std().item() if num_episodes > 1 else 0.0,
-            "train/unstable_rate": batch["unstable"].float().mean().item(),
+            "train/success_rate": whole["success"].float().mean().item(),
+            "train/return": whole["episode_return"].mean().item(),
+            "train/return_std": whole["episode_return"].std().item() if num_episodes > 1 else 0.0,
+            "train/unstable_rate": whole["unstable"].float().mean().item(),
         }
         for key in _EPISODE_STATS:
-            if key in batch.keys():
-                metrics[f"train/{key}"] = batch[key].float().mean().item()
-        if vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
+            if key in whole.keys():
+                metrics[f"train/{key}"] = whole[key].float().mean().item()
+        if vel_limits is not None and replan_every is not None:  # re-planned: the desired velocities sent
+            metrics["train/vel_violation_rate"] = (
+                (whole["vel_des"].abs() > vel_limits.to(whole["vel_des"])).flatten(1).any(-1).float().mean().item())
+        elif vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
             executed = batch[WEIGHTS_KEY]
             if weight_map is not None:
                 executed = weight_map(executed, batch["init_pos"], batch["init_vel"])
@@ -405,6 +428,11 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
     """``cfg.collector``'s collector: the training task itself in this process, or shards of the
     batch (the task's config with ``shard=``) in worker processes or Ray actors."""
     kind = cfg.collector.kind
+    replan_every = cfg.algo.get("replan_every")
+    if replan_every is not None:  # whole episodes of K decisions each (local only: _check_replanning)
+        replanning = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed)
+        return make_collector("local", sampler, env=replanning, policy_device=device,
+                              frames_per_batch=env.batch_size[0] * replanning.num_decisions)
     if kind == "local":
         return make_collector("local", sampler, env=EpisodicEnv(env, mp, reset_seed=reset_seed, weight_map=weight_map),
                               policy_device=device)
@@ -419,6 +447,19 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
               for w, size in enumerate(sizes)]
     return make_collector(kind, sampler, shards=shards, policy_device=device, address=cfg.collector.address,
                           threads_per_worker=threads)
+
+
+def _check_replanning(cfg: DictConfig) -> None:
+    """What ``algo.replan_every`` does not combine with yet, as errors that say what to use."""
+    if cfg.collector.kind != "local":
+        raise ValueError(f"algo.replan_every runs one whole batch in this process; use collector=local, got "
+                         f"collector={cfg.collector.kind}")
+    if cfg.algo.get("kinodynamic", "none") != "none":
+        raise ValueError("algo.kinodynamic with algo.replan_every is not supported yet; use algo.kinodynamic=none")
+    drawn = [name for name in ("mcap", "rerun") if cfg.logger.get(name) is not None]
+    if drawn:
+        raise ValueError(f"logger {drawn} draws whole episodes of the task's run_episodes, which re-planned episodes "
+                         "do not go through yet; use logger=[csv] (or tensorboard, wandb) with algo.replan_every")
 
 
 def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool = True) -> None:

@@ -124,6 +124,13 @@ class TCELoss(EpisodicLoss):
         double: evaluate segment likelihoods in float64.
         append_phase: append the phase ``t / T`` to the step observations of the critic
             (episodic values depend on the time left; not every task observes it).
+        replan_every: for episodes that re-plan (:class:`erl.collect.replanning_env.ReplanningEnv`): the
+            control steps of one decision ``R``. The batch's rows are then decisions in episode order
+            (:func:`erl.collect.replanning_env.decisions`), each with its own interval's ``reward``,
+            ``done``, ``observation`` ``[R + 1, O]``, ``pos_des`` ``[R, D]`` and ``decision`` index ``k``;
+            its segments lie inside its interval (segments aligned with the replanning intervals), their
+            likelihoods are the marginals of decision ``k``'s MP (``mp.replanned(t_k)`` from the state
+            it started at), and the critic's GAE runs over the whole episode as without replanning.
     """
 
     @dataclass
@@ -136,6 +143,8 @@ class TCELoss(EpisodicLoss):
         pos_des: NestedKey = "pos_des"
         segment_times: NestedKey = "segment_times"
         alive: NestedKey = "alive"
+        #: a row's decision index k (episodes that re-plan, ``replan_every``)
+        decision: NestedKey = "decision"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -165,9 +174,21 @@ class TCELoss(EpisodicLoss):
         kinodynamic: str = "none",
         kinodynamic_coeff: float = 1.0,
         max_vel=None,
+        replan_every: int | None = None,
     ):
         super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel)
         self.register_buffer("times", torch.as_tensor(times))
+        steps = self.times.shape[0]
+        if replan_every is not None:
+            if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1 or steps % replan_every:
+                raise ValueError(f"replan_every must divide the task's {steps} control steps, got {replan_every!r}")
+            if replan_every - 1 < interval:
+                raise ValueError(f"a decision of replan_every={replan_every} steps holds no segment of interval={interval}; "
+                                 f"use algo.loss.interval < {replan_every}")
+            if kinodynamic != "none":
+                raise ValueError("algo.kinodynamic with replanning is not supported yet; use algo.kinodynamic=none")
+        self.replan_every = replan_every
+        self._replanned = {0: mp}
         self.append_phase = append_phase
         self.num_points, self.interval = num_points, interval
         self.gamma, self.lmbda = gamma, lmbda
@@ -189,19 +210,48 @@ class TCELoss(EpisodicLoss):
         return self.mp.distribution(mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), self.times.to(self.dtype),
                                     noise_std=self.noise_std, **bv)
 
+    def mp_of(self, decision: int):
+        """Decision ``k``'s MP: ``mp`` re-planned at ``t_k = k · replan_every`` (s of ``times``)."""
+        if decision not in self._replanned:
+            self._replanned[decision] = self.mp.replanned(float(self.times[decision * self.replan_every - 1]))
+        return self._replanned[decision]
+
+    def segment_log_prob(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase) -> Tensor:
+        """``[N, K]`` segment log-likelihoods of the executed desired positions under ``N(mean, tril)``:
+        one trajectory distribution for the batch, or (replanning) one per decision index."""
+        k = self.tensor_keys
+        index = self._index(tensordict)
+        if self.replan_every is None:
+            return segment_log_prob(self.distribution(mean, tril, tensordict), tensordict.get(k.pos_des), index)
+        decision = tensordict.get(k.decision)
+        out = torch.empty(decision.shape[0], index.shape[0], dtype=self.dtype, device=mean.device)
+        R, pos_des = self.replan_every, tensordict.get(k.pos_des)
+        init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
+        for d in decision.unique().tolist():
+            rows = (decision == d).nonzero().squeeze(-1)
+            mp = self.mp_of(d)
+            bv = boundary_values(mp, init_pos[rows].to(self.dtype), init_vel[rows].to(self.dtype))
+            dist = mp.distribution(mean[rows].to(self.dtype), unexpand(tril[rows], 2).to(self.dtype),
+                                   self.times[d * R:(d + 1) * R].to(self.dtype), noise_std=self.noise_std, **bv)
+            out[rows] = segment_log_prob(dist, pos_des[rows], index)
+        return out
+
     def _index(self, tensordict: TensorDictBase) -> Tensor:
         seg = tensordict.get(self.tensor_keys.segment_times)  # [N, K+1] state times (equal rows)
         t = seg[0] - 1  # control-time index of state time t_k
         return torch.stack([t[:-1], t[1:]], -1)  # [K, 2]
 
     def critic_observation(self, tensordict: TensorDictBase) -> Tensor:
-        """Critic input ``[N, T+1, O (+1)]``: the step observations (and the phase ``t / T``)."""
+        """Critic input ``[N, T+1, O (+1)]``: the step observations (and the phase ``t / T``); for
+        decisions ``[N, R+1, O (+1)]``, the phase of their interval's states in the episode."""
         obs = tensordict.get(self.tensor_keys.observation)
         if not self.append_phase:
             return obs
-        steps = obs.shape[-2]
-        phase = torch.arange(steps, dtype=obs.dtype, device=obs.device) / (steps - 1)
-        return torch.cat([obs, phase.view(1, steps, 1).expand(*obs.shape[:-1], 1)], -1)
+        steps, total = obs.shape[-2], self.times.shape[0]
+        t = torch.arange(steps, dtype=obs.dtype, device=obs.device).expand(*obs.shape[:-2], steps)
+        if self.replan_every is not None:
+            t = t + (tensordict.get(self.tensor_keys.decision) * self.replan_every).to(obs.dtype).unsqueeze(-1)
+        return torch.cat([obs, (t / total).unsqueeze(-1)], -1)
 
     def _value(self, obs: Tensor) -> Tensor:
         return self.critic(TensorDict({"observation": obs}, batch_size=obs.shape[:-1]))[self.tensor_keys.value][..., 0]
@@ -214,11 +264,18 @@ class TCELoss(EpisodicLoss):
     @torch.no_grad()
     def prepare(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
         """Add ``segment_times`` ``[N, K+1]``, ``advantage`` ``[N, K]``, ``sample_log_prob`` ``[N, K]``,
-        ``value_target`` ``[N, T]`` and ``alive`` ``[N, T+1]`` (critic before its update)."""
+        ``value_target`` ``[N, T]`` and ``alive`` ``[N, T+1]`` (critic before its update); for decisions
+        (``replan_every``) the same per row, over its interval (``[.., R]``, ``[.., R+1]``)."""
         k = self.tensor_keys
         reward, done_steps = tensordict.get(k.reward), tensordict.get(k.done)
+        values = self.values(tensordict)  # [N, T+1], or [N·K, R+1] per decision
+        if self.replan_every is not None:  # the episode's steps in a row, for GAE over whole episodes
+            R = self.replan_every
+            K = self.times.shape[0] // R
+            n = reward.shape[0] // K
+            episode_values = torch.cat([values[:, :R].reshape(n, K * R), values.reshape(n, K, R + 1)[:, -1, -1:]], -1)
+            reward, done_steps, values = reward.reshape(n, K * R), done_steps.reshape(n, K * R), episode_values
         n, t = reward.shape
-        values = self.values(tensordict)  # [N, T+1]
         alive = alive_mask(done_steps)
         values = values * alive
         done = done_steps.unsqueeze(-1)
@@ -232,14 +289,21 @@ class TCELoss(EpisodicLoss):
             terminated=done,
             time_dim=-2,
         )
-        tensordict.set(k.value_target, target[..., 0])
+        target = target[..., 0]
+        steps, points = t, self.num_points
+        if self.replan_every is not None:  # back to rows of decisions: [N·K, R] and [N·K, R + 1]
+            rows = lambda x: x[:, : K * R].reshape(n * K, R)
+            ahead = lambda x: torch.cat([rows(x), x[:, R::R].reshape(n * K, 1)], -1)  # + the state t_{k+1}
+            target, reward, values, alive = rows(target), rows(reward), ahead(values), ahead(alive)
+            n, steps = n * K, R
+            points = min(self.num_points, (R - 1) // self.interval + 1)
+        tensordict.set(k.value_target, target)
         tensordict.set(k.alive, alive)
-        seg = segment_times(t, self.num_points, self.interval, generator)  # [K+1]
+        seg = segment_times(steps, points, self.interval, generator)  # [K+1]
         tensordict.set(k.segment_times, seg.expand(n, -1).clone())
         seg_adv = segment_advantages(reward, values, seg, alive)  # segment advantages [1]
         tensordict.set(k.advantage, normalize(seg_adv) if self.normalize_advantages else seg_adv)
-        dist = self.distribution(tensordict.get(k.loc), tensordict.get(k.scale_tril), tensordict)
-        tensordict.set(k.sample_log_prob, segment_log_prob(dist, tensordict.get(k.pos_des), self._index(tensordict)))
+        tensordict.set(k.sample_log_prob, self.segment_log_prob(tensordict.get(k.loc), tensordict.get(k.scale_tril), tensordict))
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -247,8 +311,7 @@ class TCELoss(EpisodicLoss):
         ``loss_entropy`` with an entropy coefficient) on (a minibatch of) prepared episodes."""
         k = self.tensor_keys
         mean, tril, mean_p, tril_p = self._policy_and_projection(tensordict)
-        dist = self.distribution(mean_p, tril_p, tensordict)
-        log_prob = segment_log_prob(dist, tensordict.get(k.pos_des), self._index(tensordict))  # [N, K]
+        log_prob = self.segment_log_prob(mean_p, tril_p, tensordict)  # [N, K]
         log_ratio = (log_prob - tensordict.get(k.sample_log_prob)).to(mean.dtype)  # segment-wise ratio [1]
         objective, stats = self.trust_region.surrogate(log_ratio, tensordict.get(k.advantage))
         tr_loss = self.trust_region.regression_loss(mean, tril, mean_p, tril_p)
@@ -259,14 +322,23 @@ class TCELoss(EpisodicLoss):
                             self._kinodynamic(tensordict, mean_p, tril_p))
 
     def critic_inputs(self, tensordict: TensorDictBase) -> Tensor:
-        """What the critic's input normaliser is updated with: the alive step observations."""
-        return self.critic_observation(tensordict)[alive_mask(tensordict.get(self.tensor_keys.done))]
+        """What the critic's input normaliser is updated with: the alive step observations (each state
+        once: for decisions, the first ``R`` of each interval and the episode's last)."""
+        obs, done = self.critic_observation(tensordict), tensordict.get(self.tensor_keys.done)
+        if self.replan_every is None:
+            return obs[alive_mask(done)]
+        R = self.replan_every
+        K = self.times.shape[0] // R
+        n = done.shape[0] // K
+        alive = alive_mask(done.reshape(n, K * R))  # [N, T+1]
+        states = torch.cat([obs[:, :R].reshape(n, K * R, -1), obs.reshape(n, K, R + 1, -1)[:, -1, -1:]], 1)
+        return states[alive]
 
     def critic_batch(self, tensordict: TensorDictBase) -> TensorDict:
         """The critic's training set: one row per alive step ``s_0 … s_{T−1}`` (keys ``observation``
         with the phase, ``value_target``)."""
         k = self.tensor_keys
-        n, t = tensordict.get(k.reward).shape
+        n, t = tensordict.get(k.reward).shape  # episodes x steps, or decisions x their steps
         rows = TensorDict(
             {"observation": self.critic_observation(tensordict)[:, :-1], "value_target": tensordict.get(k.value_target)},
             batch_size=[n, t],

@@ -99,7 +99,8 @@ def _accepts(factory, name: str) -> bool:
 
 
 def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards: list[ShardFactory] | None = None,
-                   policy_device=None, address: str | None = None, threads_per_worker: int = 1):
+                   policy_device=None, address: str | None = None, threads_per_worker: int = 1,
+                   frames_per_batch: int | None = None):
     """A TorchRL collector of one batch per iteration (``total_frames=-1``: it runs until shut down).
 
     Args:
@@ -112,13 +113,16 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
             update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
         threads_per_worker: torch threads (and Ray CPUs) of each worker.
+        frames_per_batch: local only: steps of ``env`` per batch (default: one per episode; a
+            :class:`erl.collect.replanning_env.ReplanningEnv` takes ``N · K``).
     """
     if kind not in KINDS:
         raise ValueError(f"collector.kind must be one of {KINDS}, got {kind!r}")
     if kind == "local":
         if env is None:
             raise ValueError("collector=local needs the episodic env")
-        return Collector(env, sampler, frames_per_batch=env.batch_size[0], total_frames=-1, policy_device=policy_device,
+        return Collector(env, sampler, frames_per_batch=frames_per_batch or env.batch_size[0], total_frames=-1,
+                         policy_device=policy_device,
                          env_device=env.device, auto_register_policy_transforms=False)
     if not shards:
         raise ValueError(f"collector={kind} needs the shard factories")

@@ -157,13 +157,15 @@ class EpisodicEnv(EnvBase):
         }, batch_size=self.batch_size, device=self.device)
 
 
-def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, device) -> TensorDict:
+def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, device,
+                   whole_batch: bool = True) -> TensorDict:
     """A reset's ``"sampling"`` entry (see the module docstring); the context moments are those of
     the whole batch (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update`
-    computes them. ``contexts`` are this reset's, used when the task cannot be sharded."""
+    computes them. ``contexts`` are this reset's, used when the task cannot be sharded or when
+    ``whole_batch`` is False (they are then the policy inputs of one unsharded batch)."""
     n = task.batch_size[0]
     offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
-    batch = getattr(task, "batch_contexts", None)  # tasks.sharding: left by every full reset
+    batch = getattr(task, "batch_contexts", None) if whole_batch else None  # tasks.sharding: left by every full reset
     contexts = (contexts if batch is None else batch).reshape(total, -1).float()
 
     def rows(x):  # one value for every episode of this shard (a view, no copies)

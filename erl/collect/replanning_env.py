@@ -21,10 +21,13 @@ steps); its MP is conditioned at ``t_k · dt`` s and read at the control times
 points. Plans are computed in float64 and their start is returned (``("rollout", "plan_start_pos")``
 etc.), so the continuity is checked on what ran.
 
-Observations per decision: ``context``, ``observation`` (the task's at ``t_k``), ``init_pos`` /
-``init_vel`` (the state the plan starts from, float32 for the policy), ``replan_step`` (``t_k``) and
-``"sampling"`` (as in :mod:`erl.collect.episodic_env`; decision ``k > 0`` draws its noise from a seed
-derived from the batch's seed and ``k``). Under ``("next", "rollout")``: the interval's per-step
+Observations per decision: ``context``, what the policy reads: the task's context, its step
+observation at ``t_k`` and the phase ``t_k / T`` (:attr:`ReplanningEnv.context_dim` values);
+``task_context``, ``observation`` (the task's at ``t_k``), ``init_pos`` / ``init_vel`` (the state the
+plan starts from, float32), ``replan_step`` (``t_k``) and ``"sampling"`` (as in
+:mod:`erl.collect.episodic_env`, one entry per decision: decision ``k > 0`` draws its noise from a
+seed derived from the batch's seed and ``k``, and its policy inputs' moments are merged into the
+normaliser once; the batch is not sharded, since a decision's inputs depend on the shard's physics). Under ``("next", "rollout")``: the interval's per-step
 ``reward`` ``[N, R]``, ``done``, ``observation`` ``[N, R + 1, O]`` (``s_{t_k} .. s_{t_{k+1}}``),
 ``pos_des`` / ``vel_des`` ``[N, R, D]``, the float64 ``plan_start_pos`` / ``plan_start_vel`` (the plan
 at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), and ``success``
@@ -43,7 +46,7 @@ from torchrl.envs import EnvBase
 from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec
 from erl.collect.execution import boundary_values
 
-__all__ = ["ReplanningEnv", "CONDITION_ON"]
+__all__ = ["ReplanningEnv", "CONDITION_ON", "decisions"]
 
 CONDITION_ON = ("measured", "desired")
 F64 = torch.float64
@@ -88,6 +91,9 @@ class ReplanningEnv(EnvBase):
                              f"got {task.action_mode!r}")
         if T // replan_every > 1:
             mp.replanned(float(task.dt) * replan_every)  # raises for MPs that cannot re-plan (ProMP, BMP without pos+vel)
+        if getattr(task, "episodes_total", task.batch_size[0]) != task.batch_size[0]:
+            raise ValueError("a ReplanningEnv runs one whole batch (collector=local): its decisions' policy inputs "
+                             "come from the physics, which a shard does not share")
         super().__init__(device=task.device, batch_size=task.batch_size)
         self.task, self.mp, self.replan_every, self.condition_on = task, mp, replan_every, condition_on
         self.num_decisions = T // replan_every
@@ -102,10 +108,11 @@ class ReplanningEnv(EnvBase):
             pos_des=f(R, D), vel_des=f(R, D), plan_start_pos=f(D, dtype=F64), plan_start_vel=f(D, dtype=F64),
             start_pos=f(D, dtype=F64), start_vel=f(D, dtype=F64),
             success=Binary(shape=(n,), dtype=torch.bool, device=dev), shape=(n,), device=dev)
+        self.obs_dim, self.context_dim = obs_dim, task.context_dim + obs_dim + 1
         self.observation_spec = Composite(
-            context=f(task.context_dim), observation=f(obs_dim), init_pos=f(D), init_vel=f(D),
-            replan_step=f(dtype=torch.int64), rollout=rollout,
-            **{SAMPLING_KEY: sampling_spec(n, task.context_dim, dev)}, shape=(n,), device=dev)
+            context=f(self.context_dim), task_context=f(task.context_dim), observation=f(obs_dim), init_pos=f(D),
+            init_vel=f(D), replan_step=f(dtype=torch.int64), rollout=rollout,
+            **{SAMPLING_KEY: sampling_spec(n, self.context_dim, dev)}, shape=(n,), device=dev)
         self.action_spec = Unbounded(shape=(n, mp.num_params), device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)
         self._k = None  # the next decision's index; None before a reset
@@ -124,11 +131,14 @@ class ReplanningEnv(EnvBase):
         self.task.set_seed(seed)
 
     def _observation(self, obs: torch.Tensor, rollout: TensorDict) -> TensorDict:
-        n = self.batch_size[0]
-        sampling = self._sampling.clone()
-        sampling.set("seed", torch.full((n,), _decision_seed(self._seed, self._k), dtype=torch.int64, device=self.device))
+        n, k = self.batch_size[0], self._k
+        phase = torch.full((n, 1), k * self.replan_every / self.task.num_steps, device=self.device)
+        context = torch.cat([self._context.float(), obs.float(), phase], dim=-1)
+        # one sampling entry per decision: its own noise seed, its inputs merged into the normaliser once
+        sampling = sampling_entry(self.task, context, _decision_seed(self._seed, k),
+                                  (self._resets - 1) * self.num_decisions + k + 1, self.device, whole_batch=False)
         return TensorDict({
-            "context": self._context, "observation": obs.float(),
+            "context": context, "task_context": self._context, "observation": obs.float(),
             "init_pos": self._start[0].float(), "init_vel": self._start[1].float(),
             "replan_step": torch.full((n,), self._k * self.replan_every, dtype=torch.int64, device=self.device),
             "rollout": rollout, SAMPLING_KEY: sampling,
@@ -144,7 +154,6 @@ class ReplanningEnv(EnvBase):
         self._seed, self._k = seed, 0
         self._context = start["context"]
         self._start = (start["init_pos"].to(F64), start["init_vel"].to(F64))
-        self._sampling = sampling_entry(self.task, start["context"], seed, self._resets, self.device)
         n = self.batch_size[0]
         out = self._observation(start["observation"], self.observation_spec["rollout"].zero())
         out.set("done", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
@@ -188,3 +197,54 @@ class ReplanningEnv(EnvBase):
         out.set("done", torch.full((n, 1), last, dtype=torch.bool, device=self.device))
         out.set("terminated", torch.full((n, 1), last, dtype=torch.bool, device=self.device))
         return out
+
+
+def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
+    """A collected batch of re-planned episodes ``[N, K]`` (episodes x decisions, e.g. from TorchRL's
+    ``Collector`` with ``frames_per_batch = N · K``) as
+
+    * ``rows`` ``[N · K]``, one per decision in episode order, the losses' layout: ``context`` (the
+      policy's input), ``weights``, the behaviour policy's ``weight_mean`` / ``weight_scale_tril``,
+      ``init_pos`` / ``init_vel`` (the float64 state its plan started from), ``decision`` (k), the
+      interval's ``reward`` ``[R]``, ``done``, ``observation`` ``[R + 1, O]``, ``pos_des`` / ``vel_des``
+      ``[R, D]``, and ``episode_return``: the return to go from ``t_k`` (BBRL's return of decision k);
+    * ``episodes`` ``[N]``: ``reward`` ``[N, T]``, ``done``, ``observation`` ``[N, T + 1, O]``,
+      ``pos_des`` / ``vel_des`` ``[N, T, D]``, ``episode_return``, ``success`` (at the episode's end),
+      ``unstable`` (the task ended it early), ``context`` (the task's), ``init_pos`` / ``init_vel``.
+    """
+    from erl.collect.episodic_env import _shared_if_equal
+    from erl.collect.execution import WEIGHTS_KEY
+    from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
+
+    if data.ndim != 2:
+        raise ValueError(f"decisions() expects a batch of [episodes, decisions], got shape {list(data.shape)}")
+    n, K = data.shape
+    step = data.get("replan_step")
+    if not bool((step == step[:1]).all()) or step[0, 0] != 0:
+        raise ValueError("decisions() expects whole episodes, their decisions in order (collect N · K frames "
+                         "from a fresh reset)")
+    roll = data.get(("next", "rollout"))
+    R = roll.get("reward").shape[-1]
+    ret = data.get(("next", "reward"))[..., 0]  # [N, K] interval returns
+    to_go = ret.flip(-1).cumsum(-1).flip(-1)
+    flat = lambda x: x.reshape(n * K, *x.shape[2:])
+    rows = TensorDict({
+        "context": flat(data.get("context")), WEIGHTS_KEY: flat(data.get("action")), MEAN_KEY: flat(data.get(MEAN_KEY)),
+        SCALE_TRIL_KEY: _shared_if_equal(flat(data.get(SCALE_TRIL_KEY))),
+        "init_pos": flat(roll.get("start_pos")), "init_vel": flat(roll.get("start_vel")),
+        "decision": flat(step // R), "reward": flat(roll.get("reward")), "done": flat(roll.get("done")),
+        "observation": flat(roll.get("observation")), "pos_des": flat(roll.get("pos_des")),
+        "vel_des": flat(roll.get("vel_des")), "episode_return": flat(to_go),
+    }, batch_size=[n * K])
+    cat = lambda x: x.reshape(n, K * R, *x.shape[3:])
+    obs = roll.get("observation")
+    done = cat(roll.get("done"))
+    episodes = TensorDict({
+        "reward": cat(roll.get("reward")), "done": done,
+        "observation": torch.cat([cat(obs[:, :, :R]), obs[:, -1, -1:]], 1),
+        "pos_des": cat(roll.get("pos_des")), "vel_des": cat(roll.get("vel_des")),
+        "episode_return": ret.sum(-1), "success": roll.get("success")[:, -1], "unstable": done[:, :-1].any(-1),
+        "context": data.get("task_context")[:, 0], "init_pos": data.get("init_pos")[:, 0],
+        "init_vel": data.get("init_vel")[:, 0], WEIGHTS_KEY: data.get("action"),
+    }, batch_size=[n])
+    return rows, episodes

@@ -145,6 +145,8 @@ ADDED_KEYS: dict[str, Any] = {
     "algo.kinodynamic": "none",
     "algo.kinodynamic_coeff": 1.0,
     "algo.max_vel": None,
+    "algo.replan_every": None,
+    "algo.condition_on": "measured",
 }
 
 

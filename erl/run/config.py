@@ -90,7 +90,7 @@ TRAINER_GIVEN = {
     "policy": ("context_dim", "num_params"),
     "critic": ("in_dim", "in_key"),
     "loss": ("policy", "critic", "trust_region", "mp", "times", "shared_cov", "kinodynamic", "kinodynamic_coeff",
-             "max_vel"),
+             "max_vel", "replan_every"),
 }
 
 
@@ -160,6 +160,12 @@ class AlgoConfig:
     kinodynamic_coeff: float = 1.0
     #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
     max_vel: Optional[list[float]] = None
+    #: null: one plan per episode; R: re-plan every R control steps (a divisor of the task's steps) from
+    #: the state then (erl.collect.replanning_env): the policy sees the step observation at each
+    #: replanning point, BBRL's actions are the decisions, TCE's segments lie inside their intervals
+    replan_every: Optional[int] = None
+    #: measured (the robot's joint state) | desired (the previous plan's, a C1 desired trajectory)
+    condition_on: str = "measured"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     loss: Any = MISSING
@@ -350,6 +356,8 @@ RANGES: dict[str, tuple[str, Any]] = {
     "algo.clip_eps": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.kinodynamic": ("none, penalty or hard", lambda v: v in ("none", "penalty", "hard")),
     "algo.kinodynamic_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.replan_every": ("null or >= 1 (a divisor of the task's control steps)", lambda v: v is None or v >= 1),
+    "algo.condition_on": ("measured or desired", lambda v: v in ("measured", "desired")),
     "algo.target_entropy": ("a finite number", _finite),
     "algo.policy.init_std": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.policy.min_std": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),

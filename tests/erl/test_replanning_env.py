@@ -117,7 +117,8 @@ def test_specs_and_a_torchrl_collector_over_decisions():
         td.set("action", torch.zeros(4, env.mp.num_params))
         return td
 
-    collector = Collector(env, policy, frames_per_batch=4 * env.num_decisions, total_frames=8 * env.num_decisions)
+    collector = Collector(env, policy, frames_per_batch=4 * env.num_decisions, total_frames=8 * env.num_decisions,
+                          auto_register_policy_transforms=False)
     batches = list(collector)
     collector.shutdown()
     assert len(batches) == 2
