@@ -15,6 +15,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tasks.box_pushing import rewards as R
+from tasks.box_pushing.change import CHANGES, PhysicsChange
 from tasks.box_pushing.ik import solve_ik
 from tasks.sharding import check_shard
 from tasks.box_pushing.model import (
@@ -109,6 +110,11 @@ class BoxPushingEnv(EnvBase):
         shard (tuple of int, optional): ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of
             a batch of ``total`` (see :mod:`tasks.sharding`); full resets draw the whole batch's goals.
             Needs ``random_start=False`` (the random-start context holds every episode's settled posture).
+        change (str): ``"none"``, or ``"friction"`` / ``"mass"``: the box's sliding friction or mass changes
+            at a random control step of each episode (:mod:`tasks.box_pushing.change`); episodes then also
+            return ``change_time`` (s) and ``change_factor``.
+        change_steps (tuple of int): the control steps (first, last) the change is drawn from.
+        change_factor (tuple of float): the range (low, high) of its multiplier, drawn log-uniformly.
 
     Examples:
         >>> env = BoxPushingEnv(batch_size=[4], reward="dense", seed=0)
@@ -153,8 +159,13 @@ class BoxPushingEnv(EnvBase):
         settle_steps: int = 5,
         device: str | torch.device = "cpu",
         shard: tuple[int, int] | None = None,
+        change: str = "none",
+        change_steps: tuple[int, int] = (20, 70),
+        change_factor: tuple[float, float] = (0.2, 0.5),
     ):
         batch_size = self._check_batch_size(batch_size)
+        if change not in CHANGES:
+            raise ValueError(f"change must be one of {list(CHANGES)}, got {change!r}")
         if reward not in R.REWARD_TYPES:
             raise ValueError(f"reward must be one of {R.REWARD_TYPES}, got {reward!r}")
         if action_mode not in ACTION_MODES:
@@ -184,6 +195,13 @@ class BoxPushingEnv(EnvBase):
             raise ValueError(f"shard={shard!r} needs random_start=False: a random-start context holds the settled "
                              "start posture of every episode, which only the shard that holds it simulates")
         self._datas = [mujoco.MjData(self.model) for _ in range(n)]
+        #: each env's model: the one shared model here; a variant that changes an env's physics during its
+        #: episode (tasks.box_pushing.change) holds copies
+        self._models = [self.model] * n
+        self._change = None
+        if change != "none":
+            self._change = PhysicsChange(self.model, n, self._idx.box_body, change, change_steps, change_factor, NUM_STEPS)
+            self._models = self._change.models
         self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         self.body_names = [self.model.body(b).name for b in range(self.model.nbody)]
         threads = min(os.cpu_count() or 1, n) if num_threads is None else min(num_threads, n)
@@ -283,6 +301,16 @@ class BoxPushingEnv(EnvBase):
         return out
 
     def _reset_envs(self, envs: np.ndarray) -> None:
+        if self._change is not None:
+            for i in envs:  # the scene's values back before settling
+                self._change.restore(int(i))
+        self._reset_scene(envs)
+        if self._change is not None:  # drawn after the goals: the streams of change="none" are untouched
+            sharded = self.episodes_total != self.num_envs
+            rows = slice(self.episode_offset, self.episode_offset + envs.size) if sharded else None
+            self._change.draw(self._rng, envs, self.episodes_total if sharded else envs.size, rows)
+
+    def _reset_scene(self, envs: np.ndarray) -> None:
         k = envs.size
         sharded = self.episodes_total != self.num_envs
         if sharded and k != self.num_envs:
@@ -438,6 +466,8 @@ class BoxPushingEnv(EnvBase):
                 "goal_pos": ((3,), f), "goal_quat": ((4,), f), "rod_tip_pos": ((T + 1, 3), f),
                 "rod_axis_z": ((T + 1,), f), "body_pos": ((T + 1, B, 3), f), "body_quat": ((T + 1, B, 4), f)}
         spec.update({k: ((), f) for k in ("final_pos_error", "final_rot_error", "energy", "jerk")})
+        if self._change is not None:
+            spec.update({"change_time": ((), f), "change_factor": ((), f)})
         return spec
 
     def run_episodes(self, pos_des, vel_des) -> TensorDictBase:
@@ -477,21 +507,22 @@ class BoxPushingEnv(EnvBase):
     def _episode_chunk(self, chunk: np.ndarray, pos_des, vel_des, buf) -> None:
         """Whole episodes of the envs in ``chunk`` (one thread); the Python loop runs per control step,
         the physics substeps in C with the GIL released."""
-        m = self.model
         D = NUM_DOF
         sl = slice(int(chunk[0]), int(chunk[-1]) + 1)  # chunks are contiguous ranges of envs
-        datas = self._datas[sl]
+        datas, models = self._datas[sl], self._models[sl]
         warn = [d.warning.number for d in datas]  # live views of the warning counters
         alive = np.ones(len(datas), dtype=bool)
-        bias = np.zeros((len(datas), m.nv))
+        bias = np.zeros((len(datas), self.model.nv))
         qpos, qvel, body_pos, body_quat = buf["qpos"][sl], buf["qvel"][sl], buf["body_pos"][sl], buf["body_quat"][sl]
         tau_b, a_b, pos_des, vel_des = buf["tau"][sl], buf["a"][sl], pos_des[sl], vel_des[sl]
         neg_pd, pos_pd = -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT
         neg_tau = -TAU_MAX
         for t in range(NUM_STEPS + 1):
+            if t < NUM_STEPS:
+                self._on_control_step(t, chunk)
             for k, d in enumerate(datas):
                 if alive[k]:
-                    mujoco.mj_step1(m, d)  # position/velocity stages: fresh kinematics and bias at t
+                    mujoco.mj_step1(models[k], d)  # position/velocity stages: fresh kinematics and bias at t
                     qpos[k, t] = d.qpos
                     qvel[k, t] = d.qvel
                     body_pos[k, t] = d.xpos
@@ -523,11 +554,17 @@ class BoxPushingEnv(EnvBase):
             for k, d in enumerate(datas):
                 if alive[k]:
                     d.ctrl[:] = tau[k]
-                    mujoco.mj_step2(m, d)
-                    mujoco.mj_step(m, d, nstep=NUM_SUBSTEPS - 1)
+                    mujoco.mj_step2(models[k], d)
+                    mujoco.mj_step(models[k], d, nstep=NUM_SUBSTEPS - 1)
         for k, d in enumerate(datas):
             if alive[k]:
-                mujoco.mj_forward(m, d)  # up-to-date kinematics for the step-level API
+                mujoco.mj_forward(models[k], d)  # up-to-date kinematics for the step-level API
+
+    def _on_control_step(self, t: int, envs: np.ndarray) -> None:
+        """Called at the start of control step ``t`` of ``envs`` (one thread's), before their torques
+        are computed: where the box's physics changes (``change=``)."""
+        if self._change is not None:
+            self._change.apply(t, envs)
 
     def _fail(self, d: mujoco.MjData, i: int, t: int, buf) -> None:
         """Env ``i`` became unstable during control step ``t``: roll back to the state at ``t`` and
@@ -540,12 +577,13 @@ class BoxPushingEnv(EnvBase):
         self._restore(d, i, buf["qpos"][i, t], buf["qvel"][i, t])
 
     def _restore(self, d: mujoco.MjData, i: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
-        mujoco.mj_resetData(self.model, d)  # also clears the warnings
+        m = self._models[i]
+        mujoco.mj_resetData(m, d)  # also clears the warnings
         d.qpos[:] = qpos
         d.qvel[:] = qvel
         d.mocap_pos[self._idx.goal_mocap] = self._goal_pos[i]
         d.mocap_quat[self._idx.goal_mocap] = self._goal_quat[i]
-        mujoco.mj_forward(self.model, d)
+        mujoco.mj_forward(m, d)
 
     def _episode_output(self, buf, pos_des, vel_des) -> TensorDictBase:
         n, T, D = self.num_envs, NUM_STEPS, NUM_DOF
@@ -583,8 +621,12 @@ class BoxPushingEnv(EnvBase):
             np.broadcast_to(self._goal_quat[:, None], (n, T + 1, 4)), tip,
         ], axis=-1)
         f = self._tensor
+        extra = {}
+        if self._change is not None:
+            extra = {"change_time": f(self._change.step * CONTROL_DT), "change_factor": f(self._change.value)}
         return TensorDict(
             {
+                **extra,
                 "observation": f(obs),
                 "reward": f(reward),
                 "done": f(done, torch.bool),
@@ -674,9 +716,9 @@ class BoxPushingEnv(EnvBase):
         )
 
     def _step_chunk(self, chunk: np.ndarray, action: np.ndarray, out: dict) -> None:
-        m = self.model
         for i in chunk:
-            d = self._datas[i]
+            d, m = self._datas[i], self._models[i]
+            self._on_control_step(int(self._t[i]), chunk[chunk == i])
             mujoco.mj_step1(m, d)
             if self.action_mode == "pd":
                 a = np.clip(KP * (action[i, :NUM_DOF] - d.qpos[:NUM_DOF])

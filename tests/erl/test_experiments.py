@@ -197,3 +197,41 @@ def test_kinodynamic_replot_from_metrics(tmp_path):
     assert table["none"]["final_success"] == pytest.approx(0.4)
     for name in ("kinodynamic.png", "kinodynamic_curves.csv", "kinodynamic_table.csv", "kinodynamic.json"):
         assert (tmp_path / "out" / name).exists()
+
+
+# ---------------------------------------------------------------------- replanning vs one-shot (issue 13)
+def test_replanning_sweep_command_puts_each_mode_in_its_own_directory():
+    from erl.experiments import replanning
+
+    cmd = " ".join(replanning.sweep_command(load_config("replanning", "medium"), Path("/tmp/r")))
+    for part in ("-m erl.train -m", "seed=0,1,2,3", "algo.replan_every=null,25", "algo=tce", "mp=bmp",
+                 "task=box_pushing_friction_change", "iterations=329",
+                 "hydra.sweep.subdir=replan_${algo.replan_every}/seed_${seed}", "budget=full", "hydra/launcher=local"):
+        assert part in cmd, part
+
+
+def test_replanning_replot_from_metrics_and_measure_continuity(tmp_path):
+    """skip_train=true: curves and the table from the runs' metrics.csv (written here), and the
+    continuity measured on box pushing with the friction change: 0 to 1e-9 for BMP and ProDMP."""
+    from erl.experiments import replanning
+    from erl.run.metrics import MetricsLogger
+
+    for mode, final in (("replan_None", 0.3), ("replan_25", 0.6)):
+        for seed in (0, 1):
+            logger = MetricsLogger(tmp_path / "sweep" / mode / f"seed_{seed}")
+            for it in range(4):
+                logger.log_metrics({"train/interactions": 1000 * (it + 1), "train/success_rate": final * it / 3},
+                                   step=it)
+            logger.flush()
+    s = load_config("replanning", "short", skip_train=True, sweep_dir=str(tmp_path / "sweep"))
+    out = replanning.run(s, tmp_path / "out")
+    table = {row["mode"]: row for row in out["table"]}
+    assert table["replan_None"]["final_success"] == pytest.approx(0.3)
+    assert table["replan_25"]["final_success"] == pytest.approx(0.6)
+    gaps = out["continuity"]
+    assert {(g["mp"], g["condition_on"]) for g in gaps} == {(m, c) for m in ("bmp", "prodmp")
+                                                             for c in ("measured", "desired")}
+    assert all(g["max_pos_gap"] < 1e-9 and g["max_vel_gap"] < 1e-9 and g["dtype"] == "float64" for g in gaps)
+    for name in ("replanning.png", "replanning_curves.csv", "replanning_table.csv", "replanning_continuity.csv",
+                 "replanning.json"):
+        assert (tmp_path / "out" / name).exists()

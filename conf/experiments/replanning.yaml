@@ -1,0 +1,36 @@
+# Replanning vs one-shot plans (issue 13): TCE on box pushing whose box-table friction changes at a
+# random moment of each episode; the MP re-plans every replan_every control steps from the measured
+# state (algo.replan_every) or is planned once (null). Also measures the continuity of position and
+# velocity at replanning points (float64) for BMP and ProDMP.
+#   python -m erl.experiments.replanning size=short|medium
+#   python -m erl.experiments.replanning size=medium skip_train=true   # re-plot
+size: short
+replan_every: [null, 25]
+algo: tce
+mp: bmp
+task: box_pushing_friction_change
+seeds: [0]
+run_name: experiments_replanning
+launcher: null
+skip_train: false
+sweep_dir: null
+results_dir: null
+success_column: train/success_rate
+continuity_mps: [bmp, prodmp]
+sizes:
+  short:
+    iterations: 4
+    overrides: [budget=small, eval_every=0, progress=false]
+  medium:                 # the box-pushing sweep's budget (docs/results/box_pushing_medium)
+    iterations: 329
+    seeds: [0, 1, 2, 3]
+    launcher: local
+    sweep_dir: docs/results/replanning_medium/runs
+    results_dir: docs/results/replanning_medium
+    success_column: eval/success_rate
+    overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
+hydra:
+  run:
+    dir: logs/experiments/replanning/${size}
+  job:
+    chdir: false

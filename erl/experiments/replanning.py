@@ -1,0 +1,173 @@
+"""Replanning vs one-shot plans on box pushing whose friction changes mid-episode.
+
+``python -m erl.experiments.replanning size=short|medium [skip_train=true]``
+
+1. Launches ``python -m erl.train -m seed=… algo.replan_every=null,25 algo=tce mp=bmp
+   task=box_pushing_friction_change …`` (run directories ``replan_<R>/seed_<k>``, ``replan_None`` for
+   one plan per episode; rerunning resumes and skips finished runs, as every erl sweep does).
+2. Plots success against interactions per mode, mean and 95 % bootstrap CI over seeds
+   (:mod:`erl.run.curves`), and writes the curves (``replanning_curves.csv``) and the final success per
+   mode (``replanning_table.csv``).
+3. Measures the continuity at replanning points on the task itself: episodes of
+   :class:`erl.collect.replanning_env.ReplanningEnv` with random weights, for each MP of
+   ``continuity_mps``, and the largest ``|plan(t_k) - state(t_k)|`` over positions and velocities of
+   every decision, from the measured and from the desired state (float64; ``replanning_continuity.csv``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+
+from erl.experiments.box_pushing import launch_sweep
+from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
+from erl.experiments.kinodynamic import find_runs, mode_curves
+
+__all__ = ["run", "sweep_command", "continuity", "main"]
+
+NAME = "replanning"
+
+
+def _mode(replan_every) -> str:
+    return f"replan_{replan_every}"
+
+
+def _label(mode: str) -> str:
+    every = mode.split("_", 1)[1]
+    return "one plan per episode" if every == "None" else f"re-plan every {every} steps (measured state)"
+
+
+def sweep_command(s: dict, sweep_dir: Path) -> list[str]:
+    """The ``erl.train`` multirun command line: seed first, then the modes."""
+    modes = ",".join("null" if r is None else str(int(r)) for r in s["replan_every"])
+    cmd = [sys.executable, "-m", "erl.train", "-m", f"seed={','.join(str(x) for x in s['seeds'])}",
+           f"algo.replan_every={modes}", f"algo={s['algo']}", f"mp={s['mp']}", f"task={s['task']}",
+           f"iterations={int(s['iterations'])}", f"hydra.sweep.dir={sweep_dir}",
+           "hydra.sweep.subdir=replan_${algo.replan_every}/seed_${seed}", f"name={s['run_name']}"]
+    if s.get("launcher"):
+        cmd.append(f"hydra/launcher={s['launcher']}")
+    return cmd + [str(o) for o in (s.get("overrides") or [])]
+
+
+def continuity(task_name: str, mp_names, replan_every: int = 25, episodes: int = 4, seed: int = 0) -> list[dict]:
+    """Largest position and velocity gap between each decision's plan at ``t_k`` and the state it
+    started from, over one batch of episodes with random weights, per MP and ``condition_on``."""
+    from hydra.utils import instantiate
+
+    from erl.collect.replanning_env import ReplanningEnv
+
+    rows = []
+    for mp_name in mp_names:
+        cfg = _compose([f"task={task_name}", f"mp={mp_name}"])
+        for condition_on in ("measured", "desired"):
+            task = instantiate(cfg.task, batch_size=[episodes], seed=seed, num_threads=1)
+            mp = instantiate(cfg.mp, num_dof=task.num_dof, duration=cfg.mp.duration or task.duration)
+            env = ReplanningEnv(task, mp, replan_every, condition_on)
+            gen = torch.Generator().manual_seed(seed)
+            td, gaps = env.reset(), {"pos": 0.0, "vel": 0.0}
+            for _ in range(env.num_decisions):
+                td.set("action", 0.5 * torch.randn(episodes, mp.num_params, generator=gen))
+                td = env.step(td)["next"]
+                roll = td["rollout"]
+                for key in gaps:
+                    gap = (roll[f"plan_start_{key}"] - roll[f"start_{key}"]).abs().max().item()
+                    gaps[key] = max(gaps[key], gap)
+            rows.append({"mp": mp_name, "condition_on": condition_on, "decisions": env.num_decisions,
+                         "episodes": episodes, "max_pos_gap": gaps["pos"], "max_vel_gap": gaps["vel"],
+                         "dtype": str(roll["plan_start_pos"].dtype).replace("torch.", "")})
+    return rows
+
+
+def _compose(overrides: list[str]):
+    """The trainer's composed config for ``overrides``, also from inside a running Hydra app (whose
+    global state is set aside and put back)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+
+    import erl.run.config  # noqa: F401  (registers the structured-config schemas)
+    from erl.run.paths import conf_dir
+
+    backup = get_gh_backup()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+            return compose("config", overrides=overrides)
+    finally:
+        restore_gh_from_backup(backup)
+
+
+def plot(success: dict, success_column: str, path: Path, s: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from erl.run.curves import format_interactions
+
+    fig, ax = plt.subplots(figsize=(7.2, 4.4))
+    for k, (mode, c) in enumerate(sorted(success.items())):
+        ax.plot(c.x, c.mean, color=f"C{k}", label=f"{_label(mode)} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)})")
+        ax.fill_between(c.x, c.lo, c.hi, color=f"C{k}", alpha=0.18, lw=0)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel({"eval/success_rate": "evaluation success rate (mean policy)",
+                   "train/success_rate": "training success rate"}.get(success_column, success_column))
+    ax.set_xlabel("environment interactions")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: format_interactions(v) if v else "0"))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{s['algo'].upper()} + {s['mp'].upper()}, {s['task'].replace('_', ' ')}\n"
+                 "mean and 95 % bootstrap CI over seeds", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def run(cfg, out_dir) -> dict:
+    """Run (or re-plot) the sweep and measure continuity; writes ``replanning.png``, CSVs, JSON."""
+    s = settings(cfg)
+    out_dir = Path(s.get("results_dir") or out_dir).resolve()
+    sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
+    results: dict = {}
+    if not s.get("skip_train", False):
+        results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=sweep_command, name=NAME)
+    modes = [_mode(r) for r in s["replan_every"]]
+    runs = find_runs(sweep_dir, modes)
+    if not runs:
+        raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
+    success = mode_curves(runs, s["success_column"])
+    paths = [plot(success, s["success_column"], out_dir / "replanning.png", s)]
+    rows = [{"mode": mode, "metric": s["success_column"], "interactions": int(x), "mean": float(c.mean[i]),
+             "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
+            for mode, c in sorted(success.items()) for i, x in enumerate(c.x)]
+    paths.append(save_table(out_dir / "replanning_curves.csv", rows))
+    table = [{"mode": mode, "seeds": c.num_seeds, "final_interactions": int(c.x[-1]), "final_success": float(c.mean[-1]),
+              "final_success_ci95_low": float(c.lo[-1]), "final_success_ci95_high": float(c.hi[-1])}
+             for mode, c in sorted(success.items())]
+    paths.append(save_table(out_dir / "replanning_table.csv", table))
+    gaps = continuity(s["task"], s["continuity_mps"])
+    paths.append(save_table(out_dir / "replanning_continuity.csv", gaps))
+    results.update(table=table, continuity=gaps)
+    paths.append(save_json(out_dir / "replanning.json", results))
+    results["paths"] = [str(p) for p in paths]
+    return results
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name=NAME)
+def main(cfg) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    out = run(cfg, HydraConfig.get().runtime.output_dir)
+    for row in out["table"]:
+        print(f"[{NAME}] {_label(row['mode'])}: final success {row['final_success']:.3f} "
+              f"at {row['final_interactions']:,} interactions over {row['seeds']} seeds")
+    for row in out["continuity"]:
+        print(f"[{NAME}] continuity {row['mp']} from the {row['condition_on']} state: max gap position "
+              f"{row['max_pos_gap']:.2e}, velocity {row['max_vel_gap']:.2e} ({row['dtype']})")
+    report(NAME, out["paths"])
+
+
+if __name__ == "__main__":
+    main()
