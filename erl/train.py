@@ -406,7 +406,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         for lg in loggers:
             lg.log_metrics(metrics, step=it)
             if hasattr(lg, "log_episodes") and getattr(lg, "should_log", lambda i: True)(it):
-                _log_episodes(lg, it, batch, env, mp, times, band=weight_map is None)
+                # re-planned episodes: their decisions' MPs differ, so no single ±σ band; replanning marks instead
+                _log_episodes(lg, it, whole, env, mp, times, band=weight_map is None and replan_every is None)
         bar.set_postfix(success=f"{metrics['train/success_rate']:.2f}", ret=f"{metrics['train/return']:.3g}",
                         ips=f"{metrics['perf/interactions_per_s']:.0f}")
 
@@ -456,10 +457,6 @@ def _check_replanning(cfg: DictConfig) -> None:
                          f"collector={cfg.collector.kind}")
     if cfg.algo.get("kinodynamic", "none") != "none":
         raise ValueError("algo.kinodynamic with algo.replan_every is not supported yet; use algo.kinodynamic=none")
-    drawn = [name for name in ("mcap", "rerun") if cfg.logger.get(name) is not None]
-    if drawn:
-        raise ValueError(f"logger {drawn} draws whole episodes of the task's run_episodes, which re-planned episodes "
-                         "do not go through yet; use logger=[csv] (or tensorboard, wandb) with algo.replan_every")
 
 
 def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool = True) -> None:

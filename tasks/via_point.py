@@ -246,6 +246,15 @@ class ViaPointEnv(EnvBase):
         (erl.collect.replanning_env)."""
         return self._q.clone(), self._dq.clone()
 
+    def render_state(self) -> dict[str, Tensor]:
+        """The current state's keys of :attr:`render_spec` (the mass's position in 3D), ``[N, ...]``:
+        for episodes run through ``step`` (replanning)."""
+        return {k: v for k, v in self._render_keys(self._q, self._via()[0]).items() if k == "mass_pos"}
+
+    def render_static(self) -> dict[str, Tensor]:
+        """The episode's fixed keys of :attr:`render_spec` (the via-points), ``[N, ...]``."""
+        return {k: v for k, v in self._render_keys(self._q, self._via()[0]).items() if k == "via_points"}
+
     def success(self) -> Tensor:
         """``[N]`` bool: :meth:`run_episodes`' success test on the steps taken so far through ``step``
         (every via-point passed within ``via_tol``, speed now below ``stop_tol``)."""

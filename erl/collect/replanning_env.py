@@ -30,8 +30,11 @@ seed derived from the batch's seed and ``k``, and its policy inputs' moments are
 normaliser once; the batch is not sharded, since a decision's inputs depend on the shard's physics). Under ``("next", "rollout")``: the interval's per-step
 ``reward`` ``[N, R]``, ``done``, ``observation`` ``[N, R + 1, O]`` (``s_{t_k} .. s_{t_{k+1}}``),
 ``pos_des`` / ``vel_des`` ``[N, R, D]``, the float64 ``plan_start_pos`` / ``plan_start_vel`` (the plan
-at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), and ``success``
-(the task's success test on the state at ``t_{k+1}``; the last decision's is the episode's).
+at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), ``success``
+(the task's success test on the state at ``t_{k+1}``; the last decision's is the episode's), the
+measured ``pos`` / ``vel`` ``[N, R + 1, D]`` of the interval's states, and what the task's
+``render_state()`` (per state, ``[N, R + 1, ...]``) and ``render_static()`` give for the rollout
+loggers (box pushing: the bodies, the box, the rod tip, the goal).
 """
 
 from __future__ import annotations
@@ -103,11 +106,13 @@ class ReplanningEnv(EnvBase):
         n, D, R, dev = self.batch_size[0], task.num_dof, replan_every, self.device
         obs_dim = task.observation_spec["observation"].shape[-1]
         f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)
+        render = {k: f(R + 1, *v.shape[1:], dtype=v.dtype) for k, v in self._render_state().items()}
+        render.update({k: f(*v.shape[1:], dtype=v.dtype) for k, v in self._render_static().items()})
         rollout = Composite(
             reward=f(R), done=Binary(shape=(n, R), dtype=torch.bool, device=dev), observation=f(R + 1, obs_dim),
             pos_des=f(R, D), vel_des=f(R, D), plan_start_pos=f(D, dtype=F64), plan_start_vel=f(D, dtype=F64),
             start_pos=f(D, dtype=F64), start_vel=f(D, dtype=F64),
-            success=Binary(shape=(n,), dtype=torch.bool, device=dev), shape=(n,), device=dev)
+            success=Binary(shape=(n,), dtype=torch.bool, device=dev), **render, shape=(n,), device=dev)
         self.obs_dim, self.context_dim = obs_dim, task.context_dim + obs_dim + 1
         self.observation_spec = Composite(
             context=f(self.context_dim), task_context=f(task.context_dim), observation=f(obs_dim), init_pos=f(D),
@@ -120,6 +125,17 @@ class ReplanningEnv(EnvBase):
     @property
     def control_times(self) -> torch.Tensor:
         return self.task.control_times
+
+    def _render_state(self) -> dict[str, torch.Tensor]:
+        """The measured joint state and the task's render keys of the state now."""
+        q, v = self.task.joint_state()
+        out = {"pos": q.float(), "vel": v.float()}
+        if hasattr(self.task, "render_state"):
+            out.update(self.task.render_state())
+        return out
+
+    def _render_static(self) -> dict[str, torch.Tensor]:
+        return self.task.render_static() if hasattr(self.task, "render_static") else {}
 
     def mp_at(self, k: int):
         """The MP of decision ``k``: ``mp`` re-planned at ``k · replan_every · dt`` (``mp`` for k = 0)."""
@@ -172,18 +188,20 @@ class ReplanningEnv(EnvBase):
         plan = mp.trajectory(weights, here, **boundary_values(mp, start_pos, start_vel))
         pos_des, vel_des = plan.pos[:, 1:], plan.vel[:, 1:]  # [N, R, D]
         dtype = task.action_spec.dtype
-        obs, reward, done = [tensordict.get("observation")], [], []
+        obs, reward, done, states = [tensordict.get("observation")], [], [], [self._render_state()]
         for j in range(R):
             action = torch.cat([pos_des[:, j], vel_des[:, j]], dim=-1).to(dtype)
             step = task.step(TensorDict({"action": action}, batch_size=self.batch_size, device=self.device))["next"]
             obs.append(step["observation"])
             reward.append(step["reward"].reshape(-1))
             done.append(step["done"].reshape(-1))
+            states.append(self._render_state())
         rollout = TensorDict({
             "reward": torch.stack(reward, 1).float(), "done": torch.stack(done, 1),
             "observation": torch.stack(obs, 1).float(), "pos_des": pos_des.float(), "vel_des": vel_des.float(),
             "plan_start_pos": plan.pos[:, 0], "plan_start_vel": plan.vel[:, 0],
             "start_pos": start_pos, "start_vel": start_vel, "success": task.success(),
+            **{key: torch.stack([x[key] for x in states], 1) for key in states[0]}, **self._render_static(),
         }, batch_size=self.batch_size, device=self.device)
         if self.condition_on == "measured":
             self._start = tuple(x.to(F64) for x in task.joint_state())
@@ -210,7 +228,9 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
       ``[R, D]``, and ``episode_return``: the return to go from ``t_k`` (BBRL's return of decision k);
     * ``episodes`` ``[N]``: ``reward`` ``[N, T]``, ``done``, ``observation`` ``[N, T + 1, O]``,
       ``pos_des`` / ``vel_des`` ``[N, T, D]``, ``episode_return``, ``success`` (at the episode's end),
-      ``unstable`` (the task ended it early), ``context`` (the task's), ``init_pos`` / ``init_vel``.
+      ``unstable`` (the task ended it early), ``context`` (the task's), ``init_pos`` / ``init_vel``,
+      ``replan_step`` ``[N, K]`` (the state index of every decision), the measured ``pos`` / ``vel``
+      ``[N, T + 1, D]`` and the task's render keys (per state ``[N, T + 1, ...]``, or per episode).
     """
     from erl.collect.episodic_env import _shared_if_equal
     from erl.collect.execution import WEIGHTS_KEY
@@ -239,9 +259,19 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     cat = lambda x: x.reshape(n, K * R, *x.shape[3:])
     obs = roll.get("observation")
     done = cat(roll.get("done"))
+    per_state = lambda x: torch.cat([cat(x[:, :, :R]), x[:, -1, -1:]], 1)  # [N, K, R+1, ...] -> [N, T+1, ...]
+    known = {"reward", "done", "observation", "pos_des", "vel_des", "plan_start_pos", "plan_start_vel",
+             "start_pos", "start_vel", "success"}
+    extra = {}
+    for key in roll.keys():
+        if key in known:
+            continue
+        x = roll.get(key)
+        extra[key] = per_state(x) if x.ndim >= 3 and x.shape[2] == R + 1 else x[:, 0]  # per state, or static
     episodes = TensorDict({
+        **extra, "replan_step": step[0].expand(n, K),
         "reward": cat(roll.get("reward")), "done": done,
-        "observation": torch.cat([cat(obs[:, :, :R]), obs[:, -1, -1:]], 1),
+        "observation": per_state(obs),
         "pos_des": cat(roll.get("pos_des")), "vel_des": cat(roll.get("vel_des")),
         "episode_return": ret.sum(-1), "success": roll.get("success")[:, -1], "unstable": done[:, :-1].any(-1),
         "context": data.get("task_context")[:, 0], "init_pos": data.get("init_pos")[:, 0],

@@ -25,6 +25,8 @@ Entity layout (``{i}`` = iteration, zero-padded to 6 digits; ``{k}`` = logged-ep
         joints/pos/q{d}/actual                      Scalars, actual joint position (rad) at the T+1 states
         joints/pos/q{d}/mp                          Scalars [desired, mean + 2σ, mean - 2σ] at the T controls
         joints/vel/q{d}/actual, joints/vel/q{d}/mp  the same for velocities (rad/s)
+        joints/vel/q{d}/replan                      SeriesPoints: the measured velocity at each replanning point
+                                                    (episodes with ``replan_step``, erl.collect.replanning_env)
         reward                                      Scalars, reward per control step
     /hparams                                        static TextDocument (log_hparams)
     /histograms/<tag>, /media/<tag>                 BarChart, Image (log_histogram, log_video)
@@ -230,6 +232,21 @@ def _log_joints(rec, root: str, record: EpisodeRecord, k: int, idx_state, idx_ct
                                                      widths=[1.5, 0.5, 0.5]), static=True)
                 values = np.stack([desired[:, d], centre[:, d] + band, centre[:, d] - band], axis=1)
             rec.send_columns(f"{base}/mp", indexes=idx_ctrl, columns=rr.Scalars.columns(scalars=values))
+            if kind == "vel":
+                _log_replanning(rec, base, record, k, actual[:, d], d)
+
+
+def _log_replanning(rec, base: str, record: EpisodeRecord, k: int, actual, d: int) -> None:
+    """Marks on a velocity panel where a re-planned episode's plans start (its ``replan_step`` after 0)."""
+    steps = record.get("replan_step", k)
+    if steps is None or np.size(steps) < 2:
+        return
+    steps = np.asarray(steps).reshape(-1)[1:].astype(np.int64)
+    rec.log(f"{base}/replan", rr.SeriesPoints(names=[f"q{d} replanning point"], colors=[[220, 30, 30]],
+                                              markers=["cross"], marker_sizes=[5.0]), static=True)
+    idx = [rr.TimeColumn("iteration", sequence=np.full(steps.size, record.iteration)),
+           rr.TimeColumn("sim_time", duration=steps * record.dt)]
+    rec.send_columns(f"{base}/replan", indexes=idx, columns=rr.Scalars.columns(scalars=actual[steps]))
 
 
 def _shape(geom: dict, color: list[int]):

@@ -664,6 +664,20 @@ class BoxPushingEnv(EnvBase):
         v = np.stack([d.qvel[:NUM_DOF] for d in self._datas])
         return torch.as_tensor(q, device=self.device), torch.as_tensor(v, device=self.device)
 
+    def render_state(self) -> dict[str, torch.Tensor]:
+        """The current state's keys of :attr:`render_spec` and the bodies' poses, ``[N, ...]`` each, as
+        :meth:`run_episodes` returns them per state: for episodes run through ``step`` (replanning)."""
+        bq, f = self._idx.box_qpos, self._tensor
+        box = np.stack([d.qpos[bq:bq + 7] for d in self._datas])
+        return {"body_pos": f(np.stack([d.xpos for d in self._datas])),
+                "body_quat": f(np.stack([d.xquat for d in self._datas])),
+                "box_pos": f(box[:, :3]), "box_quat": f(box[:, 3:]),
+                "rod_tip_pos": f(np.stack([d.site_xpos[self._idx.rod_tip_site] for d in self._datas]))}
+
+    def render_static(self) -> dict[str, torch.Tensor]:
+        """The episode's fixed keys of :attr:`render_spec` (the goal pose), ``[N, ...]`` each."""
+        return {"goal_pos": self._tensor(self._goal_pos), "goal_quat": self._tensor(self._goal_quat)}
+
     def success(self) -> torch.Tensor:
         """``[N]`` bool: the success test of an episode's last step on the state now (box within 0.05 m
         and 0.5 rad of the goal pose) and no instability so far."""

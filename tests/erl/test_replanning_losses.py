@@ -174,9 +174,42 @@ def test_training_with_replanning_runs_and_evaluates(tmp_path, algo, kind, condi
 @pytest.mark.parametrize("override,match", [
     ("collector=multiprocess", "collector=local"),
     ("algo.kinodynamic=penalty", "kinodynamic with algo.replan_every"),
-    ("logger=[csv,mcap]", "logger \\['mcap'\\]"),
     ("algo.condition_on=planned", "measured or desired"),
 ])
 def test_replanning_errors_say_what_to_use(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         _train(tmp_path, "algo=tce", "mp=bmp", "algo.replan_every=25", override)
+
+
+def test_replanned_episodes_are_logged_with_their_replanning_points(tmp_path):
+    """rerun and MCAP with algo.replan_every: whole episodes (measured joints, the via-points), and on
+    every velocity panel a mark at each replanning point, also in a replay from the MCAP file."""
+    import numpy as np
+
+    from erl.logging import read_mcap, read_rrd
+    from erl.logging.rerun_logger import rollout_path
+    from erl.replay import replay
+
+    _train(tmp_path, "algo=tce", "mp=bmp", "algo.replan_every=25", "logger=[csv,rerun,mcap]",
+           "logger.rerun.log_every=1", "logger.mcap.log_every=1", "logger.rerun.num_episodes=2",
+           "logger.mcap.num_episodes=2", "iterations=2", "eval_every=0")
+    episodes = read_mcap(tmp_path).episodes
+    assert {(e.iteration, e.episode) for e in episodes} == {(i, k) for i in (0, 1) for k in (0, 1)}
+    for ep in episodes:
+        assert ep.data["replan_step"].tolist() == [0, 25, 50, 75]
+        assert ep.data["pos"].shape == (101, 2) and ep.data["pos_des"].shape == (100, 2)
+        assert torch.equal(ep.data["mass_pos"][:, :2], ep.data["pos"])
+    for source in (tmp_path, None):
+        if source is None:  # the same marks in a recording replayed from the MCAP file
+            out = tmp_path / "replayed.rrd"
+            assert replay(next(tmp_path.glob("*.mcap")), out=out) == 0
+            source = out
+        rec = read_rrd(source)
+        for k in (0, 1):
+            path = f"{rollout_path(1, k)}/joints/vel/q1/replan"
+            assert path in rec.entity_paths
+            times, values = rec.column(path, "Scalars:scalars", timeline="sim_time")
+            ep = next(e for e in episodes if (e.iteration, e.episode) == (1, k))
+            np.testing.assert_allclose(times, [0.5, 1.0, 1.5], rtol=1e-9)  # states 25, 50, 75 at dt = 0.02 s
+            np.testing.assert_allclose(np.concatenate([np.ravel(v) for v in values]),
+                                       ep.data["vel"][[25, 50, 75], 1].numpy(), rtol=1e-6)

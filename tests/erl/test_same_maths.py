@@ -11,13 +11,14 @@ differences of ~1e-3 (measured between two float32 summation orders), so those r
 to 1 %, and the jerk, a sum of squared third differences dominated by contact spikes, to 5 %.
 The via-point task is smooth: all of its rows are held tightly.
 
-MuJoCo's float rounding differs between CPU types: a367dd0 on an AMD EPYC gives a first box-pushing
-batch whose return differs from the Intel references' by 2.4e-4 (jerk 4 %), and today's code gives
-exactly a367dd0's numbers on each. So box pushing has a reference set per CPU type
-(``reference_metrics/`` written on Intel, ``reference_metrics/amd_epyc/`` with a367dd0 on an AMD EPYC);
-the one whose first-iteration return this machine reproduces (to 1e-6) is compared as above. On a
-CPU type with no reference set, the first iteration is held to the later rows' tolerances (1 %,
-jerk and return spread 5 %) and the later rows, which compound the physics' difference, are not compared.
+MuJoCo's float rounding differs between machines: a367dd0 on the machine of 2026-12-17 (AMD EPYC
+family 25, AVX2 + FMA) gives a first box-pushing batch whose return differs from the first reference
+set's by 2.4e-4 (jerk 4 %), and today's code gives exactly a367dd0's numbers on each machine. So box
+pushing has a reference set per machine seen (``reference_metrics/`` and ``reference_metrics/machine_b/``,
+both written by a367dd0); the one whose first-iteration return this machine reproduces (to 1e-6) is
+compared as above. On a machine that matches neither, the first iteration is held to the later rows'
+tolerances (1 %, jerk 15 %, return spread 5 %) and the later rows, which compound the physics'
+difference, are not compared.
 """
 
 import csv
@@ -60,13 +61,13 @@ def test_metrics_equal_reference_of_a367dd0(tmp_path, case):
     finally:
         sys.path.remove(str(DATA))
     new = _load(run(ROOT, case, tmp_path))
-    refs = [_load(d / f"{case}.csv") for d in (DATA / "reference_metrics", DATA / "reference_metrics" / "amd_epyc")
+    refs = [_load(d / f"{case}.csv") for d in (DATA / "reference_metrics", DATA / "reference_metrics" / "machine_b")
             if (d / f"{case}.csv").exists()]
     same_cpu = [r for r in refs if math.isclose(r[0]["train/return"], new[0]["train/return"], rel_tol=1e-6)]
     ref = (same_cpu or refs)[0]
     assert len(new) == len(ref)
     smooth = case.startswith("via_point")
-    if not same_cpu:  # a CPU type without references: the first iteration, loosely (module docstring)
+    if not same_cpu:  # a machine without references: the first iteration, loosely (module docstring)
         ref, new = ref[:1], new[:1]
     for i, (r, n) in enumerate(zip(ref, new)):
         if (i == 0 and same_cpu) or smooth:
@@ -76,7 +77,7 @@ def test_metrics_equal_reference_of_a367dd0(tmp_path, case):
             # the spread of 152 contact-rich returns and the jerk amplify float32 rounding most: BBRL's
             # one shared-factor solve changes the first update's gradient by 2e-7 (relative) and the
             # second iteration's train/return_std by 1.8 %; the jerk, a mean of squared third differences
-            # that single contact spikes dominate, differs by up to 10.2 % (BBRL + BMP on an AMD EPYC)
+            # that single contact spikes dominate, differs by up to 10.2 % (BBRL + BMP, machine_b)
             loose = {"return_std": 5e-2, "jerk": 0.15}
             bad = _compare(r, n, rtol=1e-2, atol=1e-4)
             bad = [b for b in bad if not any(w in b for w in loose)]
