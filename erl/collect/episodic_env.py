@@ -35,7 +35,7 @@ from torchrl.envs import EnvBase
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
 from erl.nets.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
 
-__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY", "sampling_entry", "sampling_spec"]
+__all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY", "sampling_entry", "sampling_spec", "seeded_reset"]
 
 #: task outputs every rollout carries (the task's others ride along, see :func:`_rollout_spec`)
 ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
@@ -115,12 +115,8 @@ class EpisodicEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # every episode ends at its one step, so a reset is always of the whole batch
-        seed = -1
-        if self.reset_seed is not None:
-            seed = int(self.reset_seed(self._resets))
-            self.task.set_seed(seed)
+        start, seed = seeded_reset(self.task, self.reset_seed, self._resets)
         self._resets += 1
-        start = self.task.reset()
         self._start = start
         self._sampling = self._sampling_of(seed)
         n = self.batch_size[0]
@@ -155,6 +151,16 @@ class EpisodicEnv(EnvBase):
             "done": torch.ones(n, 1, dtype=torch.bool, device=self.device),
             "terminated": torch.ones(n, 1, dtype=torch.bool, device=self.device),
         }, batch_size=self.batch_size, device=self.device)
+
+
+def seeded_reset(task, reset_seed: Callable[[int], int] | None, k: int) -> tuple[TensorDictBase, int]:
+    """The task's ``k``-th full reset, seeded with ``reset_seed(k)`` first (None: the task's own
+    stream, seed -1); returns ``(reset output, seed)``."""
+    seed = -1
+    if reset_seed is not None:
+        seed = int(reset_seed(k))
+        task.set_seed(seed)
+    return task.reset(), seed
 
 
 def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, device,

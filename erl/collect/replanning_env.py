@@ -46,7 +46,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec
+from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec, seeded_reset
 from erl.collect.execution import boundary_values
 
 __all__ = ["ReplanningEnv", "CONDITION_ON", "decisions"]
@@ -161,12 +161,8 @@ class ReplanningEnv(EnvBase):
         }, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        seed = -1
-        if self.reset_seed is not None:
-            seed = int(self.reset_seed(self._resets))
-            self.task.set_seed(seed)
+        start, seed = seeded_reset(self.task, self.reset_seed, self._resets)
         self._resets += 1
-        start = self.task.reset()
         self._seed, self._k = seed, 0
         self._context = start["context"]
         self._start = (start["init_pos"].to(F64), start["init_vel"].to(F64))

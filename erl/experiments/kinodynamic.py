@@ -23,7 +23,7 @@ import hydra
 from erl.experiments.box_pushing import launch_sweep, learning_curves
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 
-__all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "main"]
+__all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "sweep_modes", "curve_rows", "main"]
 
 NAME = "kinodynamic"
 MODE_NAMES = {"none": "none", "penalty": "penalty (loss on velocity control points)",
@@ -101,26 +101,35 @@ def plot(violations: dict, success: dict, success_column: str, path: Path, s: di
     return save_figure(fig, path)
 
 
-def run(cfg, out_dir) -> dict:
-    """Run (or re-plot) the sweep; writes ``kinodynamic.png``, its CSVs and ``kinodynamic.json``."""
-    s = settings(cfg)
+def sweep_modes(s: dict, out_dir, command, name: str, modes) -> tuple[Path, dict, dict]:
+    """Launch (unless ``skip_train``) a sweep with one directory per mode and seed and find its runs:
+    ``(results dir, {mode: {seed: run dir}}, results so far)``."""
     out_dir = Path(s.get("results_dir") or out_dir).resolve()
     sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
     results: dict = {}
     if not s.get("skip_train", False):
-        results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=sweep_command, name=NAME)
-    runs = find_runs(sweep_dir, s["modes"])
+        results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=command, name=name)
+    runs = find_runs(sweep_dir, modes)
     if not runs:
         raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
+    return out_dir, runs, results
+
+
+def curve_rows(column: str, curves: dict) -> list[dict]:
+    """One CSV row per mode and point of ``curves`` (mean and 95 % CI over seeds)."""
+    return [{"mode": mode, "metric": column, "interactions": int(x), "mean": float(c.mean[i]),
+             "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
+            for mode, c in sorted(curves.items()) for i, x in enumerate(c.x)]
+
+
+def run(cfg, out_dir) -> dict:
+    """Run (or re-plot) the sweep; writes ``kinodynamic.png``, its CSVs and ``kinodynamic.json``."""
+    s = settings(cfg)
+    out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, s["modes"])
     violations = mode_curves(runs, s["violation_column"])
     success = mode_curves(runs, s["success_column"])
     paths = [plot(violations, success, s["success_column"], out_dir / "kinodynamic.png", s)]
-    rows = []
-    for column, curves in ((s["violation_column"], violations), (s["success_column"], success)):
-        for mode, c in sorted(curves.items()):
-            rows += [{"mode": mode, "metric": column, "interactions": int(x), "mean": float(c.mean[i]),
-                      "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
-                     for i, x in enumerate(c.x)]
+    rows = curve_rows(s["violation_column"], violations) + curve_rows(s["success_column"], success)
     paths.append(save_table(out_dir / "kinodynamic_curves.csv", rows))
     table = summary_table(runs, s["violation_column"], success)
     paths.append(save_table(out_dir / "kinodynamic_table.csv", table))

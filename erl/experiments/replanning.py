@@ -22,9 +22,8 @@ from pathlib import Path
 import hydra
 import torch
 
-from erl.experiments.box_pushing import launch_sweep
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
-from erl.experiments.kinodynamic import find_runs, mode_curves
+from erl.experiments.kinodynamic import curve_rows, mode_curves, sweep_modes
 
 __all__ = ["run", "sweep_command", "continuity", "main"]
 
@@ -128,21 +127,10 @@ def plot(success: dict, success_column: str, path: Path, s: dict) -> Path:
 def run(cfg, out_dir) -> dict:
     """Run (or re-plot) the sweep and measure continuity; writes ``replanning.png``, CSVs, JSON."""
     s = settings(cfg)
-    out_dir = Path(s.get("results_dir") or out_dir).resolve()
-    sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
-    results: dict = {}
-    if not s.get("skip_train", False):
-        results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=sweep_command, name=NAME)
-    modes = [_mode(r) for r in s["replan_every"]]
-    runs = find_runs(sweep_dir, modes)
-    if not runs:
-        raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
+    out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, [_mode(r) for r in s["replan_every"]])
     success = mode_curves(runs, s["success_column"])
     paths = [plot(success, s["success_column"], out_dir / "replanning.png", s)]
-    rows = [{"mode": mode, "metric": s["success_column"], "interactions": int(x), "mean": float(c.mean[i]),
-             "ci95_low": float(c.lo[i]), "ci95_high": float(c.hi[i]), "num_seeds": c.num_seeds}
-            for mode, c in sorted(success.items()) for i, x in enumerate(c.x)]
-    paths.append(save_table(out_dir / "replanning_curves.csv", rows))
+    paths.append(save_table(out_dir / "replanning_curves.csv", curve_rows(s["success_column"], success)))
     table = [{"mode": mode, "seeds": c.num_seeds, "final_interactions": int(c.x[-1]), "final_success": float(c.mean[-1]),
               "final_success_ci95_low": float(c.lo[-1]), "final_success_ci95_high": float(c.hi[-1])}
              for mode, c in sorted(success.items())]
