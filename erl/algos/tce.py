@@ -39,6 +39,7 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.algos.bbrl import normalize
 from erl.collect.execution import boundary_values
+from erl.collect.replanning_env import DecisionMPs, episode_states
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
 from mp.base import unexpand
 
@@ -188,7 +189,7 @@ class TCELoss(EpisodicLoss):
             if kinodynamic != "none":
                 raise ValueError("algo.kinodynamic with replanning is not supported yet; use algo.kinodynamic=none")
         self.replan_every = replan_every
-        self._replanned = {0: mp}
+        self._replanned = None if replan_every is None else DecisionMPs(mp, self.times, replan_every)
         self.append_phase = append_phase
         self.num_points, self.interval = num_points, interval
         self.gamma, self.lmbda = gamma, lmbda
@@ -210,12 +211,6 @@ class TCELoss(EpisodicLoss):
         return self.mp.distribution(mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), self.times.to(self.dtype),
                                     noise_std=self.noise_std, **bv)
 
-    def mp_of(self, decision: int):
-        """Decision ``k``'s MP: ``mp`` re-planned at ``t_k = k · replan_every`` (s of ``times``)."""
-        if decision not in self._replanned:
-            self._replanned[decision] = self.mp.replanned(float(self.times[decision * self.replan_every - 1]))
-        return self._replanned[decision]
-
     def segment_log_prob(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase) -> Tensor:
         """``[N, K]`` segment log-likelihoods of the executed desired positions under ``N(mean, tril)``:
         one trajectory distribution for the batch, or (replanning) one per decision index."""
@@ -229,7 +224,7 @@ class TCELoss(EpisodicLoss):
         init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
         for d in decision.unique().tolist():
             rows = (decision == d).nonzero().squeeze(-1)
-            mp = self.mp_of(d)
+            mp = self._replanned[d]
             bv = boundary_values(mp, init_pos[rows].to(self.dtype), init_vel[rows].to(self.dtype))
             dist = mp.distribution(mean[rows].to(self.dtype), unexpand(tril[rows], 2).to(self.dtype),
                                    self.times[d * R:(d + 1) * R].to(self.dtype), noise_std=self.noise_std, **bv)
@@ -273,8 +268,8 @@ class TCELoss(EpisodicLoss):
             R = self.replan_every
             K = self.times.shape[0] // R
             n = reward.shape[0] // K
-            episode_values = torch.cat([values[:, :R].reshape(n, K * R), values.reshape(n, K, R + 1)[:, -1, -1:]], -1)
-            reward, done_steps, values = reward.reshape(n, K * R), done_steps.reshape(n, K * R), episode_values
+            reward, done_steps = reward.reshape(n, K * R), done_steps.reshape(n, K * R)
+            values = episode_states(values, K)
         n, t = reward.shape
         alive = alive_mask(done_steps)
         values = values * alive
@@ -331,8 +326,7 @@ class TCELoss(EpisodicLoss):
         K = self.times.shape[0] // R
         n = done.shape[0] // K
         alive = alive_mask(done.reshape(n, K * R))  # [N, T+1]
-        states = torch.cat([obs[:, :R].reshape(n, K * R, -1), obs.reshape(n, K, R + 1, -1)[:, -1, -1:]], 1)
-        return states[alive]
+        return episode_states(obs, K)[alive]
 
     def critic_batch(self, tensordict: TensorDictBase) -> TensorDict:
         """The critic's training set: one row per alive step ``s_0 … s_{T−1}`` (keys ``observation``

@@ -49,7 +49,7 @@ from torchrl.envs import EnvBase
 from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec, seeded_reset
 from erl.collect.execution import boundary_values
 
-__all__ = ["ReplanningEnv", "CONDITION_ON", "decisions"]
+__all__ = ["ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decisions", "episode_states"]
 
 CONDITION_ON = ("measured", "desired")
 F64 = torch.float64
@@ -61,6 +61,31 @@ def _decision_seed(seed: int, k: int) -> int:
     if seed < 0 or k == 0:
         return seed
     return (seed * 1_000_003 + k * 7_919) % (2**62)
+
+
+class DecisionMPs:
+    """``mps[k]``: the MP of decision ``k``, ``mp`` re-planned at state time ``k · replan_every``
+    (``times[k · replan_every - 1]`` s; ``mp`` itself for k = 0), built once and kept."""
+
+    def __init__(self, mp, times: torch.Tensor, replan_every: int):
+        self.mp, self.times, self.replan_every = mp, times, replan_every
+        self._mps = {0: mp}
+
+    def __getitem__(self, k: int):
+        if k not in self._mps:
+            self._mps[k] = self.mp.replanned(float(self.times[k * self.replan_every - 1]))
+        return self._mps[k]
+
+
+def episode_states(x: torch.Tensor, num_decisions: int) -> torch.Tensor:
+    """Rows of decisions' states ``[N · K, R + 1, ...]`` (each interval's ``s_{t_k} .. s_{t_{k+1}}``, in
+    episode order) as the episodes' states ``[N, T + 1, ...]``: the first ``R`` of every interval and
+    the last interval's end (an interval's end is the next one's start)."""
+    K = num_decisions
+    R = x.shape[1] - 1
+    per_episode = x.reshape(-1, K, R + 1, *x.shape[2:])
+    n = per_episode.shape[0]
+    return torch.cat([per_episode[:, :, :R].reshape(n, K * R, *x.shape[2:]), per_episode[:, -1, -1:]], 1)
 
 
 class ReplanningEnv(EnvBase):
@@ -101,8 +126,8 @@ class ReplanningEnv(EnvBase):
         self.task, self.mp, self.replan_every, self.condition_on = task, mp, replan_every, condition_on
         self.num_decisions = T // replan_every
         self.reset_seed, self._resets = reset_seed, 0
-        self._mps = {0: mp}
         self._times = task.control_times.to(F64)
+        self._mps = DecisionMPs(mp, self._times, replan_every)
         n, D, R, dev = self.batch_size[0], task.num_dof, replan_every, self.device
         obs_dim = task.observation_spec["observation"].shape[-1]
         f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)
@@ -139,8 +164,6 @@ class ReplanningEnv(EnvBase):
 
     def mp_at(self, k: int):
         """The MP of decision ``k``: ``mp`` re-planned at ``k · replan_every · dt`` (``mp`` for k = 0)."""
-        if k not in self._mps:
-            self._mps[k] = self.mp.replanned(float(self._times[k * self.replan_every - 1]))
         return self._mps[k]
 
     def _set_seed(self, seed: int | None) -> None:
@@ -166,6 +189,7 @@ class ReplanningEnv(EnvBase):
         self._seed, self._k = seed, 0
         self._context = start["context"]
         self._start = (start["init_pos"].to(F64), start["init_vel"].to(F64))
+        self._now = self._render_state()  # the record of the state now, the next interval's first
         n = self.batch_size[0]
         out = self._observation(start["observation"], self.observation_spec["rollout"].zero())
         out.set("done", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
@@ -184,7 +208,7 @@ class ReplanningEnv(EnvBase):
         plan = mp.trajectory(weights, here, **boundary_values(mp, start_pos, start_vel))
         pos_des, vel_des = plan.pos[:, 1:], plan.vel[:, 1:]  # [N, R, D]
         dtype = task.action_spec.dtype
-        obs, reward, done, states = [tensordict.get("observation")], [], [], [self._render_state()]
+        obs, reward, done, states = [tensordict.get("observation")], [], [], [self._now]
         for j in range(R):
             action = torch.cat([pos_des[:, j], vel_des[:, j]], dim=-1).to(dtype)
             step = task.step(TensorDict({"action": action}, batch_size=self.batch_size, device=self.device))["next"]
@@ -199,6 +223,7 @@ class ReplanningEnv(EnvBase):
             "start_pos": start_pos, "start_vel": start_vel, "success": task.success(),
             **{key: torch.stack([x[key] for x in states], 1) for key in states[0]}, **self._render_static(),
         }, batch_size=self.batch_size, device=self.device)
+        self._now = states[-1]
         if self.condition_on == "measured":
             self._start = tuple(x.to(F64) for x in task.joint_state())
         else:
@@ -255,7 +280,7 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     cat = lambda x: x.reshape(n, K * R, *x.shape[3:])
     obs = roll.get("observation")
     done = cat(roll.get("done"))
-    per_state = lambda x: torch.cat([cat(x[:, :, :R]), x[:, -1, -1:]], 1)  # [N, K, R+1, ...] -> [N, T+1, ...]
+    per_state = lambda x: episode_states(flat(x), K)  # [N, K, R+1, ...] -> [N, T+1, ...]
     known = {"reward", "done", "observation", "pos_des", "vel_des", "plan_start_pos", "plan_start_vel",
              "start_pos", "start_vel", "success"}
     extra = {}
