@@ -9,6 +9,7 @@ from typing import Sequence
 
 import mujoco
 import numpy as np
+from mujoco.batch import Batch, SimulationError
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -33,6 +34,8 @@ _BAD_WARNINGS = [int(w) for w in (
     mujoco.mjtWarning.mjWARN_BADCTRL, mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL,
 )]
 _STATE_SPEC = mujoco.mjtState.mjSTATE_PHYSICS
+_INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+_STAGE_NONE, _STAGE_VEL = int(mujoco.mjtStage.mjSTAGE_NONE), int(mujoco.mjtStage.mjSTAGE_VEL)
 
 
 def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
@@ -207,6 +210,7 @@ class BoxPushingEnv(EnvBase):
         threads = min(os.cpu_count() or 1, n) if num_threads is None else min(num_threads, n)
         self.num_threads = threads
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
+        self._batch: Batch | None = None  # the episodes' mujoco.batch.Batch, made on first use
 
         self._goal_pos = np.zeros((n, 3))
         self._goal_quat = np.zeros((n, 4))
@@ -499,66 +503,88 @@ class BoxPushingEnv(EnvBase):
             "tau": np.zeros((n, T, D)), "a": np.zeros((n, T, D)),
             "bad_step": np.full(n, -1, dtype=np.int64),
         }
-        self._parallel(np.arange(n), self._episode_chunk, pos_des=pos_des, vel_des=vel_des, buf=buf)
+        self._track(pos_des, vel_des, buf)
         self._fresh[:] = False
         self._t[:] = T
         return self._episode_output(buf, pos_des, vel_des)
 
-    def _episode_chunk(self, chunk: np.ndarray, pos_des, vel_des, buf) -> None:
-        """Whole episodes of the envs in ``chunk`` (one thread); the Python loop runs per control step,
-        the physics substeps in C with the GIL released."""
-        D = NUM_DOF
-        sl = slice(int(chunk[0]), int(chunk[-1]) + 1)  # chunks are contiguous ranges of envs
-        datas, models = self._datas[sl], self._models[sl]
-        warn = [d.warning.number for d in datas]  # live views of the warning counters
-        alive = np.ones(len(datas), dtype=bool)
-        bias = np.zeros((len(datas), self.model.nv))
-        qpos, qvel, body_pos, body_quat = buf["qpos"][sl], buf["qvel"][sl], buf["body_pos"][sl], buf["body_quat"][sl]
-        tau_b, a_b, pos_des, vel_des = buf["tau"][sl], buf["a"][sl], pos_des[sl], vel_des[sl]
-        neg_pd, pos_pd = -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT
-        neg_tau = -TAU_MAX
-        for t in range(NUM_STEPS + 1):
-            if t < NUM_STEPS:
-                self._on_control_step(t, chunk)
-            for k, d in enumerate(datas):
-                if alive[k]:
-                    mujoco.mj_step1(models[k], d)  # position/velocity stages: fresh kinematics and bias at t
-                    qpos[k, t] = d.qpos
-                    qvel[k, t] = d.qvel
-                    body_pos[k, t] = d.xpos
-                    body_quat[k, t] = d.xquat
-                    bias[k] = d.qfrc_bias
+    def _episode_batch(self) -> Batch:
+        """The :class:`mujoco.batch.Batch` that runs the envs' episodes: one persistent ``MjData`` per
+        env, stepped on :attr:`num_threads` threads in C (made on first use)."""
+        if self._batch is None:
+            b = Batch(self.model, self.num_envs, nthread=self.num_threads, persistent=True)
+            # live (num_envs, ...) views: state fields are the rows, derived ones are refreshed after each call
+            self._batch_views = {k: b.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "xquat", "qfrc_bias")}
+            self._batch = b
+        return self._batch
+
+    def _track(self, pos_des: np.ndarray, vel_des: np.ndarray, buf: dict) -> None:
+        """Whole episodes of every env: the PD law, once per control step for all envs in numpy, and
+        the control step's substeps in C for all envs at once (``mujoco.batch``, the GIL released).
+
+        MuJoCo's batch is bit-identical to a loop of ``mj_step1`` / ``mj_step2`` over one ``MjData``
+        per env (what this replaced; tests/tasks/test_box_pushing.py compares with such a loop): each
+        env's integration state is loaded from its ``MjData``, ``step(..., stage=mjSTAGE_VEL)`` leaves
+        the kinematics and bias forces of the new state (as ``mj_step1``) and continues from them, and
+        the final states go back to the ``MjData`` for the step-level API. Kept in Python, not C,
+        because the feedback law needs the state of every control step.
+        """
+        n, T, D = self.num_envs, NUM_STEPS, NUM_DOF
+        b = self._episode_batch()
+        v = self._batch_views
+        b.reset(stage=_STAGE_NONE)  # clears the warning counters; states written below replace its own
+        # the env's own models, read afresh (the batch's is a copy made once; a reset or a user may
+        # have edited them in place)
+        b.set_models(self.model if self._change is None else self._models)
+        warn0 = np.empty((n, len(_BAD_WARNINGS)), dtype=np.int64)
+        for i, d in enumerate(self._datas):
+            mujoco.mj_getState(self._models[i], d, b.state[i], _INTEGRATION_STATE)
+            warn0[i] = d.warning.number[_BAD_WARNINGS]  # raised while the reset settled
+        b.forward(stage=_STAGE_VEL)
+        qpos, qvel, body_pos, body_quat = buf["qpos"], buf["qvel"], buf["body_pos"], buf["body_quat"]
+        alive, raised, ids = np.ones(n, dtype=bool), np.zeros(n, dtype=bool), None
+        envs = np.arange(n)
+        neg_pd, pos_pd, neg_tau = -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT, -TAU_MAX
+        for t in range(T + 1):
+            rows = slice(None) if ids is None else ids  # a failed env holds its last state (_fail)
+            qpos[rows, t], qvel[rows, t] = v["qpos"][rows], v["qvel"][rows]
+            body_pos[rows, t], body_quat[rows, t] = v["xpos"][rows], v["xquat"][rows]
             if t > 0:
                 # Instability during step t - 1: non-finite or huge state (NaN fails the comparisons),
                 # or MuJoCo's warnings (their counters only grow, so checking them at the end suffices).
-                bad = ~((np.abs(qpos[:, t]).max(axis=1) < 1e8) & (np.abs(qvel[:, t]).max(axis=1) < 1e8))
-                if t == NUM_STEPS:
-                    bad |= np.array([w[_BAD_WARNINGS].any() for w in warn])
+                bad = ~((np.abs(qpos[:, t]).max(axis=1) < 1e8) & (np.abs(qvel[:, t]).max(axis=1) < 1e8)) | raised
+                if t == T:
+                    bad |= ((b.warning[:, _BAD_WARNINGS, 1] + warn0) > 0).any(axis=1)
                 bad &= alive
                 if bad.any():
                     for k in np.flatnonzero(bad):
-                        self._fail(datas[k], sl.start + int(k), t - 1, buf)
+                        self._fail(self._datas[k], int(k), t - 1, buf)
                     alive &= ~bad
-            if t == NUM_STEPS:
+                    ids = np.flatnonzero(alive)
+            if t == T or (ids is not None and ids.size == 0):
                 break
+            if self._change is not None and np.any(self._change.step == t):
+                self._on_control_step(t, envs)
+                b.set_models(self._models)  # the batch reads the edited models again
             # PD torque, once per control step, held for the substeps (as fancy_gym).
             a = KP * (pos_des[:, t] - qpos[:, t, :D]) + KD * (vel_des[:, t] - qvel[:, t, :D])
             np.minimum(np.maximum(a, neg_pd, out=a), pos_pd, out=a)
-            tau = a + bias[:, :D]
+            tau = a + v["qfrc_bias"][:, :D]
             np.minimum(np.maximum(tau, neg_tau, out=tau), TAU_MAX, out=tau)
             if not alive.all():
                 a[~alive] = 0.0  # finished (unstable) envs apply nothing
                 tau[~alive] = 0.0
-            a_b[:, t] = a
-            tau_b[:, t] = tau
-            for k, d in enumerate(datas):
-                if alive[k]:
-                    d.ctrl[:] = tau[k]
-                    mujoco.mj_step2(models[k], d)
-                    mujoco.mj_step(models[k], d, nstep=NUM_SUBSTEPS - 1)
-        for k, d in enumerate(datas):
-            if alive[k]:
-                mujoco.mj_forward(models[k], d)  # up-to-date kinematics for the step-level API
+            buf["a"][:, t], buf["tau"][:, t] = a, tau
+            v["ctrl"][:] = tau
+            try:
+                b.step(ids, nstep=NUM_SUBSTEPS, stage=_STAGE_VEL)
+            except SimulationError as err:  # MuJoCo raised in these envs; they kept their state at t
+                raised[err.ids] = True
+        for i in np.flatnonzero(alive):
+            d, m = self._datas[i], self._models[i]
+            mujoco.mj_setState(m, d, b.state[i], _INTEGRATION_STATE)
+            d.warning.number[:] += b.warning[i, :, 1]
+            mujoco.mj_forward(m, d)  # up-to-date kinematics for the step-level API
 
     def _on_control_step(self, t: int, envs: np.ndarray) -> None:
         """Called at the start of control step ``t`` of ``envs`` (one thread's), before their torques
@@ -760,4 +786,5 @@ class BoxPushingEnv(EnvBase):
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None
+        self._batch = None
         return super().close(*args, **kwargs)

@@ -454,3 +454,79 @@ def test_bad_episode_and_step_inputs(env4):
     env4.run_episodes(pos, vel)
     with pytest.raises(RuntimeError, match="call reset"):
         env4.run_episodes(pos, vel)
+
+
+# ----------------------------------------------------------------------------------- batched physics
+
+
+def _reference_episodes(env, pos_des, vel_des, states, models, change=None):
+    """The episodes of ``env`` by a plain loop of ``mj_step1`` / ``mj_step2`` over one ``MjData`` per env
+    (the PD law of docs/interfaces.md written out per env), from the integration ``states`` of the reset."""
+    from tasks.box_pushing.model import KD, KP, NUM_SUBSTEPS, PD_TORQUE_LIMIT, TAU_MAX
+
+    n, T = pos_des.shape[:2]
+    qpos, qvel, tau = np.zeros((n, T + 1, 7)), np.zeros((n, T + 1, 7)), np.zeros((n, T, 7))
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    for i in range(n):
+        m = models[i]
+        d = mujoco.MjData(m)
+        mujoco.mj_setState(m, d, states[i], spec)
+        for t in range(T + 1):
+            if change is not None and t == change.step[i]:
+                geoms = [m.geom("table").id, m.geom("box_base").id]
+                m.geom_friction[geoms, 0] *= change.value[i]
+            mujoco.mj_step1(m, d)
+            qpos[i, t], qvel[i, t] = d.qpos[:7], d.qvel[:7]
+            if t == T:
+                break
+            a = np.clip(KP * (pos_des[i, t] - d.qpos[:7]) + KD * (vel_des[i, t] - d.qvel[:7]), -PD_TORQUE_LIMIT,
+                        PD_TORQUE_LIMIT)
+            tau[i, t] = np.clip(a + d.qfrc_bias[:7], -TAU_MAX, TAU_MAX)
+            d.ctrl[:] = tau[i, t]
+            mujoco.mj_step2(m, d)
+            mujoco.mj_step(m, d, nstep=NUM_SUBSTEPS - 1)
+    return qpos, qvel, tau
+
+
+@pytest.mark.parametrize("change, threads", [("none", 1), ("none", 2), ("friction", 2)])
+def test_batched_episodes_equal_a_loop_over_one_mjdata_per_env(change, threads):
+    """run_episodes steps all envs in MuJoCo's batch (mujoco.batch.Batch): bit for bit what a per-env
+    mj_step1/mj_step2 loop gives, on any thread count, with a physics change mid-episode too."""
+    import copy
+
+    env = BoxPushingEnv(batch_size=[4], random_start=True, seed=2, num_threads=threads, change=change)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(2):  # the second episode reuses the batch
+        td = env.reset()
+        states = []
+        for i, d in enumerate(env._datas):
+            s = np.empty(mujoco.mj_stateSize(env.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+            mujoco.mj_getState(env._models[i], d, s, mujoco.mjtState.mjSTATE_INTEGRATION)
+            states.append(s)
+        models = [copy.deepcopy(m) for m in env._models]  # the change edits the env's own copies
+        pos = (td["init_pos"].double()[:, None] + 0.03 * torch.randn(4, 100, 7, generator=g, dtype=torch.float64)
+               .cumsum(1))
+        vel = torch.randn(4, 100, 7, generator=g, dtype=torch.float64)
+        out = env.run_episodes(pos, vel)
+        qpos, qvel, tau = _reference_episodes(env, pos.numpy(), vel.numpy(), states, models, env._change)
+        assert not out["unstable"].any()
+        assert torch.equal(out["pos"], torch.as_tensor(qpos, dtype=torch.float32))
+        assert torch.equal(out["vel"], torch.as_tensor(qvel, dtype=torch.float32))
+        assert torch.equal(out["action"], torch.as_tensor(tau, dtype=torch.float32))
+        # the envs' MjData hold the final states (for the step-level API and rendering)
+        np.testing.assert_array_equal(np.stack([d.qpos[:7] for d in env._datas]), qpos[:, -1])
+    env.close()
+
+
+def test_batched_episodes_follow_edits_of_the_model(tmp_path, monkeypatch):
+    """The batch runs on the env's model as it is at each run_episodes (not a copy made once)."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to MUJOCO_LOG.TXT in the cwd
+    env = BoxPushingEnv(batch_size=[2], seed=0, num_threads=1)
+    first = env.run_episodes(*hold(env.reset()))
+    env.model.opt.timestep = 0.5
+    assert env.run_episodes(*(p + 0.5 for p in hold(env.reset())))["unstable"].all()
+    env.model.opt.timestep = 0.002
+    again = env.run_episodes(*hold(env.reset()))
+    assert not again["unstable"].any()
+    env.close()
+    assert first["pos"].shape == again["pos"].shape
