@@ -66,10 +66,26 @@ def unexpand(x: Tensor, event_dims: int) -> Tensor:
     """``x`` with every batch dim of stride 0 (an ``expand``ed dim, all entries one value)
     narrowed to size 1: a view holding each distinct value once, which broadcasts back to
     ``x``'s shape. Gradients stay exact: ``expand``'s backward sums over the dim."""
+    out = x
     for dim in range(x.dim() - event_dims):
         if x.shape[dim] > 1 and x.stride(dim) == 0:
-            x = x.narrow(dim, 0, 1)
-    return x
+            out = out.narrow(dim, 0, 1)
+    if out is x:
+        return x
+    base = x._base
+    if (x.requires_grad and base is not None and out.data_ptr() == base.data_ptr()
+            and _layout(out) == _layout(base)):
+        # x is its base broadcast (``base.expand(...)``): the base itself, reshaped, is the same values
+        # with a direct gradient path; narrowing x would make its backward fill a tensor of x's full
+        # size with zeros and sum it again (1.3 ms a step for 152 copies of a 63 x 63 factor)
+        return base.view(out.shape)
+    return out
+
+
+def _layout(x: Tensor) -> list[tuple[int, int]]:
+    """Sizes and strides of ``x``'s dims of size > 1: equal for two tensors that are one memory
+    reshaped by size-1 dims."""
+    return [(n, s) for n, s in zip(x.shape, x.stride()) if n != 1]
 
 
 FLOAT_DTYPES = (torch.float32, torch.float64)

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from erl.algos.clip import surrogate
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.algos.projections import make_projection
+from mp.base import unexpand
 
 __all__ = ["TrustRegion", "TRUST_REGIONS"]
 
@@ -69,7 +70,7 @@ class TrustRegion(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Projected ``(mean [N, P], tril [N, P, P])``; ``shared_cov`` projects one covariance for the batch."""
         if shared_cov:  # context-free covariance: all rows equal, project it once
-            tril, old_tril = tril[:1], old_tril[:1]
+            tril, old_tril = _one_row(tril), _one_row(old_tril)
         return self.projection(mean, tril, old_mean, old_tril, step=step)
 
     def project_policy(
@@ -94,3 +95,11 @@ class TrustRegion(nn.Module):
     def stats(self, mean, tril, old_mean, old_tril, mean_p=None, tril_p=None) -> dict[str, Tensor]:
         """The projection's diagnostics (``kl``, ``kl_mean``, ``kl_cov``, ``entropy``, ...)."""
         return self.projection.stats(mean, tril, old_mean, old_tril, mean_p, tril_p)
+
+
+def _one_row(tril: Tensor) -> Tensor:
+    """The first of a batch of equal factors, ``[1, P, P]``: the factor itself where the batch is an
+    ``expand``ed view of it (``tril[:1]`` would make the backward fill a zero tensor of the whole batch)."""
+    one = unexpand(tril, 2)
+    return one if one.shape[:-2].numel() == 1 else tril[:1]
+

@@ -142,3 +142,25 @@ def test_contextual_covariance_keeps_the_per_episode_path():
     torch.testing.assert_close(shared.covariance_matrix[3],
                                mp.distribution(mean, tril[:1].contiguous().expand(N, -1, -1).clone(), times,
                                                **vals).marginal(index).covariance_matrix[3])
+
+
+@pytest.mark.parametrize("algo", ["tce", "bbrl"])
+@pytest.mark.parametrize("kind", ["bmp", "prodmp"])
+def test_shared_path_never_builds_a_batch_of_factors(algo, kind):
+    """Neither the forward nor the backward of a shared-covariance loss makes a tensor of the
+    episodes' factors ``[N, P, P]`` (narrowing an expanded factor would make its backward fill one
+    with zeros and sum it again)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    mp, policy, _, critic, batch, times = _setup(kind, algo)
+    P = mp.num_params
+    loss_fn = _make_loss(algo, policy, critic, mp, times, shared_cov=True)
+    batch["weight_scale_tril"] = batch["weight_scale_tril"][:1].expand(N, -1, -1)
+    batch = loss_fn.prepare(batch, torch.Generator().manual_seed(3))
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        loss_total(loss_fn(batch)).backward()
+    made = {e.name for e in prof.events() if e.name in ("aten::zeros", "aten::zero_", "aten::fill_", "aten::empty",
+                                                        "aten::empty_strided", "aten::add_", "aten::sum")
+            and any(list(s) == [N, P, P] for s in (e.input_shapes or []))}
+    assert not made, f"ops on [{N}, {P}, {P}] tensors: {sorted(made)}"
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())

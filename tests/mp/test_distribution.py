@@ -297,3 +297,37 @@ def test_marginals_in_threaded_blocks_match_hand_built_mvn_and_its_gradient(name
             )
     finally:
         torch.set_num_threads(threads)
+
+
+def test_unexpand_keeps_values_and_gradients_and_skips_the_broadcast():
+    """``unexpand`` of ``base.expand(...)`` is the base itself (one memory, a direct gradient path),
+    with the values and gradients of narrowing the expanded view; a view it cannot trace back
+    (a stride-0 tensor of its own) is narrowed."""
+    from mp.base import unexpand
+
+    base = torch.randn(1, 4, 4, dtype=torch.float64, requires_grad=True)
+    x = base.expand(7, 4, 4)
+    out = unexpand(x, 2)
+    assert out.shape == (1, 4, 4) and torch.equal(out, x[:1])
+    assert "Slice" not in type(out.grad_fn).__name__
+    w = torch.randn(1, 4, 4, dtype=torch.float64)
+    (out * w).sum().backward()
+    grad = base.grad.clone()
+    base.grad = None
+    (x.narrow(0, 0, 1) * w).sum().backward()
+    assert torch.equal(grad, base.grad)
+    # a [4, 4] base expanded to [3, 5, 4, 4], and a non-contiguous base
+    b2 = torch.randn(4, 4, requires_grad=True)
+    assert unexpand(b2.expand(3, 5, 4, 4), 2).shape == (1, 1, 4, 4)
+    b3 = torch.randn(4, 4, requires_grad=True).t()
+    u3 = unexpand(b3.expand(6, 4, 4), 2)
+    assert torch.equal(u3[0], b3) and u3.shape == (1, 4, 4)
+    # no stride-0 dim: the tensor itself; a leaf with stride 0 and no base: narrowed
+    y = torch.randn(3, 4, 4)
+    assert unexpand(y, 2) is y
+    leaf = torch.randn(4, 4).expand(5, 4, 4).detach().requires_grad_()
+    assert unexpand(leaf, 2).shape == (1, 4, 4)
+    # a part of a base broadcast (its first column only) is not the base: narrowed, values kept
+    part = torch.randn(4, 4, requires_grad=True)[:, :1]
+    u4 = unexpand(part.expand(2, 4, 1).unsqueeze(0).expand(3, 2, 4, 1), 2)
+    assert u4.shape == (1, 1, 4, 1) and torch.equal(u4[0, 0], part)
