@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
@@ -211,6 +210,9 @@ class BoxPushingEnv(EnvBase):
         self.num_threads = threads
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self._batch: Batch | None = None  # the episodes' mujoco.batch.Batch, made on first use
+        #: envs whose state is in the batch, not in their MjData: those mid-episode through step()
+        self._in_batch = np.zeros(n, dtype=bool)
+        self._warn0 = np.zeros((n, len(_BAD_WARNINGS)), dtype=np.int64)  # warnings before an env entered it
 
         self._goal_pos = np.zeros((n, 3))
         self._goal_quat = np.zeros((n, 4))
@@ -364,6 +366,7 @@ class BoxPushingEnv(EnvBase):
         self._t[envs] = 0
         self._unstable[envs] = False
         self._fresh[envs] = True
+        self._in_batch[envs] = False  # the MjData hold the reset state (the batch's rows are stale)
 
     def _start_posture(self, starts: np.ndarray) -> np.ndarray:
         """IK start postures for box poses ``starts`` [k, 3]; resamples poses whose IK fails."""
@@ -453,12 +456,6 @@ class BoxPushingEnv(EnvBase):
         for f in [self._pool.submit(fn, c, **kwargs) for c in chunks]:
             f.result()
 
-    def _is_bad(self, d: mujoco.MjData) -> bool:
-        s = float(np.sum(d.qpos)) + float(np.sum(d.qvel))
-        if not math.isfinite(s) or abs(s) > 1e8:
-            return True
-        return bool(np.any(d.warning.number[_BAD_WARNINGS]))
-
     # ------------------------------------------------------------------ episodic hot path
     def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
@@ -514,7 +511,8 @@ class BoxPushingEnv(EnvBase):
         if self._batch is None:
             b = Batch(self.model, self.num_envs, nthread=self.num_threads, persistent=True)
             # live (num_envs, ...) views: state fields are the rows, derived ones are refreshed after each call
-            self._batch_views = {k: b.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "xquat", "qfrc_bias")}
+            self._batch_views = {k: b.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "xquat", "xmat", "site_xpos",
+                                                        "qfrc_bias")}
             self._batch = b
         return self._batch
 
@@ -683,22 +681,30 @@ class BoxPushingEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ step-level API
+    def _gather(self, field: str) -> np.ndarray:
+        """``[N, ...]``: an ``MjData`` field of every env now, from the batch for the envs that are
+        mid-episode there (:meth:`_step`), from their ``MjData`` for the others."""
+        if not self._in_batch.any():
+            return np.stack([getattr(d, field) for d in self._datas])
+        out = self._batch_views[field].copy()
+        for i in np.flatnonzero(~self._in_batch):
+            out[i] = getattr(self._datas[i], field)
+        return out
+
     def joint_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The measured joint positions and velocities now, ``[N, 7]`` each (rad, rad/s), in the
         physics' float64: where a re-planned MP starts (erl.collect.replanning_env)."""
-        q = np.stack([d.qpos[:NUM_DOF] for d in self._datas])
-        v = np.stack([d.qvel[:NUM_DOF] for d in self._datas])
-        return torch.as_tensor(q, device=self.device), torch.as_tensor(v, device=self.device)
+        q, v = self._gather("qpos")[:, :NUM_DOF], self._gather("qvel")[:, :NUM_DOF]
+        return torch.as_tensor(q.copy(), device=self.device), torch.as_tensor(v.copy(), device=self.device)
 
     def render_state(self) -> dict[str, torch.Tensor]:
         """The current state's keys of :attr:`render_spec` and the bodies' poses, ``[N, ...]`` each, as
         :meth:`run_episodes` returns them per state: for episodes run through ``step`` (replanning)."""
         bq, f = self._idx.box_qpos, self._tensor
-        box = np.stack([d.qpos[bq:bq + 7] for d in self._datas])
-        return {"body_pos": f(np.stack([d.xpos for d in self._datas])),
-                "body_quat": f(np.stack([d.xquat for d in self._datas])),
+        box = self._gather("qpos")[:, bq:bq + 7]
+        return {"body_pos": f(self._gather("xpos")), "body_quat": f(self._gather("xquat")),
                 "box_pos": f(box[:, :3]), "box_quat": f(box[:, 3:]),
-                "rod_tip_pos": f(np.stack([d.site_xpos[self._idx.rod_tip_site] for d in self._datas]))}
+                "rod_tip_pos": f(self._gather("site_xpos")[:, self._idx.rod_tip_site])}
 
     def render_static(self) -> dict[str, torch.Tensor]:
         """The episode's fixed keys of :attr:`render_spec` (the goal pose), ``[N, ...]`` each."""
@@ -708,7 +714,7 @@ class BoxPushingEnv(EnvBase):
         """``[N]`` bool: the success test of an episode's last step on the state now (box within 0.05 m
         and 0.5 rad of the goal pose) and no instability so far."""
         bq = self._idx.box_qpos
-        box = np.stack([d.qpos[bq:bq + 7] for d in self._datas])
+        box = self._gather("qpos")[:, bq:bq + 7]
         ok = R.is_success(box[:, :3], box[:, 3:], self._goal_pos, self._goal_quat) & ~self._unstable
         return torch.as_tensor(ok, device=self.device)
 
@@ -723,11 +729,12 @@ class BoxPushingEnv(EnvBase):
         }
         envs = np.flatnonzero(active)
         if envs.size:
-            self._parallel(envs, self._step_chunk, action=action, out=out)
+            self._step_batch(envs, action, out)
         for i in np.flatnonzero(~active):
             out["obs"][i] = self._observe(self._datas[i], i)
         self._fresh[envs] = False
         self._t[envs] += 1
+        self._leave_batch(envs[self._t[envs] >= NUM_STEPS])  # finished: the MjData hold the last state
         obs = out["obs"]
         is_last = self._t >= NUM_STEPS
         reward = R.compute_reward(
@@ -755,32 +762,77 @@ class BoxPushingEnv(EnvBase):
             batch_size=self.batch_size, device=self.device,
         )
 
-    def _step_chunk(self, chunk: np.ndarray, action: np.ndarray, out: dict) -> None:
-        for i in chunk:
+    def _enter_batch(self, envs: np.ndarray) -> None:
+        """Load the states of ``envs`` (in their ``MjData``) into the batch, for :meth:`_step`."""
+        b = self._episode_batch()
+        b.reset(envs, stage=_STAGE_NONE)  # clears their warning counters
+        b.set_models(self.model if self._change is None else self._models)
+        for i in envs:
+            d = self._datas[i]
+            mujoco.mj_getState(self._models[i], d, b.state[i], _INTEGRATION_STATE)
+            self._warn0[i] = d.warning.number[_BAD_WARNINGS]
+        b.forward(envs, stage=_STAGE_VEL)
+        self._in_batch[envs] = True
+
+    def _leave_batch(self, envs: np.ndarray) -> None:
+        """Copy the batch's states of ``envs`` back into their ``MjData`` (kinematics up to date)."""
+        b = self._batch
+        for i in envs[self._in_batch[envs]]:
             d, m = self._datas[i], self._models[i]
-            self._on_control_step(int(self._t[i]), chunk[chunk == i])
-            mujoco.mj_step1(m, d)
-            if self.action_mode == "pd":
-                a = np.clip(KP * (action[i, :NUM_DOF] - d.qpos[:NUM_DOF])
-                            + KD * (action[i, NUM_DOF:] - d.qvel[:NUM_DOF]), -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT)
-                tau = np.clip(a + d.qfrc_bias[:NUM_DOF], -TAU_MAX, TAU_MAX)
-                out["a"][i] = a
-            else:
-                tau = np.clip(action[i], -TAU_MAX, TAU_MAX) if self.clip_torque else action[i]
-                # Effort is charged on the torque beyond gravity/Coriolis compensation, which is
-                # the PD part a in "pd" mode (and fancy_gym's step-level action).
-                out["a"][i] = tau - d.qfrc_bias[:NUM_DOF]
-            saved_qpos, saved_qvel = d.qpos.copy(), d.qvel.copy()
-            d.ctrl[:] = tau
-            mujoco.mj_step2(m, d)
-            mujoco.mj_step(m, d, nstep=NUM_SUBSTEPS - 1)
-            if self._is_bad(d):
-                out["bad"][i] = True
-                self._restore(d, i, saved_qpos, saved_qvel)
-            else:
-                mujoco.mj_forward(m, d)
-            out["obs"][i] = self._observe(d, i)
-            out["rodz"][i] = d.xmat[self._idx.rod_body, 8]
+            mujoco.mj_setState(m, d, b.state[i], _INTEGRATION_STATE)
+            d.warning.number[:] += b.warning[i, :, 1]
+            mujoco.mj_forward(m, d)
+        self._in_batch[envs] = False
+
+    def _step_batch(self, envs: np.ndarray, action: np.ndarray, out: dict) -> None:
+        """One control step of ``envs`` (all active): the torques of all of them at once in numpy,
+        the substeps in the batch. An env's state stays in the batch until its episode ends
+        (:meth:`_leave_batch`), fails, or it is reset; the readers take it from there (:meth:`_gather`)."""
+        D = NUM_DOF
+        enter = envs[~self._in_batch[envs]]
+        if enter.size:
+            self._enter_batch(enter)
+        b, v = self._batch, self._batch_views
+        if self._change is not None:
+            t = self._t[envs]
+            hit = self._change.step[envs] == t
+            for tt in np.unique(t[hit]):
+                self._on_control_step(int(tt), envs[hit & (t == tt)])
+            if hit.any():
+                b.set_models(self._models)  # the batch reads the edited models again
+        qpos, qvel, bias = v["qpos"][envs], v["qvel"][envs], v["qfrc_bias"][envs, :D]
+        if self.action_mode == "pd":
+            a = np.clip(KP * (action[envs, :D] - qpos[:, :D]) + KD * (action[envs, D:] - qvel[:, :D]),
+                        -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT)
+            tau = np.clip(a + bias, -TAU_MAX, TAU_MAX)
+        else:
+            tau = np.clip(action[envs], -TAU_MAX, TAU_MAX) if self.clip_torque else action[envs].copy()
+            # Effort is charged on the torque beyond gravity/Coriolis compensation, which is
+            # the PD part a in "pd" mode (and fancy_gym's step-level action).
+            a = tau - bias
+        out["a"][envs] = a
+        v["ctrl"][envs] = tau
+        raised = np.zeros(envs.size, dtype=bool)
+        try:
+            b.step(envs, nstep=NUM_SUBSTEPS, stage=_STAGE_VEL)
+        except SimulationError as err:  # MuJoCo raised in these envs; they kept their state
+            raised = np.isin(envs, err.ids)
+        new_q, new_v = v["qpos"][envs], v["qvel"][envs]
+        s = new_q.sum(axis=1) + new_v.sum(axis=1)
+        bad = raised | ~np.isfinite(s) | (np.abs(s) > 1e8)
+        bad |= ((b.warning[envs][:, _BAD_WARNINGS, 1] + self._warn0[envs]) > 0).any(axis=1)
+        bq = self._idx.box_qpos
+        out["obs"][envs] = np.concatenate([
+            new_q[:, :D], new_v[:, :D], new_q[:, bq:bq + 7], self._goal_pos[envs], self._goal_quat[envs],
+            v["site_xpos"][envs, self._idx.rod_tip_site]], axis=1)
+        out["rodz"][envs] = v["xmat"][envs, self._idx.rod_body, 8]
+        for k in np.flatnonzero(bad):  # back to the state before the step, held (unstable)
+            i = int(envs[k])
+            out["bad"][i] = True
+            self._in_batch[i] = False
+            self._restore(self._datas[i], i, qpos[k], qvel[k])
+            out["obs"][i] = self._observe(self._datas[i], i)
+            out["rodz"][i] = self._datas[i].xmat[self._idx.rod_body, 8]
 
     def close(self, *args, **kwargs):
         if self._pool is not None:

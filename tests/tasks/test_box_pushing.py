@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from tasks import BoxPushingEnv
@@ -530,3 +531,63 @@ def test_batched_episodes_follow_edits_of_the_model(tmp_path, monkeypatch):
     assert not again["unstable"].any()
     env.close()
     assert first["pos"].shape == again["pos"].shape
+
+
+def test_step_api_equals_a_loop_over_one_mjdata_per_env_with_partial_resets():
+    """step() runs the active envs' substeps in the batch too: bit for bit the per-env loop, for an
+    env that runs through and for one reset mid-way (its state enters the batch again), and the
+    readers (joint_state, success) and the MjData after the episode see the same states."""
+    import copy
+
+    env = BoxPushingEnv(batch_size=[3], seed=0, num_threads=2, change="friction")
+    td = env.reset()
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def states():
+        out = []
+        for i, d in enumerate(env._datas):
+            s = np.empty(mujoco.mj_stateSize(env.model, spec))
+            mujoco.mj_getState(env._models[i], d, s, spec)
+            out.append(s)
+        return out
+
+    start, models, change = states(), [copy.deepcopy(m) for m in env._models], copy.deepcopy(env._change)
+    g = torch.Generator().manual_seed(4)
+    pos = td["init_pos"].double()[:, None] + 0.03 * torch.randn(3, 100, 7, generator=g, dtype=torch.float64).cumsum(1)
+    vel = torch.randn(3, 100, 7, generator=g, dtype=torch.float64)
+    t_env = np.zeros(3, dtype=int)
+    seen = [[] for _ in range(3)]
+    for k in range(130):
+        if k == 40:  # env 1 starts a new episode from its own reset state
+            reset = env.reset(TensorDict({"_reset": torch.tensor([[False], [True], [False]])}, batch_size=[3]))
+            start1, models1, change1 = states()[1], copy.deepcopy(env._models[1]), copy.deepcopy(env._change)
+            pos1 = reset["init_pos"][1].double() + 0.03 * torch.randn(100, 7, generator=g, dtype=torch.float64).cumsum(0)
+            pos[1], t_env[1] = pos1, 0
+            seen[1] = []
+            td = reset
+        idx = np.minimum(t_env, 99)
+        td["action"] = torch.cat([pos[torch.arange(3), idx], vel[torch.arange(3), idx]], -1).float()
+        td = env.step(td)["next"]
+        q, _ = env.joint_state()
+        for i in range(3):
+            if t_env[i] < 100:
+                seen[i].append(q[i].numpy().copy())
+                np.testing.assert_array_equal(td["observation"][i, :7].numpy(), q[i].float().numpy())
+        t_env += 1
+    # the actions the envs received (float32, as sent) drive the reference
+    act_pos, act_vel = pos.float().double().numpy(), vel.float().double().numpy()
+    ref_q, _, _ = _reference_episodes(env, act_pos[[0, 2]], act_vel[[0, 2]], [start[0], start[2]],
+                                      [models[0], models[2]], _Rows(change, [0, 2]))
+    np.testing.assert_array_equal(np.stack(seen[0]), ref_q[0, 1:])
+    np.testing.assert_array_equal(np.stack(seen[2]), ref_q[1, 1:])
+    np.testing.assert_array_equal(env._datas[0].qpos[:7], ref_q[0, -1])  # left the batch at the end
+    ref1, _, _ = _reference_episodes(env, act_pos[[1]], act_vel[[1]], [start1], [models1], _Rows(change1, [1]))
+    np.testing.assert_array_equal(np.stack(seen[1][:90]), ref1[0, 1:91])
+    env.close()
+
+
+class _Rows:
+    """The change steps and factors of some envs (for _reference_episodes)."""
+
+    def __init__(self, change, rows):
+        self.step, self.value = change.step[rows], change.value[rows]
