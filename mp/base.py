@@ -276,32 +276,41 @@ class MovementPrimitive(ABC):
         Returns:
             :class:`Trajectory` with ``pos``, ``vel``, ``acc`` of shape ``[*B, T, D]``.
         """
+        return Trajectory(*self._evaluate(params, times, values, ("pos", "vel", "acc")))
+
+    def velocity(self, params: Tensor, times: Tensor, **values: Tensor | None) -> Tensor:
+        """Only the velocity ``ẏ(t) = Φ̇(t)ᵀ w + ḋ(t)``, ``[*B, T, D]``: what ``trajectory(...).vel``
+        gives, without the position and acceleration products (a third of the work)."""
+        return self._evaluate(params, times, values, ("vel",))[0]
+
+    def _evaluate(self, params: Tensor, times: Tensor, values: dict, which: tuple[str, ...]) -> list[Tensor]:
+        """The derivatives ``which`` (of ``pos``, ``vel``, ``acc``) of the trajectories of ``params``."""
         check_float_tensor("params", params)
         self._check_last_dim("params", params, self.num_params)
         check_finite("params", params)
         bv = self.boundary_values(**values)
         check_float_tensor("times", times)
         check_same_dtype(params=params, times=times, **dict(bv.items()))
-        psi, dpsi, ddpsi = self.basis(times)
-        off, doff, ddoff = self.offset(times, bv)
+        bases = dict(zip(("pos", "vel", "acc"), self.basis(times)))
+        offsets = dict(zip(("pos", "vel", "acc"), self.offset(times, bv)))
         w = self.split_params(params)  # [*B, D, W]
-        try:
-            pos = torch.einsum("...tk,...dk->...td", psi, w) + off
-            vel = torch.einsum("...tk,...dk->...td", dpsi, w) + doff
-            acc = torch.einsum("...tk,...dk->...td", ddpsi, w) + ddoff
-        except RuntimeError as err:
-            raise ValueError(
-                f"batch shapes do not broadcast: params {tuple(params.shape)}, times {tuple(times.shape)}, "
-                + ", ".join(f"{k} {tuple(v.shape)}" for k, v in bv.items())
-            ) from err
-        for name, value in (("pos", pos), ("vel", vel), ("acc", acc)):
+        out = []
+        for name in which:
+            try:
+                value = torch.einsum("...tk,...dk->...td", bases[name], w) + offsets[name]
+            except RuntimeError as err:
+                raise ValueError(
+                    f"batch shapes do not broadcast: params {tuple(params.shape)}, times {tuple(times.shape)}, "
+                    + ", ".join(f"{k} {tuple(v.shape)}" for k, v in bv.items())
+                ) from err
             if not torch.isfinite(value.detach().sum()) and not torch.isfinite(value).all():
                 raise ValueError(
                     f"the trajectory's {name} overflows {value.dtype} (|params| up to "
                     f"{params.abs().max().item():.3g}); use smaller weights"
                     + (" or float64" if value.dtype == torch.float32 else "")
                 )
-        return Trajectory(pos, vel, acc)
+            out.append(value)
+        return out
 
     def distribution(
         self,

@@ -95,7 +95,7 @@ def velocity_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor,
     ``times_per_second`` points per second over the whole episode (10× box pushing's control rate)."""
     num = max(2, int(mp.duration * times_per_second) + 1)
     times = torch.linspace(mp.t0, mp.t0 + mp.duration, num, dtype=weights.dtype, device=weights.device)
-    vel = mp.trajectory(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights))).vel
+    vel = mp.velocity(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights)))
     return (vel.abs() > max_vel.to(weights)).flatten(1).any(-1)
 
 

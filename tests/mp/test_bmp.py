@@ -59,6 +59,9 @@ def test_time_derivatives_scale_with_duration():
     np.testing.assert_allclose(traj.pos[0, :, 0].numpy(), s(u), atol=1e-12)
     np.testing.assert_allclose(traj.vel[0, :, 0].numpy(), s.derivative(1)(u) / T, atol=1e-11)
     np.testing.assert_allclose(traj.acc[0, :, 0].numpy(), s.derivative(2)(u) / T**2, atol=1e-10)
+    # velocity() alone: the same derivative
+    vel = bmp.velocity(torch.tensor(c).unsqueeze(0), torch.tensor(t0 + T * u))
+    np.testing.assert_allclose(vel[0, :, 0].numpy(), s.derivative(1)(u) / T, atol=1e-11)
 
 
 def test_weights_scale_scales_the_residual_control_points():

@@ -74,7 +74,9 @@ def test_matches_integrated_dmp(alpha, alpha_phase, num_basis, outside, relative
                              alpha=alpha, alpha_phase=alpha_phase, tau=tau, t0=t0, outside=outside)
         traj = mp.trajectory(torch.tensor(theta.reshape(-1)), torch.tensor(times),
                              init_pos=torch.tensor(y0), init_vel=torch.tensor(v0))
-        for ours, theirs in zip((traj.pos, traj.vel, traj.acc), ref):
+        vel = mp.velocity(torch.tensor(theta.reshape(-1)), torch.tensor(times), init_pos=torch.tensor(y0),
+                          init_vel=torch.tensor(v0))  # the velocity alone
+        for ours, theirs in zip((traj.pos, traj.vel, traj.acc, vel), ref + (ref[1],)):
             scale = np.abs(theirs).max()
             np.testing.assert_allclose(ours.numpy(), theirs, rtol=0, atol=1e-5 * scale)  # observed ~5e-7
 
