@@ -222,11 +222,15 @@ class TCELoss(EpisodicLoss):
         out = torch.empty(decision.shape[0], index.shape[0], dtype=self.dtype, device=mean.device)
         R, pos_des = self.replan_every, tensordict.get(k.pos_des)
         init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
+        # a shared factor stays one matrix for every decision's rows (indexing the expanded view would
+        # copy it into each row, and each row's marginals would then be factored on their own)
+        shared = unexpand(tril, 2)
+        shared = shared if shared.shape[:-2].numel() == 1 else None
         for d in decision.unique().tolist():
             rows = (decision == d).nonzero().squeeze(-1)
             mp = self._replanned[d]
             bv = boundary_values(mp, init_pos[rows].to(self.dtype), init_vel[rows].to(self.dtype))
-            dist = mp.distribution(mean[rows].to(self.dtype), unexpand(tril[rows], 2).to(self.dtype),
+            dist = mp.distribution(mean[rows].to(self.dtype), (tril[rows] if shared is None else shared).to(self.dtype),
                                    self.times[d * R:(d + 1) * R].to(self.dtype), noise_std=self.noise_std, **bv)
             out[rows] = segment_log_prob(dist, pos_des[rows], index)
         return out

@@ -213,3 +213,54 @@ def test_replanned_episodes_are_logged_with_their_replanning_points(tmp_path):
             np.testing.assert_allclose(times, [0.5, 1.0, 1.5], rtol=1e-9)  # states 25, 50, 75 at dt = 0.02 s
             np.testing.assert_allclose(np.concatenate([np.ravel(v) for v in values]),
                                        ep.data["vel"][[25, 50, 75], 1].numpy(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["bmp", "prodmp"])
+def test_replanned_segments_factor_a_shared_covariance_once_per_decision(monkeypatch, kind):
+    """With a context-free covariance every decision's rows share one weight factor: the segment
+    marginals are factored once per decision, and losses and gradients equal those of the same
+    factor copied into every row (to float64 rounding)."""
+    from tensordict.nn import TensorDictModule
+
+    from mp.distribution import TrajectoryDistribution
+    from test_shared_covariance import _Materialised
+
+    env, mp, policy, critic, rows, whole = _collect(kind, 25)
+    K, R = env.num_decisions, 25
+    policy = policy.double()
+    policy_b = TensorDictModule(_Materialised(policy.module), in_keys=["context"],
+                                out_keys=["weight_mean", "weight_scale_tril"])
+    critic = critic.double()
+    rows = rows.apply(lambda x: x.double() if x.is_floating_point() else x)
+    loss_a = _tce(policy, critic, mp, env.control_times.double(), replan_every=R)
+    loss_b = _tce(policy_b, critic, mp, env.control_times.double(), replan_every=R)
+    shared = rows.clone()
+    shared["weight_scale_tril"] = rows["weight_scale_tril"][:1].expand(N * K, -1, -1)
+    per_row = shared.clone()
+    per_row["weight_scale_tril"] = shared["weight_scale_tril"].contiguous()
+    shared = loss_a.prepare(shared, torch.Generator().manual_seed(3))
+    per_row = loss_b.prepare(per_row, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(shared["old_log_prob"], per_row["old_log_prob"], rtol=1e-12, atol=1e-10)
+
+    factored = []
+    original = TrajectoryDistribution._factor
+    monkeypatch.setattr(TrajectoryDistribution, "_factor",
+                        lambda self, L, *a: factored.append(L.shape[0]) or original(self, L, *a))
+    params = list(policy.parameters())
+
+    def loss_and_grads(loss_fn, batch):
+        for p in params:
+            p.grad = None
+        loss = loss_total(loss_fn(batch))
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in params]
+
+    la, ga = loss_and_grads(loss_a, shared)
+    assert factored == [1] * K  # one factor per decision
+    factored.clear()
+    lb, gb = loss_and_grads(loss_b, per_row)
+    assert factored == [N] * K
+    torch.testing.assert_close(la, lb, rtol=1e-12, atol=1e-12)
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    assert any(g.abs().sum() > 0 for g in ga)
