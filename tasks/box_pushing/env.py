@@ -49,6 +49,13 @@ def _quat_rotate(quat: np.ndarray, vec: np.ndarray) -> np.ndarray:
     return vec + w * t + np.cross(u, t)
 
 
+def _pd_torque(q_des, qd_des, q, qd, bias) -> tuple[np.ndarray, np.ndarray]:
+    """fancy_gym's PD law, held for a control step's substeps: ``a = clip(K_p (q_des − q) + K_d (q̇_des − q̇),
+    ±10 N m)`` and the applied ``τ = clip(a + bias, ±τ_max)`` with the gravity/Coriolis ``bias``."""
+    a = np.clip(KP * (q_des - q) + KD * (qd_des - qd), -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT)
+    return a, np.clip(a + bias, -TAU_MAX, TAU_MAX)
+
+
 class BoxPushingEnv(EnvBase):
     """Push a box on a table to a goal position and yaw with a rod held by a Franka Panda.
 
@@ -399,9 +406,7 @@ class BoxPushingEnv(EnvBase):
             q_des = d.qpos[:NUM_DOF].copy()
             for _ in range(self.settle_steps):
                 mujoco.mj_step1(m, d)
-                a = np.clip(KP * (q_des - d.qpos[:NUM_DOF]) - KD * d.qvel[:NUM_DOF], -PD_TORQUE_LIMIT,
-                            PD_TORQUE_LIMIT)
-                d.ctrl[:] = np.clip(a + d.qfrc_bias[:NUM_DOF], -TAU_MAX, TAU_MAX)
+                d.ctrl[:] = _pd_torque(q_des, 0.0, d.qpos[:NUM_DOF], d.qvel[:NUM_DOF], d.qfrc_bias[:NUM_DOF])[1]
                 mujoco.mj_step2(m, d)
                 mujoco.mj_step(m, d, nstep=NUM_SUBSTEPS - 1)
             d.time = 0.0
@@ -542,7 +547,6 @@ class BoxPushingEnv(EnvBase):
         qpos, qvel, body_pos, body_quat = buf["qpos"], buf["qvel"], buf["body_pos"], buf["body_quat"]
         alive, raised, ids = np.ones(n, dtype=bool), np.zeros(n, dtype=bool), None
         envs = np.arange(n)
-        neg_pd, pos_pd, neg_tau = -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT, -TAU_MAX
         for t in range(T + 1):
             rows = slice(None) if ids is None else ids  # a failed env holds its last state (_fail)
             qpos[rows, t], qvel[rows, t] = v["qpos"][rows], v["qvel"][rows]
@@ -565,10 +569,7 @@ class BoxPushingEnv(EnvBase):
                 self._on_control_step(t, envs)
                 b.set_models(self._models)  # the batch reads the edited models again
             # PD torque, once per control step, held for the substeps (as fancy_gym).
-            a = KP * (pos_des[:, t] - qpos[:, t, :D]) + KD * (vel_des[:, t] - qvel[:, t, :D])
-            np.minimum(np.maximum(a, neg_pd, out=a), pos_pd, out=a)
-            tau = a + v["qfrc_bias"][:, :D]
-            np.minimum(np.maximum(tau, neg_tau, out=tau), TAU_MAX, out=tau)
+            a, tau = _pd_torque(pos_des[:, t], vel_des[:, t], qpos[:, t, :D], qvel[:, t, :D], v["qfrc_bias"][:, :D])
             if not alive.all():
                 a[~alive] = 0.0  # finished (unstable) envs apply nothing
                 tau[~alive] = 0.0
@@ -802,9 +803,7 @@ class BoxPushingEnv(EnvBase):
                 b.set_models(self._models)  # the batch reads the edited models again
         qpos, qvel, bias = v["qpos"][envs], v["qvel"][envs], v["qfrc_bias"][envs, :D]
         if self.action_mode == "pd":
-            a = np.clip(KP * (action[envs, :D] - qpos[:, :D]) + KD * (action[envs, D:] - qvel[:, :D]),
-                        -PD_TORQUE_LIMIT, PD_TORQUE_LIMIT)
-            tau = np.clip(a + bias, -TAU_MAX, TAU_MAX)
+            a, tau = _pd_torque(action[envs, :D], action[envs, D:], qpos[:, :D], qvel[:, :D], bias)
         else:
             tau = np.clip(action[envs], -TAU_MAX, TAU_MAX) if self.clip_torque else action[envs].copy()
             # Effort is charged on the torque beyond gravity/Coriolis compensation, which is
