@@ -217,7 +217,7 @@ class BoxPushingEnv(EnvBase):
         self.num_threads = threads
         self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self._batch: Batch | None = None  # the episodes' mujoco.batch.Batch, made on first use
-        #: envs whose state is in the batch, not in their MjData: those mid-episode through step()
+        #: envs whose state is in the batch, not in their MjData: those mid-episode (step() or run_episodes)
         self._in_batch = np.zeros(n, dtype=bool)
         self._warn0 = np.zeros((n, len(_BAD_WARNINGS)), dtype=np.int64)  # warnings before an env entered it
 
@@ -445,11 +445,15 @@ class BoxPushingEnv(EnvBase):
 
     def _observe(self, d: mujoco.MjData, i: int) -> np.ndarray:
         """Observation of env ``i`` from kinematics that are up to date in ``d``."""
+        return self._observations(d.qpos[None], d.qvel[None], d.site_xpos[None], np.array([i]))[0]
+
+    def _observations(self, qpos: np.ndarray, qvel: np.ndarray, site_xpos: np.ndarray, envs: np.ndarray) -> np.ndarray:
+        """Observations ``[k, OBS_DIM]`` of ``envs`` from their ``qpos``, ``qvel`` and ``site_xpos`` rows."""
         bq = self._idx.box_qpos
         return np.concatenate([
-            d.qpos[:NUM_DOF], d.qvel[:NUM_DOF], d.qpos[bq:bq + 7], self._goal_pos[i], self._goal_quat[i],
-            d.site_xpos[self._idx.rod_tip_site],
-        ])
+            qpos[:, :NUM_DOF], qvel[:, :NUM_DOF], qpos[:, bq:bq + 7], self._goal_pos[envs], self._goal_quat[envs],
+            site_xpos[:, self._idx.rod_tip_site],
+        ], axis=1)
 
     # ------------------------------------------------------------------ threading
     def _parallel(self, envs: np.ndarray, fn, **kwargs) -> None:
@@ -533,20 +537,11 @@ class BoxPushingEnv(EnvBase):
         because the feedback law needs the state of every control step.
         """
         n, T, D = self.num_envs, NUM_STEPS, NUM_DOF
-        b = self._episode_batch()
-        v = self._batch_views
-        b.reset(stage=_STAGE_NONE)  # clears the warning counters; states written below replace its own
-        # the env's own models, read afresh (the batch's is a copy made once; a reset or a user may
-        # have edited them in place)
-        b.set_models(self.model if self._change is None else self._models)
-        warn0 = np.empty((n, len(_BAD_WARNINGS)), dtype=np.int64)
-        for i, d in enumerate(self._datas):
-            mujoco.mj_getState(self._models[i], d, b.state[i], _INTEGRATION_STATE)
-            warn0[i] = d.warning.number[_BAD_WARNINGS]  # raised while the reset settled
-        b.forward(stage=_STAGE_VEL)
+        envs = np.arange(n)
+        self._enter_batch(envs)
+        b, v = self._batch, self._batch_views
         qpos, qvel, body_pos, body_quat = buf["qpos"], buf["qvel"], buf["body_pos"], buf["body_quat"]
         alive, raised, ids = np.ones(n, dtype=bool), np.zeros(n, dtype=bool), None
-        envs = np.arange(n)
         for t in range(T + 1):
             rows = slice(None) if ids is None else ids  # a failed env holds its last state (_fail)
             qpos[rows, t], qvel[rows, t] = v["qpos"][rows], v["qvel"][rows]
@@ -556,10 +551,11 @@ class BoxPushingEnv(EnvBase):
                 # or MuJoCo's warnings (their counters only grow, so checking them at the end suffices).
                 bad = ~((np.abs(qpos[:, t]).max(axis=1) < 1e8) & (np.abs(qvel[:, t]).max(axis=1) < 1e8)) | raised
                 if t == T:
-                    bad |= ((b.warning[:, _BAD_WARNINGS, 1] + warn0) > 0).any(axis=1)
+                    bad |= ((b.warning[:, _BAD_WARNINGS, 1] + self._warn0) > 0).any(axis=1)
                 bad &= alive
                 if bad.any():
                     for k in np.flatnonzero(bad):
+                        self._in_batch[k] = False  # _fail restores its MjData
                         self._fail(self._datas[k], int(k), t - 1, buf)
                     alive &= ~bad
                     ids = np.flatnonzero(alive)
@@ -579,11 +575,7 @@ class BoxPushingEnv(EnvBase):
                 b.step(ids, nstep=NUM_SUBSTEPS, stage=_STAGE_VEL)
             except SimulationError as err:  # MuJoCo raised in these envs; they kept their state at t
                 raised[err.ids] = True
-        for i in np.flatnonzero(alive):
-            d, m = self._datas[i], self._models[i]
-            mujoco.mj_setState(m, d, b.state[i], _INTEGRATION_STATE)
-            d.warning.number[:] += b.warning[i, :, 1]
-            mujoco.mj_forward(m, d)  # up-to-date kinematics for the step-level API
+        self._leave_batch(envs)  # the final states back into the MjData, for the step-level API
 
     def _on_control_step(self, t: int, envs: np.ndarray) -> None:
         """Called at the start of control step ``t`` of ``envs`` (one thread's), before their torques
@@ -764,7 +756,7 @@ class BoxPushingEnv(EnvBase):
         )
 
     def _enter_batch(self, envs: np.ndarray) -> None:
-        """Load the states of ``envs`` (in their ``MjData``) into the batch, for :meth:`_step`."""
+        """Load the states of ``envs`` (in their ``MjData``) into the batch (:meth:`_track`, :meth:`_step`)."""
         b = self._episode_batch()
         b.reset(envs, stage=_STAGE_NONE)  # clears their warning counters
         b.set_models(self.model if self._change is None else self._models)
@@ -820,10 +812,7 @@ class BoxPushingEnv(EnvBase):
         s = new_q.sum(axis=1) + new_v.sum(axis=1)
         bad = raised | ~np.isfinite(s) | (np.abs(s) > 1e8)
         bad |= ((b.warning[envs][:, _BAD_WARNINGS, 1] + self._warn0[envs]) > 0).any(axis=1)
-        bq = self._idx.box_qpos
-        out["obs"][envs] = np.concatenate([
-            new_q[:, :D], new_v[:, :D], new_q[:, bq:bq + 7], self._goal_pos[envs], self._goal_quat[envs],
-            v["site_xpos"][envs, self._idx.rod_tip_site]], axis=1)
+        out["obs"][envs] = self._observations(new_q, new_v, v["site_xpos"][envs], envs)
         out["rodz"][envs] = v["xmat"][envs, self._idx.rod_body, 8]
         for k in np.flatnonzero(bad):  # back to the state before the step, held (unstable)
             i = int(envs[k])
