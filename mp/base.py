@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["BoundaryValues", "MovementPrimitive", "Trajectory", "unexpand"]
+__all__ = ["BoundaryValues", "MovementPrimitive", "Trajectory", "shared_factor", "unexpand"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,8 @@ class BoundaryValues:
 def unexpand(x: Tensor, event_dims: int) -> Tensor:
     """``x`` with every batch dim of stride 0 (an ``expand``ed dim, all entries one value)
     narrowed to size 1: a view holding each distinct value once, which broadcasts back to
-    ``x``'s shape. Gradients stay exact: ``expand``'s backward sums over the dim."""
+    ``x``'s shape. Where ``x`` is ``base.expand(...)``, the result is ``base`` itself (reshaped),
+    so that gradients flow to it directly; otherwise ``expand``'s backward sums over the dim."""
     out = x
     for dim in range(x.dim() - event_dims):
         if x.shape[dim] > 1 and x.stride(dim) == 0:
@@ -80,6 +81,13 @@ def unexpand(x: Tensor, event_dims: int) -> Tensor:
         # size with zeros and sum it again (1.3 ms a step for 152 copies of a 63 x 63 factor)
         return base.view(out.shape)
     return out
+
+
+def shared_factor(x: Tensor) -> Tensor | None:
+    """The one ``[1, ..., P, P]`` matrix a batch of factors ``x`` is an expanded view of (:func:`unexpand`
+    with every batch dim narrowed to 1), or None where the batch holds several."""
+    one = unexpand(x, 2)
+    return one if one.shape[:-2].numel() == 1 else None
 
 
 def _layout(x: Tensor) -> list[tuple[int, int]]:

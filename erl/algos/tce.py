@@ -41,7 +41,7 @@ from erl.algos.bbrl import normalize
 from erl.collect.execution import boundary_values
 from erl.collect.replanning_env import DecisionMPs, episode_states
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
-from mp.base import unexpand
+from mp.base import shared_factor, unexpand
 
 __all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob"]
 
@@ -224,8 +224,7 @@ class TCELoss(EpisodicLoss):
         init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
         # a shared factor stays one matrix for every decision's rows (indexing the expanded view would
         # copy it into each row, and each row's marginals would then be factored on their own)
-        shared = unexpand(tril, 2)
-        shared = shared if shared.shape[:-2].numel() == 1 else None
+        shared = shared_factor(tril)
         for d in decision.unique().tolist():
             rows = (decision == d).nonzero().squeeze(-1)
             mp = self._replanned[d]

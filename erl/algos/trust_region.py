@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from erl.algos.clip import surrogate
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.algos.projections import make_projection
-from mp.base import unexpand
+from mp.base import shared_factor
 
 __all__ = ["TrustRegion", "TRUST_REGIONS"]
 
@@ -100,6 +100,6 @@ class TrustRegion(nn.Module):
 def _one_row(tril: Tensor) -> Tensor:
     """The first of a batch of equal factors, ``[1, P, P]``: the factor itself where the batch is an
     ``expand``ed view of it (``tril[:1]`` would make the backward fill a zero tensor of the whole batch)."""
-    one = unexpand(tril, 2)
-    return one if one.shape[:-2].numel() == 1 else tril[:1]
+    one = shared_factor(tril)
+    return tril[:1] if one is None else one
 

@@ -331,3 +331,8 @@ def test_unexpand_keeps_values_and_gradients_and_skips_the_broadcast():
     part = torch.randn(4, 4, requires_grad=True)[:, :1]
     u4 = unexpand(part.expand(2, 4, 1).unsqueeze(0).expand(3, 2, 4, 1), 2)
     assert u4.shape == (1, 1, 4, 1) and torch.equal(u4[0, 0], part)
+    # shared_factor: the one matrix of an expanded batch, None for a batch of several
+    from mp.base import shared_factor
+
+    assert shared_factor(x).shape == (1, 4, 4) and torch.equal(shared_factor(x)[0], base[0])
+    assert shared_factor(torch.randn(3, 4, 4)) is None
