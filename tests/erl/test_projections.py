@@ -255,6 +255,30 @@ def test_kl_multiplier_gradient_matches_finite_difference_of_eta():
     assert torch.autograd.gradcheck(eta_of, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
 
+
+def test_kl_multiplier_closed_form_gradient_on_repeated_and_inactive_rows():
+    """The closed-form dη/dL, dη/dL_o against a central difference of the solver on 6 dims: a row
+    with all whitened eigenvalues equal (L = 1.5 L_o, the spectral gradient's degenerate case), a
+    generic row, and a row inside the trust region (η = 0, zero gradient)."""
+    from erl.algos.projections.kl import _KLCovMultiplier
+
+    num_dim, bound = 6, 0.01
+    _, tril, _, old_tril = _pair(21, batch=(3,), num_dim=num_dim)
+    tril[0] = 1.5 * old_tril[0]
+    tril[2] = old_tril[2] * (1 + 1e-4)
+
+    def eta_of(flat, old_flat):
+        return _KLCovMultiplier.apply(_tril_from_flat(flat, num_dim), _tril_from_flat(old_flat, num_dim), bound, 100,
+                                      1e-14)
+
+    inputs = (_flat_from_tril(tril).requires_grad_(True), _flat_from_tril(old_tril).requires_grad_(True))
+    eta = eta_of(*inputs)
+    assert eta[0] > 0 and eta[1] > 0 and eta[2] == 0
+    assert torch.autograd.gradcheck(eta_of, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
+    grad_l, grad_lo = torch.autograd.grad(eta.sum(), inputs)
+    assert torch.all(grad_l.view(3, -1)[2] == 0) and torch.all(grad_lo.view(3, -1)[2] == 0)
+
+
 def test_w2_gradient_finite_for_isotropic_covariances():
     """eigh-based square roots with repeated eigenvalues: the Sylvester backward stays finite and exact."""
     num_dim = 3

@@ -42,8 +42,23 @@ By the implicit function theorem (Appendix of [1])
     \frac{\partial\eta}{\partial\theta} = -\left(\frac{\partial F}{\partial\eta}\right)^{-1}\frac{\partial F}{\partial\theta},
     \qquad \theta \in \{L, L_o\},
 
-which :class:`_KLCovMultiplier` implements in its backward (the partials of F by autograd at the
-converged η); rows inside the trust region have η = 0 and zero gradient. The projected factor is then
+which :class:`_KLCovMultiplier` implements in closed form. F depends on L and L_o only through
+the eigenvalues :math:`a_i` of :math:`M = W^T W`, :math:`W = L_o^{-1} L`, so with
+:math:`\partial F/\partial\eta = -s^2 h'(s)` and
+:math:`\partial F/\partial a_i = -\tfrac12 s^2 c_i / ((1 + s c_i)^2 a_i^2)`,
+
+.. math::
+    \frac{\partial\eta}{\partial a_i} = -\frac{c_i}{2 h'(s) (1 + s c_i)^2 a_i^2}, \qquad
+    \bar W = 2 W Q \,\mathrm{diag}(\bar a)\, Q^T = 2k\,(W^{-T} - W)\,N^{-2}, \quad
+    \bar L = L_o^{-T} \bar W, \quad \bar L_o = -L_o^{-T} \bar W W^T,
+
+with :math:`\bar a_i = \bar\eta\,\partial\eta/\partial a_i` and :math:`M = Q\,\mathrm{diag}(a)\,Q^T`
+(the gradient of a spectral function, well defined for repeated eigenvalues; lower triangles kept).
+Since :math:`\bar a_i = k (1 - a_i) / (a_i ((1 - s) a_i + s)^2)` with :math:`k = -\bar\eta / (2h'(s))`,
+the matrix function is :math:`k (I - M) M^{-1} N^{-2}`, :math:`N = (1 - s) M + s I`, and
+:math:`W M^{-1} = W^{-T}`: triangular and Cholesky solves, no eigendecomposition;
+rows inside the trust region have η = 0 and zero gradient. This is the derivative of the same F
+that autograd would give by differentiating the projected factor again, without building it. The projected factor is then
 built from η, L and L_o with differentiable torch ops, so the total derivative is
 :math:`\partial\tilde L/\partial\theta + \partial\tilde L/\partial\eta \cdot \partial\eta/\partial\theta`.
 
@@ -87,11 +102,9 @@ def _kl_cov_interp(scale_tril: Tensor, old_scale_tril: Tensor, eta: Tensor) -> T
 
 
 @torch.no_grad()
-def _solve_multiplier(
-    scale_tril: Tensor, old_scale_tril: Tensor, bound: float, max_iter: int, tol: float
-) -> Tensor:
-    """η ≥ 0 per batch row with KL_Σ(Σ̃(η) ‖ Σ_o) = ε_Σ (η = 0 where already inside); see module docstring."""
-    white = torch.linalg.solve_triangular(old_scale_tril, scale_tril, upper=False)  # L_o⁻¹ L
+def _solve_multiplier(white: Tensor, bound: float, max_iter: int, tol: float) -> tuple[Tensor, Tensor]:
+    """``(η, a)``: η ≥ 0 per batch row with KL_Σ(Σ̃(η) ‖ Σ_o) = ε_Σ (η = 0 where already inside), and
+    the eigenvalues a_i, from the whitened factor ``white = L_o⁻¹ L``; see module docstring."""
     a = torch.linalg.svdvals(white).square()  # eigenvalues of Σ_o^-1/2 Σ Σ_o^-1/2, [*C, P]
     c = 1.0 / a - 1.0
     kl_now = 0.5 * (a - 1.0 - a.log()).sum(-1)  # h(1)
@@ -120,39 +133,42 @@ def _solve_multiplier(
         inside = (newton > lo) & (newton < hi)  # False for nan
         s_next = torch.where(inside, newton, 0.5 * (lo + hi))
         s = torch.where(done, s, s_next)
-    return torch.where(active, 1.0 / s - 1.0, torch.zeros_like(s))  # η = 1/s - 1
+    return torch.where(active, 1.0 / s - 1.0, torch.zeros_like(s)), a  # η = 1/s - 1, and the a_i
 
 
 class _KLCovMultiplier(torch.autograd.Function):
-    """η(L, L_o) of the KL covariance projection; backward by the implicit function theorem."""
+    """η(L, L_o) of the KL covariance projection; backward by the implicit function theorem, in
+    closed form (module docstring)."""
 
     @staticmethod
     def forward(ctx, scale_tril: Tensor, old_scale_tril: Tensor, bound: float, max_iter: int, tol: float) -> Tensor:
-        eta = _solve_multiplier(scale_tril, old_scale_tril, bound, max_iter, tol)
-        ctx.save_for_backward(scale_tril, old_scale_tril, eta)
+        white = torch.linalg.solve_triangular(old_scale_tril, scale_tril, upper=False)  # W = L_o⁻¹ L
+        eta, a = _solve_multiplier(white, bound, max_iter, tol)
+        ctx.save_for_backward(old_scale_tril, white, eta, a)
         return eta
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_eta: Tensor):
-        scale_tril, old_scale_tril, eta = ctx.saved_tensors
+        old_scale_tril, white, eta, a = ctx.saved_tensors
         need_l, need_lo = ctx.needs_input_grad[:2]
         if not (need_l or need_lo):
             return None, None, None, None, None
         active = eta > 0
-        with torch.enable_grad():
-            eta_ = eta.detach().requires_grad_(True)
-            l_ = scale_tril.detach().requires_grad_(need_l)
-            lo_ = old_scale_tril.detach().requires_grad_(need_lo)
-            residual = _kl_cov_part(_kl_cov_interp(l_, lo_, eta_), lo_)  # F + ε_Σ, rows independent
-            wrt = [eta_] + [x for x, need in ((l_, need_l), (lo_, need_lo)) if need]
-            grads = list(torch.autograd.grad(residual.sum(), wrt))
-        d_eta = grads.pop(0)  # ∂F/∂η < 0 on active rows
-        # dη/dθ = -(∂F/∂η)⁻¹ ∂F/∂θ, implicit function theorem (Appendix [1]); 0 on inactive rows
-        weight = torch.where(active, -grad_eta / torch.where(active, d_eta, -torch.ones_like(d_eta)), 0.0)
-        grad_l = weight[..., None, None] * grads.pop(0) if need_l else None
-        grad_lo = weight[..., None, None] * grads.pop(0) if need_lo else None
-        return grad_l, grad_lo, None, None, None
+        s = 1.0 / (1.0 + eta)
+        c = 1.0 / a - 1.0
+        slope = 0.5 * (s[..., None] * c.square() / (1.0 + s[..., None] * c).square()).sum(-1)  # h'(s) > 0 if active
+        k = torch.where(active, -0.5 * grad_eta / torch.where(active, slope, torch.ones_like(slope)), 0.0)
+        # ā_i = k (1 - a_i) / (a_i ((1 - s) a_i + s)²), so Q diag(ā) Qᵀ = k (I - M) M⁻¹ N⁻² with
+        # N = (1 - s) M + s I, and W̄ = 2 W Q diag(ā) Qᵀ = 2 k (W⁻ᵀ - W) N⁻² (W M⁻¹ = W⁻ᵀ; W is
+        # lower triangular): solves instead of an eigendecomposition
+        eye = torch.eye(white.shape[-1], dtype=white.dtype, device=white.device)
+        n_chol = torch.linalg.cholesky((1.0 - s)[..., None, None] * (white.mT @ white) + s[..., None, None] * eye)
+        x = torch.linalg.solve_triangular(white.mT, eye, upper=True) - white  # W⁻ᵀ - W
+        x = torch.cholesky_solve(torch.cholesky_solve(x.mT, n_chol), n_chol).mT  # (W⁻ᵀ - W) N⁻²
+        grad_l = torch.linalg.solve_triangular(old_scale_tril.mT, 2.0 * k[..., None, None] * x, upper=True)  # L_o⁻ᵀ W̄
+        grad_lo = -(grad_l @ white.mT).tril() if need_lo else None
+        return grad_l.tril() if need_l else None, grad_lo, None, None, None
 
 
 class KLProjection(BaseProjection):
