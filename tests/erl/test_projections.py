@@ -241,14 +241,14 @@ def test_gradcheck(kind, mixed):
 
 def test_kl_multiplier_gradient_matches_finite_difference_of_eta():
     """dη/dL from the implicit function theorem against a central difference of the solver."""
-    from erl.algos.projections.kl import _KLCovMultiplier
+    from erl.algos.projections.kl import _kl_multiplier
 
     mean, tril, old_mean, old_tril = _pair(8, batch=(2,), num_dim=3)
     num_dim = 3
 
     def eta_of(flat, old_flat):
         tril, old_tril = _tril_from_flat(flat, num_dim), _tril_from_flat(old_flat, num_dim)
-        return _KLCovMultiplier.apply(tril, old_tril, 0.01, 100, 1e-13)
+        return _kl_multiplier(tril, old_tril, 0.01, 100, 1e-13)[0]
 
     inputs = (_flat_from_tril(tril).requires_grad_(True), _flat_from_tril(old_tril).requires_grad_(True))
     assert torch.all(eta_of(*inputs) > 0)
@@ -260,7 +260,7 @@ def test_kl_multiplier_closed_form_gradient_on_repeated_and_inactive_rows():
     """The closed-form dη/dL, dη/dL_o against a central difference of the solver on 6 dims: a row
     with all whitened eigenvalues equal (L = 1.5 L_o, the spectral gradient's degenerate case), a
     generic row, and a row inside the trust region (η = 0, zero gradient)."""
-    from erl.algos.projections.kl import _KLCovMultiplier
+    from erl.algos.projections.kl import _kl_multiplier
 
     num_dim, bound = 6, 0.01
     _, tril, _, old_tril = _pair(21, batch=(3,), num_dim=num_dim)
@@ -268,8 +268,7 @@ def test_kl_multiplier_closed_form_gradient_on_repeated_and_inactive_rows():
     tril[2] = old_tril[2] * (1 + 1e-4)
 
     def eta_of(flat, old_flat):
-        return _KLCovMultiplier.apply(_tril_from_flat(flat, num_dim), _tril_from_flat(old_flat, num_dim), bound, 100,
-                                      1e-14)
+        return _kl_multiplier(_tril_from_flat(flat, num_dim), _tril_from_flat(old_flat, num_dim), bound, 100, 1e-14)[0]
 
     inputs = (_flat_from_tril(tril).requires_grad_(True), _flat_from_tril(old_tril).requires_grad_(True))
     eta = eta_of(*inputs)

@@ -50,16 +50,18 @@ the eigenvalues :math:`a_i` of :math:`M = W^T W`, :math:`W = L_o^{-1} L`, so wit
 .. math::
     \frac{\partial\eta}{\partial a_i} = -\frac{c_i}{2 h'(s) (1 + s c_i)^2 a_i^2}, \qquad
     \bar W = 2 W Q \,\mathrm{diag}(\bar a)\, Q^T = 2k\,(W^{-T} - W)\,N^{-2}, \quad
-    \bar L = L_o^{-T} \bar W, \quad \bar L_o = -L_o^{-T} \bar W W^T,
+    \bar L = L_o^{-T} \bar W, \quad \bar L_o = -L_o^{-T} \bar W W^T
 
 with :math:`\bar a_i = \bar\eta\,\partial\eta/\partial a_i` and :math:`M = Q\,\mathrm{diag}(a)\,Q^T`
 (the gradient of a spectral function, well defined for repeated eigenvalues; lower triangles kept).
 Since :math:`\bar a_i = k (1 - a_i) / (a_i ((1 - s) a_i + s)^2)` with :math:`k = -\bar\eta / (2h'(s))`,
 the matrix function is :math:`k (I - M) M^{-1} N^{-2}`, :math:`N = (1 - s) M + s I`, and
-:math:`W M^{-1} = W^{-T}`: triangular and Cholesky solves, no eigendecomposition;
-rows inside the trust region have η = 0 and zero gradient. This is the derivative of the same F
-that autograd would give by differentiating the projected factor again, without building it. The projected factor is then
-built from η, L and L_o with differentiable torch ops, so the total derivative is
+:math:`W M^{-1} = W^{-T}`: triangular and Cholesky solves, no eigendecomposition; the Function
+returns :math:`\bar W`, and autograd of :math:`W = L_o^{-1} L` gives :math:`\bar L, \bar L_o`;
+rows inside the trust region have η = 0 and zero gradient. (This is the derivative autograd would
+give by differentiating F through the projected factor, without building that factor a second
+time.) The projected factor is then built from η, L and W with differentiable torch ops, so the
+total derivative is
 :math:`\partial\tilde L/\partial\theta + \partial\tilde L/\partial\eta \cdot \partial\eta/\partial\theta`.
 
 References:
@@ -78,12 +80,12 @@ from erl.algos.projections.base import BaseProjection, _kl_cov_part, mahalanobis
 __all__ = ["KLProjection"]
 
 
-def _kl_cov_interp(scale_tril: Tensor, old_scale_tril: Tensor, eta: Tensor) -> Tensor:
+def _kl_cov_interp(scale_tril: Tensor, white: Tensor, eta: Tensor) -> Tensor:
     r"""Cholesky factor of :math:`\tilde\Sigma` with :math:`\tilde\Sigma^{-1} = (\eta\Sigma_o^{-1} + \Sigma^{-1})/(\eta+1)`.
 
     Args:
         scale_tril (Tensor): L, ``[*C, P, P]``.
-        old_scale_tril (Tensor): L_o, ``[*C, P, P]``.
+        white (Tensor): the whitened factor :math:`A = L_o^{-1} L`, ``[*C, P, P]``.
         eta (Tensor): η ≥ 0, ``[*C]``.
 
     Returns:
@@ -91,7 +93,6 @@ def _kl_cov_interp(scale_tril: Tensor, old_scale_tril: Tensor, eta: Tensor) -> T
     """
     num_dim = scale_tril.shape[-1]
     eye = torch.eye(num_dim, dtype=scale_tril.dtype, device=scale_tril.device)
-    white = torch.linalg.solve_triangular(old_scale_tril, scale_tril, upper=False)  # A = L_o⁻¹ L
     gram = white.mT @ white  # G = Aᵀ A = Lᵀ Σ_o⁻¹ L
     inner = eye + eta[..., None, None] * gram  # I + η G = U Uᵀ
     chol_rev = torch.linalg.cholesky(inner.flip(-2, -1))  # J (I + η G) J = C Cᵀ, U = J C J
@@ -137,23 +138,19 @@ def _solve_multiplier(white: Tensor, bound: float, max_iter: int, tol: float) ->
 
 
 class _KLCovMultiplier(torch.autograd.Function):
-    """η(L, L_o) of the KL covariance projection; backward by the implicit function theorem, in
-    closed form (module docstring)."""
+    """η(W) of the KL covariance projection, ``W = L_o⁻¹ L`` (η depends on L and L_o only through it);
+    backward by the implicit function theorem, in closed form (module docstring)."""
 
     @staticmethod
-    def forward(ctx, scale_tril: Tensor, old_scale_tril: Tensor, bound: float, max_iter: int, tol: float) -> Tensor:
-        white = torch.linalg.solve_triangular(old_scale_tril, scale_tril, upper=False)  # W = L_o⁻¹ L
+    def forward(ctx, white: Tensor, bound: float, max_iter: int, tol: float) -> Tensor:
         eta, a = _solve_multiplier(white, bound, max_iter, tol)
-        ctx.save_for_backward(old_scale_tril, white, eta, a)
+        ctx.save_for_backward(white, eta, a)
         return eta
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_eta: Tensor):
-        old_scale_tril, white, eta, a = ctx.saved_tensors
-        need_l, need_lo = ctx.needs_input_grad[:2]
-        if not (need_l or need_lo):
-            return None, None, None, None, None
+        white, eta, a = ctx.saved_tensors
         active = eta > 0
         s = 1.0 / (1.0 + eta)
         c = 1.0 / a - 1.0
@@ -166,9 +163,15 @@ class _KLCovMultiplier(torch.autograd.Function):
         n_chol = torch.linalg.cholesky((1.0 - s)[..., None, None] * (white.mT @ white) + s[..., None, None] * eye)
         x = torch.linalg.solve_triangular(white.mT, eye, upper=True) - white  # W⁻ᵀ - W
         x = torch.cholesky_solve(torch.cholesky_solve(x.mT, n_chol), n_chol).mT  # (W⁻ᵀ - W) N⁻²
-        grad_l = torch.linalg.solve_triangular(old_scale_tril.mT, 2.0 * k[..., None, None] * x, upper=True)  # L_o⁻ᵀ W̄
-        grad_lo = -(grad_l @ white.mT).tril() if need_lo else None
-        return grad_l.tril() if need_l else None, grad_lo, None, None, None
+        return (2.0 * k[..., None, None] * x).tril(), None, None, None  # W̄ (W is lower triangular)
+
+
+def _kl_multiplier(scale_tril: Tensor, old_scale_tril: Tensor, bound: float, max_iter: int, tol: float
+                   ) -> tuple[Tensor, Tensor]:
+    """``(η, W)``: the multiplier of the KL covariance projection and the whitened factor ``W = L_o⁻¹ L``
+    it was solved from (differentiable in L and L_o through W)."""
+    white = torch.linalg.solve_triangular(old_scale_tril, scale_tril, upper=False)
+    return _KLCovMultiplier.apply(white, bound, max_iter, tol), white
 
 
 class KLProjection(BaseProjection):
@@ -221,6 +224,6 @@ class KLProjection(BaseProjection):
         return _kl_cov_part(scale_tril, old_scale_tril)
 
     def _project_cov(self, scale_tril: Tensor, old_scale_tril: Tensor) -> Tensor:
-        eta = _KLCovMultiplier.apply(scale_tril, old_scale_tril, self.cov_bound, self.max_iter, self.tol)
-        tril = _kl_cov_interp(scale_tril, old_scale_tril, eta)
+        eta, white = _kl_multiplier(scale_tril, old_scale_tril, self.cov_bound, self.max_iter, self.tol)
+        tril = _kl_cov_interp(scale_tril, white, eta)
         return torch.where((eta > 0)[..., None, None], tril, scale_tril)
