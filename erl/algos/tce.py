@@ -132,6 +132,11 @@ class TCELoss(EpisodicLoss):
             its segments lie inside its interval (segments aligned with the replanning intervals), their
             likelihoods are the marginals of decision ``k``'s MP (``mp.replanned(t_k)`` from the state
             it started at), and the critic's GAE runs over the whole episode as without replanning.
+
+    With ``kinodynamic="hard"`` the episodes execute ``h(w̃)`` (:class:`erl.algos.kinodynamic.VelocityBound`)
+    of the policy's sample ``w̃``; the segment likelihoods are then the Gaussian marginals of the
+    latent plan ``y(w̃)`` at the segment points (what was drawn from the behaviour policy), not of
+    the executed desired positions ``y(h(w̃))``, which are no sample of that Gaussian.
     """
 
     @dataclass
@@ -146,6 +151,9 @@ class TCELoss(EpisodicLoss):
         alive: NestedKey = "alive"
         #: a row's decision index k (episodes that re-plan, ``replan_every``)
         decision: NestedKey = "decision"
+        #: ``kinodynamic="hard"``: the latent plan's positions ``[N, T, D]`` (float64), where the
+        #: segment likelihoods are evaluated (:meth:`TCELoss.prepare` writes them)
+        plan_pos: NestedKey = "plan_pos"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -196,6 +204,8 @@ class TCELoss(EpisodicLoss):
         self.normalize_advantages = normalize_advantages
         self.noise_std, self.entropy_coeff = noise_std, entropy_coeff
         self.dtype = torch.float64 if double else torch.float32
+        if kinodynamic == "hard":  # the likelihoods read the latent plan (written by prepare), not pos_des
+            self._forward_in_keys = tuple("plan_pos" if key == "pos_des" else key for key in self._forward_in_keys)
 
     @staticmethod
     def critic_extra_dims(append_phase: bool = True) -> int:
@@ -211,16 +221,22 @@ class TCELoss(EpisodicLoss):
         return self.mp.distribution(mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), self.times.to(self.dtype),
                                     noise_std=self.noise_std, **bv)
 
+    def _plan_positions(self, tensordict: TensorDictBase) -> Tensor:
+        """The positions the segment likelihoods are evaluated at: the executed desired positions, or
+        with ``kinodynamic="hard"`` the latent plan's (:meth:`prepare`)."""
+        k = self.tensor_keys
+        return tensordict.get(k.plan_pos if self.kinodynamic == "hard" else k.pos_des)
+
     def segment_log_prob(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase) -> Tensor:
-        """``[N, K]`` segment log-likelihoods of the executed desired positions under ``N(mean, tril)``:
-        one trajectory distribution for the batch, or (replanning) one per decision index."""
+        """``[N, K]`` segment log-likelihoods of the plan's positions (:meth:`_plan_positions`) under
+        ``N(mean, tril)``: one trajectory distribution for the batch, or (replanning) one per decision index."""
         k = self.tensor_keys
         index = self._index(tensordict)
         if self.replan_every is None:
-            return segment_log_prob(self.distribution(mean, tril, tensordict), tensordict.get(k.pos_des), index)
+            return segment_log_prob(self.distribution(mean, tril, tensordict), self._plan_positions(tensordict), index)
         decision = tensordict.get(k.decision)
         out = torch.empty(decision.shape[0], index.shape[0], dtype=self.dtype, device=mean.device)
-        R, pos_des = self.replan_every, tensordict.get(k.pos_des)
+        R, pos_des = self.replan_every, self._plan_positions(tensordict)
         init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
         # a shared factor stays one matrix for every decision's rows (indexing the expanded view would
         # copy it into each row, and each row's marginals would then be factored on their own)
@@ -301,6 +317,11 @@ class TCELoss(EpisodicLoss):
         tensordict.set(k.segment_times, seg.expand(n, -1).clone())
         seg_adv = segment_advantages(reward, values, seg, alive)  # segment advantages [1]
         tensordict.set(k.advantage, normalize(seg_adv) if self.normalize_advantages else seg_adv)
+        if self.kinodynamic == "hard":  # the latent plan y(w̃) of the policy's sample, where the Gaussian is
+            bv = boundary_values(self.mp, tensordict.get(k.init_pos).to(self.dtype),
+                                 tensordict.get(k.init_vel).to(self.dtype))
+            plan = self.mp.trajectory(tensordict.get(k.weights).to(self.dtype), self.times.to(self.dtype), **bv)
+            tensordict.set(k.plan_pos, plan.pos)
         tensordict.set(k.sample_log_prob, self.segment_log_prob(tensordict.get(k.loc), tensordict.get(k.scale_tril), tensordict))
         return tensordict
 

@@ -132,3 +132,69 @@ def test_training_in_hard_mode_never_executes_a_violation(tmp_path, algo):
         rates[mode] = [r["train/vel_violation_rate"] for r in read_metrics(run / "metrics.csv")]
     assert rates["hard"] == [0.0] * 3
     assert min(rates["none"]) > 0.5
+
+
+def test_tce_hard_mode_evaluates_segments_at_the_latent_plan():
+    """TCE's segment likelihoods in hard mode are the Gaussian marginals of the latent plan y(w̃) (the
+    sample of the behaviour policy), not of the executed y(h(w̃)). Reference: the trajectory's affine
+    map built from unit weight vectors (y(w) = H w + y(0)), sliced at each segment's two points."""
+    from tensordict import TensorDict
+    from torch.distributions import MultivariateNormal
+
+    from erl.algos.tce import TCELoss
+    from erl.algos.trust_region import TrustRegion
+    from erl.collect.execution import boundary_values
+    from erl.nets.policy import make_policy
+    from erl.nets.value import make_value_net
+
+    torch.manual_seed(0)
+    n, dof, steps, dt, noise = 6, 2, 30, 0.02, 1e-3
+    mp = BMP(num_dof=dof, num_basis=7, degree=3, duration=steps * dt, start="pos+vel", end="vel")
+    limit = [0.5, 0.5]
+    bound = VelocityBound(mp, limit)
+    policy = make_policy(3, mp.num_params, hidden=(16,), init_std=1.0, output_gain=1.0)
+    critic = make_value_net(5 + 1, in_key="observation", hidden=(8,))
+    context = torch.randn(n, 3)
+    with torch.no_grad():
+        td = policy(TensorDict({"context": context}, batch_size=[n]))
+    mean, tril = td["weight_mean"], td["weight_scale_tril"]
+    latent = mean + (tril @ torch.randn(n, mp.num_params, 1)).squeeze(-1)
+    init_pos, init_vel = 0.3 * torch.randn(n, dof), torch.zeros(n, dof)
+    times = dt * torch.arange(1, steps + 1, dtype=torch.float32)
+    bv = boundary_values(mp, init_pos, init_vel)
+    executed = mp.trajectory(bound(latent, init_pos, init_vel), times, **bv).pos
+    done = torch.zeros(n, steps, dtype=torch.bool)
+    done[:, -1] = True
+    batch = TensorDict({"context": context, "weight_mean": mean, "weight_scale_tril": tril, "weights": latent,
+                        "init_pos": init_pos, "init_vel": init_vel, "pos_des": executed,
+                        "reward": torch.randn(n, steps), "done": done, "observation": torch.randn(n, steps + 1, 5)},
+                       batch_size=[n])
+    loss_fn = TCELoss(policy, critic, TrustRegion("kl"), mp, times, num_points=5, interval=4, noise_std=noise,
+                      kinodynamic="hard", max_vel=limit)
+    batch = loss_fn.prepare(batch, torch.Generator().manual_seed(3))
+    seg = batch["segment_times"][0]
+
+    # y(w) = H w + y(0) per episode, H from unit weight vectors (float64)
+    t64, P = times.double(), mp.num_params
+    bv64 = boundary_values(mp, init_pos.double(), init_vel.double())
+    base = mp.trajectory(torch.zeros(n, P, dtype=torch.float64), t64, **bv64).pos.reshape(n, -1)  # [n, T·D]
+    H = torch.stack([mp.trajectory(torch.eye(P, dtype=torch.float64)[j].expand(n, P), t64, **bv64).pos.reshape(n, -1)
+                     - base for j in range(P)], -1)  # [n, T·D, P]
+    cov = H @ (tril.double() @ tril.double().mT) @ H.mT + noise**2 * torch.eye(steps * dof, dtype=torch.float64)
+    mu = (H @ mean.double().unsqueeze(-1)).squeeze(-1) + base
+    latent_y = (H @ latent.double().unsqueeze(-1)).squeeze(-1) + base
+
+    def ref(y):
+        out = torch.zeros(n, len(seg) - 1, dtype=torch.float64)
+        for i in range(n):
+            for k in range(len(seg) - 1):
+                a, b = int(seg[k]) - 1, int(seg[k + 1]) - 1
+                rows = torch.tensor([a * dof + d for d in range(dof)] + [b * dof + d for d in range(dof)])
+                out[i, k] = MultivariateNormal(mu[i, rows], cov[i][rows][:, rows]).log_prob(y[i, rows])
+        return out
+
+    expected = ref(latent_y)
+    assert torch.allclose(batch["old_log_prob"].double(), expected, atol=1e-6, rtol=1e-6)
+    # the executed plan is far from the latent one here: its likelihood would be another number
+    assert (ref(executed.double().reshape(n, -1)) - expected).abs().max() > 1.0
+    assert "plan_pos" in loss_fn.in_keys and "pos_des" not in loss_fn.in_keys
