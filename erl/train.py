@@ -41,9 +41,9 @@ from erl.collect.collection import (CollectorError, IterationSeeds, ShardFactory
 from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
 from erl.run.devices import resolve_device
 from erl.collect.episodic_env import EpisodicEnv, episodes
-from erl.collect.replanning_env import ReplanningEnv, decisions
+from erl.collect.replanning_env import DecisionMPs, ReplanningEnv, decisions
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
-from erl.algos.kinodynamic import VelocityBound, velocity_violations
+from erl.algos.kinodynamic import DecisionBounds, VelocityBound, decision_velocity_violations, velocity_violations
 from erl.algos.loss import loss_total
 from erl.run.metrics import MetricsLogger, read_metrics
 from erl.run.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -193,11 +193,17 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     times = env.control_times.to(device)
     limits = velocity_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
-    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound
-    weight_map = (VelocityBound(mp, limits).to(device) if cfg.algo.get("kinodynamic", "none") == "hard" else None)
+    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
+    # every decision's, by the bound of its own MP)
+    hard = cfg.algo.get("kinodynamic", "none") == "hard"
     replan_every = cfg.algo.get("replan_every")
+    decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.to(torch.float64), replan_every)
+    weight_map = None
+    if hard:
+        weight_map = VelocityBound(mp, limits).to(device) if replan_every is None else DecisionBounds(
+            decision_mps, limits, device=device)
     if replan_every is not None:
-        eval_episodic = (ReplanningEnv(eval_env, mp, replan_every, cfg.algo.condition_on)
+        eval_episodic = (ReplanningEnv(eval_env, mp, replan_every, cfg.algo.condition_on, weight_maps=weight_map)
                          if eval_env is not None else None)
     else:
         eval_episodic = EpisodicEnv(eval_env, mp, weight_map=weight_map) if eval_env is not None else None
@@ -369,9 +375,10 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         for key in _EPISODE_STATS:
             if key in whole.keys():
                 metrics[f"train/{key}"] = whole[key].float().mean().item()
-        if vel_limits is not None and replan_every is not None:  # re-planned: the desired velocities sent
-            metrics["train/vel_violation_rate"] = (
-                (whole["vel_des"].abs() > vel_limits.to(whole["vel_des"])).flatten(1).any(-1).float().mean().item())
+        if vel_limits is not None and replan_every is not None:  # each decision's plan over its interval
+            bad = decision_velocity_violations(decision_mps, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"],
+                                               batch[keys.decision], vel_limits, replan_every * env.dt, weight_map)
+            metrics["train/vel_violation_rate"] = bad.reshape(num_episodes, -1).any(-1).float().mean().item()
         elif vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
             executed = batch[WEIGHTS_KEY]
             if weight_map is not None:
@@ -431,7 +438,8 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
     kind = cfg.collector.kind
     replan_every = cfg.algo.get("replan_every")
     if replan_every is not None:  # whole episodes of K decisions each (local only: _check_replanning)
-        replanning = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed)
+        replanning = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
+                                   weight_maps=weight_map)
         return make_collector("local", sampler, env=replanning, policy_device=device,
                               frames_per_batch=env.batch_size[0] * replanning.num_decisions)
     if kind == "local":
@@ -451,12 +459,16 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
 
 
 def _check_replanning(cfg: DictConfig) -> None:
-    """What ``algo.replan_every`` does not combine with yet, as errors that say what to use."""
+    """What ``algo.replan_every`` does not combine with (yet), as errors that say what to use."""
     if cfg.collector.kind != "local":
         raise ValueError(f"algo.replan_every runs one whole batch in this process; use collector=local, got "
                          f"collector={cfg.collector.kind}")
-    if cfg.algo.get("kinodynamic", "none") != "none":
-        raise ValueError("algo.kinodynamic with algo.replan_every is not supported yet; use algo.kinodynamic=none")
+    if cfg.algo.get("kinodynamic", "none") == "hard" and cfg.algo.condition_on != "desired":
+        # a plan conditioned on the measured velocity starts at it (exact continuity), and tracking
+        # errors can put it beyond the bound, which the squash of the free control points cannot undo
+        raise ValueError(f"algo.kinodynamic=hard with algo.replan_every bounds every plan only from a start inside "
+                         f"the bound: use algo.condition_on=desired (each plan starts at the previous bounded plan's "
+                         f"desired state), got algo.condition_on={cfg.algo.condition_on}")
 
 
 def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool = True) -> None:

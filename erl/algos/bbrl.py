@@ -28,6 +28,7 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal
 
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
+from erl.collect.replanning_env import DecisionMPs
 from mp.base import unexpand
 
 __all__ = ["BBRLLoss", "normalize"]
@@ -49,6 +50,10 @@ class BBRLLoss(EpisodicLoss):
             is only needed for a kinodynamic bound.
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
         entropy_coeff: coefficient of an entropy bonus (0 in [1]).
+        times, replan_every: for episodes that re-plan (rows of decisions,
+            :func:`erl.collect.replanning_env.decisions`) with ``kinodynamic="penalty"``: the task's
+            control times and the steps of one decision, so that each row's penalty is on the velocity
+            control points of its own decision's MP (the ratios need neither).
 
     The batch is a collected batch in the layout of :func:`erl.collect.episodic_env.episodes`; :meth:`prepare`
     adds ``advantage`` ``[N]``, ``value_target`` ``[N]`` and ``sample_log_prob`` ``[N]``.
@@ -70,10 +75,15 @@ class BBRLLoss(EpisodicLoss):
 
     def __init__(self, policy, critic, trust_region, normalize_advantages: bool = True, entropy_coeff: float = 0.0,
                  shared_cov: bool | None = None, mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0,
-                 max_vel=None):
+                 max_vel=None, times: Tensor | None = None, replan_every: int | None = None):
         super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel)
         self.normalize_advantages = normalize_advantages
         self.entropy_coeff = entropy_coeff
+        if replan_every is not None and kinodynamic == "penalty":
+            if times is None:
+                raise ValueError("BBRLLoss with replan_every and kinodynamic='penalty' needs the task's control times "
+                                 "(times=env.control_times)")
+            self._replanned = DecisionMPs(mp, torch.as_tensor(times), replan_every)
 
     def _value(self, context: Tensor) -> Tensor:
         return self.critic(TensorDict({"context": context}, batch_size=context.shape[:-1]))[self.tensor_keys.value][..., 0]

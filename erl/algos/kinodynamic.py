@@ -34,8 +34,16 @@ weights, ``p(w) = N(w̃; μ, Σ) / |det ∂h/∂w̃|`` with ``log|det ∂h/∂w�
 an old policy. BBRL's ratio of whole parameter vectors and TCE's segment ratios are therefore the
 ratios of the latent plan's Gaussian (whole vector, or the marginals of its trajectory at the
 segment points), and the latent plan is a function of the executed one (``w̃ = h⁻¹(w)``), so both
-trainers run unchanged on it. tests/erl/test_kinodynamic_hard.py checks the bound on dense grids,
-the log-determinant against autograd, and the density against Monte Carlo.
+trainers run unchanged on it (TCE evaluates its segment marginals at the latent plan's positions).
+tests/erl/test_kinodynamic_hard.py checks the bound on dense grids, the log-determinant against
+autograd, and the density against Monte Carlo.
+
+Re-planned episodes (``algo.replan_every``): decision ``k`` plans with its own MP (the episode's MP
+re-planned at ``t_k``), so :class:`DecisionBounds` holds one :class:`VelocityBound` per decision,
+:func:`decision_velocity_penalty` takes each row's control points from its decision's MP, and
+:func:`decision_velocity_violations` checks each decision over the interval it ran. ``hard`` then
+bounds every plan whose start velocity is inside the bound, which ``condition_on="desired"``
+guarantees (each plan starts at the previous bounded plan's desired state).
 
 References:
     [1] Liao, W. et al. (2024). BMP: Bridging the Gap between B-Spline and Movement Primitives.
@@ -51,8 +59,8 @@ from torch import Tensor
 
 from erl.collect.execution import boundary_values
 
-__all__ = ["KINODYNAMIC_MODES", "VelocityBound", "check_mode", "same_noise_weights", "velocity_penalty",
-           "velocity_violations"]
+__all__ = ["KINODYNAMIC_MODES", "VelocityBound", "DecisionBounds", "check_mode", "same_noise_weights",
+           "velocity_penalty", "decision_velocity_penalty", "velocity_violations", "decision_velocity_violations"]
 
 #: ``none``: no bound; ``penalty``: the loss term above; ``hard``: :class:`VelocityBound`
 KINODYNAMIC_MODES = ("none", "penalty", "hard")
@@ -88,15 +96,47 @@ def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, ma
     return mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv).mean()
 
 
+def decision_velocity_penalty(mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
+                              max_vel: Tensor) -> Tensor:
+    """:func:`velocity_penalty` of re-planned decisions: row ``i``'s control points are those of
+    decision ``decision[i]``'s MP (``mps[k]``, its own duration and start state); the mean over all rows."""
+    total = weights.new_zeros(())
+    for k in decision.unique().tolist():
+        rows = (decision == k).nonzero().squeeze(-1)
+        total = total + velocity_penalty(mps[k], weights[rows], init_pos[rows], init_vel[rows], max_vel) * rows.numel()
+    return total / weights.shape[0]
+
+
 @torch.no_grad()
 def velocity_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor,
-                        times_per_second: int = 500) -> Tensor:
+                        times_per_second: int = 500, until: float | None = None) -> Tensor:
     """``[N]`` bool: the desired trajectory of ``weights`` exceeds ``max_vel`` somewhere, checked at
-    ``times_per_second`` points per second over the whole episode (10× box pushing's control rate)."""
-    num = max(2, int(mp.duration * times_per_second) + 1)
-    times = torch.linspace(mp.t0, mp.t0 + mp.duration, num, dtype=weights.dtype, device=weights.device)
+    ``times_per_second`` points per second from the MP's start to ``until`` (default its end: the
+    whole episode; a re-planned decision's MP is executed only up to the next replanning point), 10×
+    box pushing's control rate by default."""
+    end = mp.t0 + mp.duration if until is None else float(until)
+    num = max(2, int((end - mp.t0) * times_per_second) + 1)
+    times = torch.linspace(mp.t0, end, num, dtype=weights.dtype, device=weights.device)
     vel = mp.velocity(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights)))
     return (vel.abs() > max_vel.to(weights)).flatten(1).any(-1)
+
+
+@torch.no_grad()
+def decision_velocity_violations(mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
+                                 max_vel: Tensor, interval: float, maps=None, times_per_second: int = 500) -> Tensor:
+    """:func:`velocity_violations` of re-planned decisions ``[N · K]`` (rows of
+    :func:`erl.collect.replanning_env.decisions`): row ``i`` executed decision ``decision[i]``'s MP
+    (``mps[k]``) with its weights (through ``maps[k]`` in hard mode) from its start state, for
+    ``interval`` seconds, the span checked."""
+    out = torch.zeros(weights.shape[0], dtype=torch.bool, device=weights.device)
+    for k in decision.unique().tolist():
+        rows = (decision == k).nonzero().squeeze(-1)
+        mp, w = mps[k], weights[rows]
+        if maps is not None:
+            w = maps[k](w, init_pos[rows], init_vel[rows])
+        out[rows] = velocity_violations(mp, w, init_pos[rows], init_vel[rows], max_vel, times_per_second,
+                                        until=mp.t0 + interval)
+    return out
 
 
 class VelocityBound(torch.nn.Module):
@@ -162,3 +202,22 @@ class VelocityBound(torch.nn.Module):
         x = v / self.squash_vel.to(v).unsqueeze(-1)
         # log sech² x = 2 (log 2 - |x| - log(1 + e^{-2|x|})), stable for large |x|
         return (2.0 * (math.log(2.0) - x.abs() - torch.nn.functional.softplus(-2.0 * x.abs()))).sum(dim=(-1, -2))
+
+
+class DecisionBounds:
+    """``maps[k]``: the :class:`VelocityBound` of re-planned decision ``k``'s MP (``mps[k]`` of an
+    :class:`erl.collect.replanning_env.DecisionMPs`), built once and kept. Each decision's plan is
+    squashed with its own MP's velocity control points (its phase is the rest of the episode), so
+    the bound holds over every interval; its first velocity control point is the start velocity the
+    plan is conditioned on, inside the bound for ``condition_on="desired"`` (the previous bounded
+    plan's) and for a measured velocity inside the limits."""
+
+    def __init__(self, mps, max_vel, margin: float = 1e-3, device: torch.device | str | None = None):
+        self.mps, self.max_vel, self.margin, self.device = mps, max_vel, margin, device
+        self._maps: dict[int, VelocityBound] = {}
+
+    def __getitem__(self, k: int) -> VelocityBound:
+        if k not in self._maps:
+            self._maps[k] = VelocityBound(self.mps[k], self.max_vel, self.margin).to(self.device)
+        return self._maps[k]
+

@@ -26,7 +26,7 @@ from torchrl.objectives import LossModule
 
 from erl.collect.execution import WEIGHTS_KEY
 
-from erl.algos.kinodynamic import check_mode, same_noise_weights, velocity_penalty
+from erl.algos.kinodynamic import check_mode, decision_velocity_penalty, same_noise_weights, velocity_penalty
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.nets.value import VALUE_KEY
 
@@ -57,6 +57,8 @@ class EpisodeKeys:
     sample_log_prob: NestedKey = "old_log_prob"
     #: what the critic writes
     value: NestedKey = VALUE_KEY
+    #: a row's decision index k (episodes that re-plan, ``replan_every``)
+    decision: NestedKey = "decision"
 
 
 class EpisodicLoss(LossModule):
@@ -96,6 +98,8 @@ class EpisodicLoss(LossModule):
         self.shared_cov = bool(shared_cov)
         self.iteration = 0
         self.mp = mp
+        #: re-planned episodes: the decisions' MPs (``DecisionMPs``; subclasses that re-plan set it)
+        self._replanned = None
         limit = check_mode(kinodynamic, mp, max_vel)
         self.kinodynamic, self.kinodynamic_coeff = kinodynamic, float(kinodynamic_coeff)
         if limit is not None:
@@ -109,8 +113,11 @@ class EpisodicLoss(LossModule):
             return None  # hard: the episodes executed h(w), bounded by construction (VelocityBound)
         k = self.tensor_keys
         w = same_noise_weights(tensordict.get(k.weights), tensordict.get(k.loc), tensordict.get(k.scale_tril), mean_p, tril_p)
-        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, tensordict.get(k.init_pos),
-                                                         tensordict.get(k.init_vel), self.max_vel)
+        init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
+        if self._replanned is not None:  # each decision's control points are those of its own MP
+            return self.kinodynamic_coeff * decision_velocity_penalty(self._replanned, w, init_pos, init_vel,
+                                                                      tensordict.get(k.decision), self.max_vel)
+        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, init_pos, init_vel, self.max_vel)
 
     # TorchRL's keys of the loss (what forward reads and writes)
     @property

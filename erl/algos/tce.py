@@ -149,8 +149,6 @@ class TCELoss(EpisodicLoss):
         pos_des: NestedKey = "pos_des"
         segment_times: NestedKey = "segment_times"
         alive: NestedKey = "alive"
-        #: a row's decision index k (episodes that re-plan, ``replan_every``)
-        decision: NestedKey = "decision"
         #: ``kinodynamic="hard"``: the latent plan's positions ``[N, T, D]`` (float64), where the
         #: segment likelihoods are evaluated (:meth:`TCELoss.prepare` writes them)
         plan_pos: NestedKey = "plan_pos"
@@ -194,8 +192,6 @@ class TCELoss(EpisodicLoss):
             if replan_every - 1 < interval:
                 raise ValueError(f"a decision of replan_every={replan_every} steps holds no segment of interval={interval}; "
                                  f"use algo.loss.interval < {replan_every}")
-            if kinodynamic != "none":
-                raise ValueError("algo.kinodynamic with replanning is not supported yet; use algo.kinodynamic=none")
         self.replan_every = replan_every
         self._replanned = None if replan_every is None else DecisionMPs(mp, self.times, replan_every)
         self.append_phase = append_phase
@@ -226,6 +222,24 @@ class TCELoss(EpisodicLoss):
         with ``kinodynamic="hard"`` the latent plan's (:meth:`prepare`)."""
         k = self.tensor_keys
         return tensordict.get(k.plan_pos if self.kinodynamic == "hard" else k.pos_des)
+
+    def _latent_plan(self, tensordict: TensorDictBase) -> Tensor:
+        """Positions of the plans of the rows' weights (the policy's samples) at the control times
+        ``[N, T, D]``, or for decisions at their interval's ``[N · K, R, D]`` from their own MP."""
+        k = self.tensor_keys
+        weights = tensordict.get(k.weights).to(self.dtype)
+        init_pos, init_vel = tensordict.get(k.init_pos).to(self.dtype), tensordict.get(k.init_vel).to(self.dtype)
+        times = self.times.to(self.dtype)
+        if self.replan_every is None:
+            return self.mp.trajectory(weights, times, **boundary_values(self.mp, init_pos, init_vel)).pos
+        R, decision = self.replan_every, tensordict.get(k.decision)
+        out = torch.empty(weights.shape[0], R, self.mp.num_dof, dtype=self.dtype, device=weights.device)
+        for d in decision.unique().tolist():
+            rows = (decision == d).nonzero().squeeze(-1)
+            mp = self._replanned[d]
+            out[rows] = mp.trajectory(weights[rows], times[d * R:(d + 1) * R],
+                                      **boundary_values(mp, init_pos[rows], init_vel[rows])).pos
+        return out
 
     def segment_log_prob(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase) -> Tensor:
         """``[N, K]`` segment log-likelihoods of the plan's positions (:meth:`_plan_positions`) under
@@ -318,10 +332,7 @@ class TCELoss(EpisodicLoss):
         seg_adv = segment_advantages(reward, values, seg, alive)  # segment advantages [1]
         tensordict.set(k.advantage, normalize(seg_adv) if self.normalize_advantages else seg_adv)
         if self.kinodynamic == "hard":  # the latent plan y(w̃) of the policy's sample, where the Gaussian is
-            bv = boundary_values(self.mp, tensordict.get(k.init_pos).to(self.dtype),
-                                 tensordict.get(k.init_vel).to(self.dtype))
-            plan = self.mp.trajectory(tensordict.get(k.weights).to(self.dtype), self.times.to(self.dtype), **bv)
-            tensordict.set(k.plan_pos, plan.pos)
+            tensordict.set(k.plan_pos, self._latent_plan(tensordict))
         tensordict.set(k.sample_log_prob, self.segment_log_prob(tensordict.get(k.loc), tensordict.get(k.scale_tril), tensordict))
         return tensordict
 

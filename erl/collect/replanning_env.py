@@ -100,10 +100,13 @@ class ReplanningEnv(EnvBase):
         replan_every: control steps per decision, a divisor of the task's ``num_steps``.
         condition_on: ``"measured"`` or ``"desired"``, see the module docstring.
         reset_seed: as :class:`erl.collect.episodic_env.EpisodicEnv`'s.
+        weight_maps: ``weight_maps[k]`` is ``(weights, init_pos, init_vel) -> executed weights`` for
+            decision ``k`` (``algo.kinodynamic=hard``: :class:`erl.algos.kinodynamic.DecisionBounds`,
+            one bound per decision's MP); the action stays the policy's sample.
     """
 
     def __init__(self, task, mp, replan_every: int, condition_on: str = "measured",
-                 reset_seed: Callable[[int], int] | None = None):
+                 reset_seed: Callable[[int], int] | None = None, weight_maps=None):
         T = int(task.num_steps)
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1 or T % replan_every:
             divisors = [r for r in range(1, T + 1) if T % r == 0]
@@ -124,6 +127,7 @@ class ReplanningEnv(EnvBase):
                              "come from the physics, which a shard does not share")
         super().__init__(device=task.device, batch_size=task.batch_size)
         self.task, self.mp, self.replan_every, self.condition_on = task, mp, replan_every, condition_on
+        self.weight_maps = weight_maps
         self.num_decisions = T // replan_every
         self.reset_seed, self._resets = reset_seed, 0
         self._times = task.control_times.to(F64)
@@ -203,6 +207,8 @@ class ReplanningEnv(EnvBase):
         weights = tensordict.get("action").to(F64)
         mp = self.mp_at(k)
         start_pos, start_vel = self._start
+        if self.weight_maps is not None:
+            weights = self.weight_maps[k](weights, start_pos, start_vel)
         rows = slice(k * R, (k + 1) * R)
         here = torch.cat([torch.tensor([mp.condition_time], dtype=F64, device=weights.device), self._times[rows]])
         plan = mp.trajectory(weights, here, **boundary_values(mp, start_pos, start_vel))

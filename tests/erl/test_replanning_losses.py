@@ -173,7 +173,7 @@ def test_training_with_replanning_runs_and_evaluates(tmp_path, algo, kind, condi
 
 @pytest.mark.parametrize("override,match", [
     ("collector=multiprocess", "collector=local"),
-    ("algo.kinodynamic=penalty", "kinodynamic with algo.replan_every"),
+    ("algo.kinodynamic=hard", "algo.condition_on=desired"),
     ("algo.condition_on=planned", "measured or desired"),
 ])
 def test_replanning_errors_say_what_to_use(tmp_path, override, match):
