@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 
 from erl.collect.execution import boundary_values
+from erl.collect.replanning_env import decision_rows
 
 __all__ = ["KINODYNAMIC_MODES", "VelocityBound", "DecisionBounds", "check_mode", "same_noise_weights",
            "velocity_penalty", "decision_velocity_penalty", "velocity_violations", "decision_velocity_violations"]
@@ -101,8 +102,7 @@ def decision_velocity_penalty(mps, weights: Tensor, init_pos: Tensor, init_vel: 
     """:func:`velocity_penalty` of re-planned decisions: row ``i``'s control points are those of
     decision ``decision[i]``'s MP (``mps[k]``, its own duration and start state); the mean over all rows."""
     total = weights.new_zeros(())
-    for k in decision.unique().tolist():
-        rows = (decision == k).nonzero().squeeze(-1)
+    for k, rows in decision_rows(decision):
         total = total + velocity_penalty(mps[k], weights[rows], init_pos[rows], init_vel[rows], max_vel) * rows.numel()
     return total / weights.shape[0]
 
@@ -129,8 +129,7 @@ def decision_velocity_violations(mps, weights: Tensor, init_pos: Tensor, init_ve
     (``mps[k]``) with its weights (through ``maps[k]`` in hard mode) from its start state, for
     ``interval`` seconds, the span checked."""
     out = torch.zeros(weights.shape[0], dtype=torch.bool, device=weights.device)
-    for k in decision.unique().tolist():
-        rows = (decision == k).nonzero().squeeze(-1)
+    for k, rows in decision_rows(decision):
         mp, w = mps[k], weights[rows]
         if maps is not None:
             w = maps[k](w, init_pos[rows], init_vel[rows])

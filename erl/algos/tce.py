@@ -39,7 +39,7 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.algos.bbrl import normalize
 from erl.collect.execution import boundary_values
-from erl.collect.replanning_env import DecisionMPs, episode_states
+from erl.collect.replanning_env import DecisionMPs, decision_rows, episode_states
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
 from mp.base import shared_factor, unexpand
 
@@ -234,8 +234,7 @@ class TCELoss(EpisodicLoss):
             return self.mp.trajectory(weights, times, **boundary_values(self.mp, init_pos, init_vel)).pos
         R, decision = self.replan_every, tensordict.get(k.decision)
         out = torch.empty(weights.shape[0], R, self.mp.num_dof, dtype=self.dtype, device=weights.device)
-        for d in decision.unique().tolist():
-            rows = (decision == d).nonzero().squeeze(-1)
+        for d, rows in decision_rows(decision):
             mp = self._replanned[d]
             out[rows] = mp.trajectory(weights[rows], times[d * R:(d + 1) * R],
                                       **boundary_values(mp, init_pos[rows], init_vel[rows])).pos
@@ -255,8 +254,7 @@ class TCELoss(EpisodicLoss):
         # a shared factor stays one matrix for every decision's rows (indexing the expanded view would
         # copy it into each row, and each row's marginals would then be factored on their own)
         shared = shared_factor(tril)
-        for d in decision.unique().tolist():
-            rows = (decision == d).nonzero().squeeze(-1)
+        for d, rows in decision_rows(decision):
             mp = self._replanned[d]
             bv = boundary_values(mp, init_pos[rows].to(self.dtype), init_vel[rows].to(self.dtype))
             dist = mp.distribution(mean[rows].to(self.dtype), (tril[rows] if shared is None else shared).to(self.dtype),

@@ -39,6 +39,7 @@ loggers (box pushing: the bodies, the box, the rod tip, the goal).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Callable
 
 import torch
@@ -49,7 +50,7 @@ from torchrl.envs import EnvBase
 from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec, seeded_reset
 from erl.collect.execution import boundary_values
 
-__all__ = ["ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decisions", "episode_states"]
+__all__ = ["ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decision_rows", "decisions", "episode_states"]
 
 CONDITION_ON = ("measured", "desired")
 F64 = torch.float64
@@ -75,6 +76,13 @@ class DecisionMPs:
         if k not in self._mps:
             self._mps[k] = self.mp.replanned(float(self.times[k * self.replan_every - 1]))
         return self._mps[k]
+
+
+def decision_rows(decision: torch.Tensor) -> Iterator[tuple[int, torch.Tensor]]:
+    """``(k, rows)`` for each decision index ``k`` in ``decision`` ``[M]`` (rows of decisions), ``rows``
+    the indices of its rows: what is computed with decision ``k``'s MP is computed on them at once."""
+    for k in decision.unique().tolist():
+        yield k, (decision == k).nonzero().squeeze(-1)
 
 
 def episode_states(x: torch.Tensor, num_decisions: int) -> torch.Tensor:
