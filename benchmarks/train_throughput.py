@@ -14,7 +14,10 @@ open loop by a bare ``mj_step`` loop over the same threads (the same contacts); 
 ``critic-floor``: the same number of bare MLP + Adam steps of the critic's shape on the same
 rows; (iii) ``policy-floor``: the same for the policy network alone (its mean MLP and free
 covariance, loss = sum of outputs). ``train`` is the iteration time that :func:`erl.train.train`
-itself logs (``perf/iteration_s``) for the same configuration.
+itself logs (``perf/iteration_s``) for the same configuration, and ``train-physics`` the bare
+replay of that run's own batches (the torques of each iteration, recorded from the task): the
+``train`` line's floor is its own iteration's physics plus the two network floors, so that the
+ratio compares the same work (a batch's physics varies by several per cent with its contacts).
 
 Every number is the fastest over ``--iterations`` iterations (after one warm-up) and over
 ``--rounds`` interleaved rounds: all cases, and both checkouts with ``--baseline``, once per
@@ -199,17 +202,53 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
     if hasattr(env, "close"):
         env.close()
 
-    # what train() itself logs, same configuration
+    # what train() itself logs, same configuration, with the torques of its batches recorded
+    recorded = _record_episodes(type(env))
     with tempfile.TemporaryDirectory() as run_dir:
         with initialize_config_dir(version_base="1.3", config_dir=str(root / "conf")):
             cfg = compose("config", overrides=_overrides(algo, mp_name, threads)
                           + [f"iterations={iterations + 1}", "logger=csv"])
-        erl_train.train(cfg, run_dir)
+        try:
+            erl_train.train(cfg, run_dir)
+        finally:
+            recorded.stop()
         read_metrics = _erl("run", "metrics").read_metrics
 
         rows = read_metrics(Path(run_dir) / "metrics.csv")
-        best["train"] = min(r["perf/iteration_s"] for r in rows[1:]) if len(rows) > 1 else rows[0]["perf/iteration_s"]
+    nets = best["critic-floor"] + best["policy-floor"]
+    timed = list(range(1, len(rows))) or [0]  # the first iteration warms up
+    if len(recorded.batches) == len(rows):  # one recorded batch per iteration (no evaluation episodes)
+        physics = [_bare_physics(task, starts, torques, task.num_threads) for task, starts, torques in recorded.batches]
+        it = min(timed, key=lambda i: rows[i]["perf/iteration_s"] / (physics[i] + nets))
+        best["train"], best["train-physics"] = rows[it]["perf/iteration_s"], physics[it]
+    else:  # a checkout whose task runs its episodes otherwise: the floors of the worker's batches
+        best["train"] = min(rows[i]["perf/iteration_s"] for i in timed)
+        best["train-physics"] = best["physics"]
     return best
+
+
+class _record_episodes:
+    """While alive, every ``run_episodes`` of ``task_cls`` records ``(task, start states, applied
+    torques)``: the physics of train()'s own batches, for their bare replay."""
+
+    def __init__(self, task_cls):
+        self.task_cls, self.batches = task_cls, []
+        self.original = task_cls.__dict__.get("run_episodes")
+        if self.original is None:
+            return
+        spec, original, batches = mujoco.mjtState.mjSTATE_PHYSICS, self.original, self.batches
+
+        def run_episodes(task, *args, **kwargs):
+            starts = np.stack([_state(task.model, d, spec) for d in task._datas])
+            out = original(task, *args, **kwargs)
+            batches.append((task, starts, out["action"].double().numpy()))
+            return out
+
+        task_cls.run_episodes = run_episodes
+
+    def stop(self) -> None:
+        if self.original is not None:
+            self.task_cls.run_episodes = self.original
 
 
 def _state(model, data, spec) -> np.ndarray:
@@ -243,6 +282,16 @@ class _PolicyFloor(nn.Module):
 
 
 # --------------------------------------------------------------------------- driver
+def _merge_rounds(a: dict[str, float], b: dict[str, float]) -> dict[str, float]:
+    """The fastest of two rounds per part and floor; ``train`` with its own batch's physics, from the
+    round where their ratio is best (a pair, not two independent minima)."""
+    out = {k: min(a[k], b[k]) for k in a}
+    ratio = lambda t: t["train"] / (t["train-physics"] + t["critic-floor"] + t["policy-floor"])
+    pick = a if ratio(a) <= ratio(b) else b
+    out["train"], out["train-physics"] = pick["train"], pick["train-physics"]
+    return out
+
+
 def _run_worker(checkout: Path, algo: str, mp: str, iterations: int, threads: int) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(checkout), "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", f"{algo}:{mp}", "--iterations", str(iterations),
@@ -274,13 +323,13 @@ def main(argv=None) -> None:
             for side, checkout in sides.items():
                 t = _run_worker(checkout, *case, args.iterations, args.threads)
                 key = (side, case)
-                best[key] = t if key not in best else {k: min(best[key][k], t[k]) for k in t}
+                best[key] = t if key not in best else _merge_rounds(best[key], t)
                 print(f"round {r + 1}/{args.rounds} {side:8s} {case[0]}+{case[1]}: train {t['train']:.2f} s/iteration",
                       file=sys.stderr, flush=True)
     print(f"\nbudget=full, {args.threads} threads, fastest of {args.iterations} iterations x {args.rounds} rounds; "
           f"load average {os.getloadavg()[0]:.2f}")
     print("part over its floor: collect/physics, critic/critic-floor, policy/policy-floor; "
-          "iteration over the sum of the three floors")
+          "train (erl.train's logged iteration) over its own batch's physics plus the two network floors")
     head = f"{'case':14s} {'part':11s} {'this s':>8s} {'floor s':>8s} {'/floor':>7s}"
     if args.baseline:
         head += f" {'baseline s':>10s} {'speed-up':>8s}"
@@ -289,15 +338,15 @@ def main(argv=None) -> None:
     for case in cases:
         t = best[("this", case)]
         b = best.get(("baseline", case))
-        floor_sum = sum(t[f] for f in FLOORS)
+        floor_sum = t["train-physics"] + t["critic-floor"] + t["policy-floor"]
         for part in PARTS + ("train",):
             fl = floor_sum if part == "train" else t.get(floor_of.get(part, ""), float("nan"))
             line = f"{case[0] + '+' + case[1]:14s} {part:11s} {t[part]:8.3f} {fl:8.3f} {t[part] / fl:7.2f}"
             if b is not None:
                 line += f" {b[part]:10.3f} {b[part] / t[part]:8.2f}"
             print(line)
-        print(f"{'':14s} {'floors':11s} physics {t['physics']:.3f}, critic {t['critic-floor']:.3f}, "
-              f"policy {t['policy-floor']:.3f}")
+        print(f"{'':14s} {'floors':11s} physics {t['physics']:.3f} (train's batch: {t['train-physics']:.3f}), "
+              f"critic {t['critic-floor']:.3f}, policy {t['policy-floor']:.3f}")
 
 
 if __name__ == "__main__":
