@@ -43,7 +43,8 @@ from erl.run.devices import resolve_device
 from erl.collect.episodic_env import EpisodicEnv, episodes
 from erl.collect.replanning_env import DecisionMPs, ReplanningEnv, decisions
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
-from erl.algos.kinodynamic import DecisionBounds, VelocityBound, decision_velocity_violations, velocity_violations
+from erl.algos.kinodynamic import (DecisionBounds, acceleration_violations, decision_violations, make_bound,
+                                   velocity_violations)
 from erl.algos.loss import loss_total
 from erl.run.metrics import MetricsLogger, read_metrics
 from erl.run.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
@@ -57,7 +58,7 @@ from erl.algos.trust_region import TrustRegion
 for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
     importlib.import_module(_module)
 
-__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits"]
+__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +72,20 @@ def velocity_limits(cfg: DictConfig, env) -> list[float] | None:
         return list(cfg.algo.max_vel)
     limits = getattr(env, "joint_vel_limits", None)
     return None if limits is None else list(limits)
+
+
+def acceleration_limits(cfg: DictConfig, env) -> list[float] | None:
+    """``algo.max_acc``, else with ``algo.bound_acc`` the task's ``joint_acc_limits``; None: no
+    acceleration bound (the default)."""
+    if cfg.algo.get("max_acc") is not None:
+        return list(cfg.algo.max_acc)
+    if not cfg.algo.get("bound_acc", False):
+        return None
+    limits = getattr(env, "joint_acc_limits", None)
+    if limits is None:
+        raise ValueError(f"algo.bound_acc=true takes the task's joint_acc_limits, which {type(env).__name__} does "
+                         "not declare: set algo.max_acc=[...] (one per DoF)")
+    return list(limits)
 
 
 def build(cfg: DictConfig) -> dict:
@@ -110,7 +125,8 @@ def build(cfg: DictConfig) -> dict:
     kinodynamic = cfg.algo.get("kinodynamic", "none")
     loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
                           kinodynamic=kinodynamic, kinodynamic_coeff=cfg.algo.get("kinodynamic_coeff", 1.0),
-                          max_vel=None if kinodynamic == "none" else velocity_limits(cfg, env))
+                          max_vel=None if kinodynamic == "none" else velocity_limits(cfg, env),
+                          max_acc=None if kinodynamic == "none" else acceleration_limits(cfg, env))
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,
                 trust_region=trust_region, num_episodes=num_episodes)
 
@@ -191,8 +207,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     policy_net, critic_net = policy.module, critic.module
     shared_cov = loss_fn.shared_cov
     times = env.control_times.to(device)
-    limits = velocity_limits(cfg, env)
+    limits, acc = velocity_limits(cfg, env), acceleration_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
+    acc_limits = None if acc is None else torch.tensor(acc, dtype=torch.float64, device=device)
     # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
     # every decision's, by the bound of its own MP)
     hard = cfg.algo.get("kinodynamic", "none") == "hard"
@@ -200,8 +217,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.to(torch.float64), replan_every)
     weight_map = None
     if hard:
-        weight_map = VelocityBound(mp, limits).to(device) if replan_every is None else DecisionBounds(
-            decision_mps, limits, device=device)
+        weight_map = make_bound(mp, limits, acc).to(device) if replan_every is None else DecisionBounds(
+            decision_mps, limits, device=device, max_acc=acc)
     if replan_every is not None:
         eval_episodic = (ReplanningEnv(eval_env, mp, replan_every, cfg.algo.condition_on, weight_maps=weight_map)
                          if eval_env is not None else None)
@@ -375,16 +392,22 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
         for key in _EPISODE_STATS:
             if key in whole.keys():
                 metrics[f"train/{key}"] = whole[key].float().mean().item()
-        if vel_limits is not None and replan_every is not None:  # each decision's plan over its interval
-            bad = decision_velocity_violations(decision_mps, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"],
-                                               batch[keys.decision], vel_limits, replan_every * env.dt, weight_map)
-            metrics["train/vel_violation_rate"] = bad.reshape(num_episodes, -1).any(-1).float().mean().item()
-        elif vel_limits is not None:  # the executed desired trajectories, checked 10x denser than control
+        # the share of executed desired trajectories beyond the limits, checked 10x denser than control
+        checks = [(name, check, lim) for name, check, lim in (("vel", velocity_violations, vel_limits),
+                                                              ("acc", acceleration_violations, acc_limits))
+                  if lim is not None]
+        if checks and replan_every is not None:  # each decision's plan over its interval
+            for name, check, lim in checks:
+                bad = decision_violations(check, decision_mps, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"],
+                                          batch[keys.decision], lim, replan_every * env.dt, weight_map)
+                metrics[f"train/{name}_violation_rate"] = bad.reshape(num_episodes, -1).any(-1).float().mean().item()
+        elif checks:
             executed = batch[WEIGHTS_KEY]
             if weight_map is not None:
                 executed = weight_map(executed, batch["init_pos"], batch["init_vel"])
-            metrics["train/vel_violation_rate"] = velocity_violations(
-                mp, executed, batch["init_pos"], batch["init_vel"], vel_limits).float().mean().item()
+            for name, check, lim in checks:
+                metrics[f"train/{name}_violation_rate"] = check(
+                    mp, executed, batch["init_pos"], batch["init_vel"], lim).float().mean().item()
         metrics.update(_mean(policy_stats))
         metrics.update(_mean(critic_stats))
         metrics.update({f"diag/{k}": float(v) for k, v in tr_stats.items()})

@@ -235,6 +235,17 @@ class BMP(MovementPrimitive):
         c = self.control_points(params, **values)
         return self._d1.to(dtype=c.dtype, device=c.device) @ c / self.duration
 
+    def acceleration_control_points(self, params: Tensor, **values: Tensor | None) -> Tensor:
+        """Time-acceleration control points ``c''_i / T²`` ``[*B, n - 2, D]`` (units/s²): the velocity
+        control points differentiated once more, a degree ``p - 2`` spline on the knots without the
+        first and last two; the acceleration profile lies in their hull. Needs ``degree >= 2``."""
+        if self._d2 is None:
+            raise ValueError(f"a degree-{self.degree} BMP has no acceleration control points (its acceleration is "
+                             "not a spline); use degree >= 2")
+        c = self.control_points(params, **values)
+        d = (self._d2 @ self._d1).to(dtype=c.dtype, device=c.device)
+        return d @ c / self.duration**2
+
     def velocity_bound_penalty(self, params: Tensor, max_vel: float | Tensor, **values: Tensor | None) -> Tensor:
         """Soft velocity bound: ``Σ_i Σ_d max(|c'_{i,d}| / T - v_max, 0)²``, ``[*B]``."""
         max_vel = torch.as_tensor(max_vel, dtype=params.dtype, device=params.device)

@@ -38,10 +38,18 @@ trainers run unchanged on it (TCE evaluates its segment marginals at the latent 
 tests/erl/test_kinodynamic_hard.py checks the bound on dense grids, the log-determinant against
 autograd, and the density against Monte Carlo.
 
+Acceleration limits (``algo.max_acc``, or ``algo.bound_acc`` for the task's ``joint_acc_limits``)
+bound BMP's acceleration control points ``c''_i / T²`` the same way (the acceleration profile lies
+in their hull): ``penalty`` adds their squared excess, ``hard`` maps with :class:`KinodynamicBound`,
+a radial bijection of the free velocity control points onto the polytope where both the velocity
+and the acceleration control points are inside their bounds (a box no longer suffices, since
+acceleration control points are differences of velocity ones), and runs log
+``train/acc_violation_rate`` from a dense check that includes the knots.
+
 Re-planned episodes (``algo.replan_every``): decision ``k`` plans with its own MP (the episode's MP
 re-planned at ``t_k``), so :class:`DecisionBounds` holds one :class:`VelocityBound` per decision,
 :func:`decision_velocity_penalty` takes each row's control points from its decision's MP, and
-:func:`decision_velocity_violations` checks each decision over the interval it ran. ``hard`` then
+:func:`decision_violations` checks each decision over the interval it ran. ``hard`` then
 bounds every plan whose start velocity is inside the bound, which ``condition_on="desired"``
 guarantees (each plan starts at the previous bounded plan's desired state).
 
@@ -60,8 +68,9 @@ from torch import Tensor
 from erl.collect.execution import boundary_values
 from erl.collect.replanning_env import decision_rows
 
-__all__ = ["KINODYNAMIC_MODES", "VelocityBound", "DecisionBounds", "check_mode", "same_noise_weights",
-           "velocity_penalty", "decision_velocity_penalty", "velocity_violations", "decision_velocity_violations"]
+__all__ = ["KINODYNAMIC_MODES", "VelocityBound", "KinodynamicBound", "make_bound", "DecisionBounds", "check_mode",
+           "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty",
+           "velocity_violations", "acceleration_violations", "decision_violations"]
 
 #: ``none``: no bound; ``penalty``: the loss term above; ``hard``: :class:`VelocityBound`
 KINODYNAMIC_MODES = ("none", "penalty", "hard")
@@ -79,9 +88,23 @@ def check_mode(mode: str, mp, max_vel) -> Tensor | None:
     if max_vel is None:
         raise ValueError(f"algo.kinodynamic={mode!r} needs velocity limits: set algo.max_vel=[...] (one per DoF) "
                          "or use a task with joint_vel_limits")
-    limit = torch.as_tensor(max_vel, dtype=torch.float64).flatten()
-    if limit.numel() not in (1, mp.num_dof) or not torch.isfinite(limit).all() or (limit <= 0).any():
-        raise ValueError(f"algo.max_vel must be 1 or {mp.num_dof} positive finite numbers, got {limit.tolist()}")
+    return _limits("algo.max_vel", max_vel, mp.num_dof)
+
+
+def check_acceleration(mode: str, mp, max_acc) -> Tensor | None:
+    """Validate acceleration limits (None: no acceleration bound); returns them as a tensor."""
+    if max_acc is None or mode == "none":
+        return None
+    if getattr(mp, "degree", 0) < 2:
+        raise ValueError(f"acceleration limits bound BMP's acceleration control points, which a degree-"
+                         f"{getattr(mp, 'degree', None)} {type(mp).__name__} lacks: use a BMP of degree >= 2")
+    return _limits("algo.max_acc", max_acc, mp.num_dof)
+
+
+def _limits(name: str, values, num_dof: int) -> Tensor:
+    limit = torch.as_tensor(values, dtype=torch.float64).flatten()
+    if limit.numel() not in (1, num_dof) or not torch.isfinite(limit).all() or (limit <= 0).any():
+        raise ValueError(f"{name} must be 1 or {num_dof} positive finite numbers, got {limit.tolist()}")
     return limit
 
 
@@ -91,50 +114,74 @@ def same_noise_weights(weights: Tensor, old_mean: Tensor, old_tril: Tensor, mean
     return mean + (tril @ eps).squeeze(-1)
 
 
-def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor) -> Tensor:
-    """Mean over episodes of ``Σ_{i,d} max(|c'_{i,d}| / T − v_max,d, 0)²`` (BMP's velocity control points)."""
+def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor,
+                     max_acc: Tensor | None = None) -> Tensor:
+    """Mean over episodes of ``Σ_{i,d} max(|c'_{i,d}| / T − v_max,d, 0)²`` (BMP's velocity control
+    points), plus ``Σ_{i,d} max(|c''_{i,d}| / T² − a_max,d, 0)²`` with acceleration limits."""
     bv = boundary_values(mp, init_pos.to(weights), init_vel.to(weights))
-    return mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv).mean()
+    out = mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv)
+    if max_acc is not None:
+        acp = mp.acceleration_control_points(weights, **bv)
+        out = out + torch.relu(acp.abs() - max_acc.to(weights)).square().sum(dim=(-1, -2))
+    return out.mean()
 
 
 def decision_velocity_penalty(mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
-                              max_vel: Tensor) -> Tensor:
+                              max_vel: Tensor, max_acc: Tensor | None = None) -> Tensor:
     """:func:`velocity_penalty` of re-planned decisions: row ``i``'s control points are those of
     decision ``decision[i]``'s MP (``mps[k]``, its own duration and start state); the mean over all rows."""
     total = weights.new_zeros(())
     for k, rows in decision_rows(decision):
-        total = total + velocity_penalty(mps[k], weights[rows], init_pos[rows], init_vel[rows], max_vel) * rows.numel()
+        total = total + velocity_penalty(mps[k], weights[rows], init_pos[rows], init_vel[rows], max_vel,
+                                         max_acc) * rows.numel()
     return total / weights.shape[0]
 
 
 @torch.no_grad()
 def velocity_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor,
-                        times_per_second: int = 500, until: float | None = None) -> Tensor:
+                        times_per_second: float = 500, until: float | None = None) -> Tensor:
     """``[N]`` bool: the desired trajectory of ``weights`` exceeds ``max_vel`` somewhere, checked at
     ``times_per_second`` points per second from the MP's start to ``until`` (default its end: the
     whole episode; a re-planned decision's MP is executed only up to the next replanning point), 10×
     box pushing's control rate by default."""
-    end = mp.t0 + mp.duration if until is None else float(until)
-    num = max(2, int((end - mp.t0) * times_per_second) + 1)
-    times = torch.linspace(mp.t0, end, num, dtype=weights.dtype, device=weights.device)
+    times = _check_times(mp, times_per_second, until, weights)
     vel = mp.velocity(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights)))
     return (vel.abs() > max_vel.to(weights)).flatten(1).any(-1)
 
 
 @torch.no_grad()
-def decision_velocity_violations(mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
-                                 max_vel: Tensor, interval: float, maps=None, times_per_second: int = 500) -> Tensor:
-    """:func:`velocity_violations` of re-planned decisions ``[N · K]`` (rows of
-    :func:`erl.collect.replanning_env.decisions`): row ``i`` executed decision ``decision[i]``'s MP
-    (``mps[k]``) with its weights (through ``maps[k]`` in hard mode) from its start state, for
-    ``interval`` seconds, the span checked."""
+def acceleration_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_acc: Tensor,
+                            times_per_second: float = 500, until: float | None = None) -> Tensor:
+    """``[N]`` bool: the desired acceleration exceeds ``max_acc`` somewhere, checked as
+    :func:`velocity_violations` plus at the knots (a cubic B-spline's acceleration is piecewise
+    linear, so its extremes are there)."""
+    times = _check_times(mp, times_per_second, until, weights)
+    if hasattr(mp, "knots"):  # a B-spline's knots (phase) in seconds
+        knots = mp.t0 + mp.knots.to(weights) * mp.duration
+        times = torch.cat([times, knots[(knots >= times[0]) & (knots <= times[-1])]]).sort().values
+    acc = mp.trajectory(weights, times, **boundary_values(mp, init_pos.to(weights), init_vel.to(weights))).acc
+    return (acc.abs() > max_acc.to(weights)).flatten(1).any(-1)
+
+
+def _check_times(mp, times_per_second: float, until: float | None, like: Tensor) -> Tensor:
+    end = mp.t0 + mp.duration if until is None else float(until)
+    num = max(2, int((end - mp.t0) * times_per_second) + 1)
+    return torch.linspace(mp.t0, end, num, dtype=like.dtype, device=like.device)
+
+
+@torch.no_grad()
+def decision_violations(check, mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
+                        limit: Tensor, interval: float, maps=None, times_per_second: float = 500) -> Tensor:
+    """``check`` (:func:`velocity_violations` or :func:`acceleration_violations`) of re-planned
+    decisions ``[N · K]`` (rows of :func:`erl.collect.replanning_env.decisions`): row ``i`` executed
+    decision ``decision[i]``'s MP (``mps[k]``) with its weights (through ``maps[k]`` in hard mode)
+    from its start state, for ``interval`` seconds, the span checked."""
     out = torch.zeros(weights.shape[0], dtype=torch.bool, device=weights.device)
     for k, rows in decision_rows(decision):
         mp, w = mps[k], weights[rows]
         if maps is not None:
             w = maps[k](w, init_pos[rows], init_vel[rows])
-        out[rows] = velocity_violations(mp, w, init_pos[rows], init_vel[rows], max_vel, times_per_second,
-                                        until=mp.t0 + interval)
+        out[rows] = check(mp, w, init_pos[rows], init_vel[rows], limit, times_per_second, until=mp.t0 + interval)
     return out
 
 
@@ -203,20 +250,134 @@ class VelocityBound(torch.nn.Module):
         return (2.0 * (math.log(2.0) - x.abs() - torch.nn.functional.softplus(-2.0 * x.abs()))).sum(dim=(-1, -2))
 
 
-class DecisionBounds:
-    """``maps[k]``: the :class:`VelocityBound` of re-planned decision ``k``'s MP (``mps[k]`` of an
-    :class:`erl.collect.replanning_env.DecisionMPs`), built once and kept. Each decision's plan is
-    squashed with its own MP's velocity control points (its phase is the rest of the episode), so
-    the bound holds over every interval; its first velocity control point is the start velocity the
-    plan is conditioned on, inside the bound for ``condition_on="desired"`` (the previous bounded
-    plan's) and for a measured velocity inside the limits."""
+class KinodynamicBound(VelocityBound):
+    """``mode="hard"`` with acceleration limits: ``h(w̃)`` maps the free velocity control points of
+    ``w̃`` into the polytope where every velocity control point is within ``v_max`` and every
+    acceleration control point within ``a_max`` (acceleration control points are differences of
+    velocity ones, ``c''_i = (p-1)/(u_{i+p+1} - u_{i+2}) (c'_{i+1} - c'_i)``, so the box of
+    :class:`VelocityBound` no longer suffices). Per DoF, with ``K`` that polytope (less the margin)
+    and ``m`` a point inside it (the velocity control points interpolated between the fixed ones),
 
-    def __init__(self, mps, max_vel, margin: float = 1e-3, device: torch.device | str | None = None):
-        self.mps, self.max_vel, self.margin, self.device = mps, max_vel, margin, device
+    .. math::
+        v' = m + (v - m) \frac{\tanh g(v - m)}{g(v - m)}, \qquad
+        g(x) = \max_j \frac{a_j^T x}{b_j - a_j^T m}
+
+    (``g`` the gauge of ``K - m``, positively homogeneous, ``g < 1`` exactly inside): a radial
+    bijection of the free velocity control points onto the interior of ``K``, the identity to first
+    order at ``m``. Like the per-coordinate squash it does not depend on the policy, so the
+    likelihood ratios stay those of the latent plan, and its log-determinant is
+    ``Σ_d [(W - 1) log(tanh g / g) + log sech² g]`` (homogeneity of ``g``).
+
+    Args:
+        mp, max_vel, margin: as :class:`VelocityBound`.
+        max_acc: ``[D]`` or one acceleration bound for all DoFs (units/s²).
+
+    Raises:
+        ValueError: (on call) where the boundary conditions leave no plan inside both bounds from
+            the interpolated point (a start velocity beyond the bound, or one that cannot reach
+            the end velocity within ``a_max``).
+    """
+
+    def __init__(self, mp, max_vel, max_acc, margin: float = 1e-3):
+        super().__init__(mp, max_vel, margin)
+        acc = check_acceleration("hard", mp, max_acc)
+        self.register_buffer("max_acc", acc.expand(mp.num_dof).clone())
+        self.register_buffer("squash_acc", self.max_acc * (1.0 - margin))
+        n1 = mp._d1.shape[0]  # velocity control points
+        fixed = torch.tensor([i for i in range(n1) if i not in set(self.rows.tolist())], dtype=torch.long)
+        d2 = mp._d2.to(torch.float64) / mp.duration  # acceleration control points per velocity one [n-2, n-1]
+        self.register_buffer("fixed", fixed)
+        self.register_buffer("M_free", d2[:, self.rows])  # [n-2, W]
+        self.register_buffer("M_fixed", d2[:, fixed])  # [n-2, F]
+        # the centre: each free velocity control point interpolated (by index) between its fixed neighbours
+        free = self.rows.to(torch.float64)
+        if fixed.numel() == 0:
+            interp = torch.zeros(free.numel(), 0, dtype=torch.float64)
+        else:
+            fx = fixed.to(torch.float64)
+            interp = torch.zeros(free.numel(), fixed.numel(), dtype=torch.float64)
+            for j, i in enumerate(free.tolist()):
+                lo, hi = fx[fx < i], fx[fx > i]
+                if lo.numel() and hi.numel():
+                    a, b = lo.max(), hi.min()
+                    t = (i - a) / (b - a)
+                    interp[j, int((fx == a).nonzero())] = 1.0 - t
+                    interp[j, int((fx == b).nonzero())] = t
+                else:
+                    interp[j, int((fx == (lo.max() if lo.numel() else hi.min())).nonzero())] = 1.0
+        self.register_buffer("interp", interp)  # [W, F]: centre = interp @ fixed velocity control points
+
+    def _parts(self, params: Tensor, init_pos: Tensor, init_vel: Tensor):
+        """Free velocity control points ``v`` ``[*B, D, W]``, the centre ``m`` and the slack of every
+        constraint at it: ``(v, m, up_v, lo_v, up_a, lo_a)`` (upper and lower, each positive inside)."""
+        bv = boundary_values(self.mp, init_pos.to(params), init_vel.to(params))
+        vcp = self.mp.velocity_control_points(params, **bv).transpose(-1, -2)  # [*B, D, n-1]
+        v, vf = vcp[..., self.rows], vcp[..., self.fixed]
+        m = vf @ self.interp.to(v).T  # [*B, D, W]
+        acc_m = m @ self.M_free.to(v).T + vf @ self.M_fixed.to(v).T  # [*B, D, n-2]
+        vmax, amax = self.squash_vel.to(v).unsqueeze(-1), self.squash_acc.to(v).unsqueeze(-1)
+        slack = (vmax - m, vmax + m, amax - acc_m, amax + acc_m)
+        if any(bool((x <= 0).any()) for x in slack):
+            raise ValueError("algo.kinodynamic='hard' with algo.max_acc: the boundary conditions leave no plan inside "
+                             "both bounds here (a start velocity beyond max_vel, or one that cannot reach the end "
+                             "velocity within max_acc over the plan's duration); loosen max_acc or start slower")
+        return v, m, slack
+
+    def _gauge(self, x: Tensor, slack) -> Tensor:
+        """``g(x)`` ``[*B, D]`` of offsets ``x`` ``[*B, D, W]`` from the centre."""
+        up_v, lo_v, up_a, lo_a = slack
+        ax = x @ self.M_free.to(x).T
+        return torch.cat([x / up_v, -x / lo_v, ax / up_a, -ax / lo_a], -1).amax(-1).clamp_min(0.0)
+
+    @staticmethod
+    def _radial(g: Tensor, inverse: bool = False) -> Tensor:
+        """``tanh(g)/g`` (``atanh(g)/g`` for the inverse), 1 at ``g = 0``."""
+        safe = torch.where(g > 0, g, torch.ones_like(g))
+        out = (torch.atanh(safe) if inverse else torch.tanh(safe)) / safe
+        return torch.where(g > 0, out, torch.ones_like(g))
+
+    def forward(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        v, m, slack = self._parts(params, init_pos, init_vel)
+        x = v - m
+        v_new = m + x * self._radial(self._gauge(x, slack)).unsqueeze(-1)
+        return params + ((v_new - v) @ self.A_inv.to(v).T).flatten(-2)
+
+    def inverse(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        v, m, slack = self._parts(params, init_pos, init_vel)
+        y = v - m
+        g = self._gauge(y, slack)
+        if (g >= 1.0).any():
+            raise ValueError("inverse() needs weights whose velocity and acceleration control points lie strictly "
+                             "inside (1 - margin) of the bounds")
+        v_lat = m + y * self._radial(g, inverse=True).unsqueeze(-1)
+        return params + ((v_lat - v) @ self.A_inv.to(v).T).flatten(-2)
+
+    def log_abs_det_jacobian(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
+        v, m, slack = self._parts(params, init_pos, init_vel)
+        g = self._gauge(v - m, slack)
+        W = v.shape[-1]
+        log_sech2 = 2.0 * (math.log(2.0) - g - torch.nn.functional.softplus(-2.0 * g))
+        return ((W - 1) * torch.log(self._radial(g)) + log_sech2).sum(-1)
+
+
+def make_bound(mp, max_vel, max_acc=None, margin: float = 1e-3) -> VelocityBound:
+    """:class:`VelocityBound` (velocity limits), or :class:`KinodynamicBound` with acceleration limits too."""
+    return VelocityBound(mp, max_vel, margin) if max_acc is None else KinodynamicBound(mp, max_vel, max_acc, margin)
+
+
+class DecisionBounds:
+    """``maps[k]``: the bound (:func:`make_bound`) of re-planned decision ``k``'s MP (``mps[k]`` of an
+    :class:`erl.collect.replanning_env.DecisionMPs`), built once and kept. Each decision's plan is
+    squashed with its own MP's control points (its phase is the rest of the episode), so the bound
+    holds over every interval; its first velocity control point is the start velocity the plan is
+    conditioned on, inside the bound for ``condition_on="desired"`` (the previous bounded plan's) and
+    for a measured velocity inside the limits."""
+
+    def __init__(self, mps, max_vel, margin: float = 1e-3, device: torch.device | str | None = None, max_acc=None):
+        self.mps, self.max_vel, self.max_acc, self.margin, self.device = mps, max_vel, max_acc, margin, device
         self._maps: dict[int, VelocityBound] = {}
 
     def __getitem__(self, k: int) -> VelocityBound:
         if k not in self._maps:
-            self._maps[k] = VelocityBound(self.mps[k], self.max_vel, self.margin).to(self.device)
+            self._maps[k] = make_bound(self.mps[k], self.max_vel, self.max_acc, self.margin).to(self.device)
         return self._maps[k]
-

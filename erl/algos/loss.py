@@ -26,7 +26,8 @@ from torchrl.objectives import LossModule
 
 from erl.collect.execution import WEIGHTS_KEY
 
-from erl.algos.kinodynamic import check_mode, decision_velocity_penalty, same_noise_weights, velocity_penalty
+from erl.algos.kinodynamic import (check_acceleration, check_mode, decision_velocity_penalty, same_noise_weights,
+                                   velocity_penalty)
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.nets.value import VALUE_KEY
 
@@ -79,6 +80,8 @@ class EpisodicLoss(LossModule):
             of the weights, and the likelihoods are those of the weights).
         kinodynamic_coeff: weight of that term.
         max_vel: velocity limits, one per DoF (or one for all), for the kinodynamic bound.
+        max_acc: acceleration limits (units/s²), or None: ``penalty`` then also penalises BMP's
+            acceleration control points beyond them (``hard`` bounds them in the executed map).
 
     Attributes:
         iteration (int): the training iteration, for the trust region's entropy schedule; the
@@ -88,7 +91,7 @@ class EpisodicLoss(LossModule):
     default_value_estimator = None
 
     def __init__(self, policy: nn.Module, critic: nn.Module, trust_region: nn.Module, shared_cov: bool | None = None,
-                 mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0, max_vel=None):
+                 mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0, max_vel=None, max_acc=None):
         super().__init__()
         self.policy = policy
         self.critic = critic
@@ -106,6 +109,11 @@ class EpisodicLoss(LossModule):
             self.register_buffer("max_vel", limit)
         else:
             self.max_vel = None
+        acc = check_acceleration(kinodynamic, mp, max_acc)
+        if acc is not None:
+            self.register_buffer("max_acc", acc)
+        else:
+            self.max_acc = None
 
     def _kinodynamic(self, tensordict: TensorDictBase, mean_p: Tensor, tril_p: Tensor) -> Tensor | None:
         """``loss_kinodynamic`` of the projected policy's version of the executed weights (or None)."""
@@ -116,8 +124,9 @@ class EpisodicLoss(LossModule):
         init_pos, init_vel = tensordict.get(k.init_pos), tensordict.get(k.init_vel)
         if self._replanned is not None:  # each decision's control points are those of its own MP
             return self.kinodynamic_coeff * decision_velocity_penalty(self._replanned, w, init_pos, init_vel,
-                                                                      tensordict.get(k.decision), self.max_vel)
-        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, init_pos, init_vel, self.max_vel)
+                                                                      tensordict.get(k.decision), self.max_vel,
+                                                                      self.max_acc)
+        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, init_pos, init_vel, self.max_vel, self.max_acc)
 
     # TorchRL's keys of the loss (what forward reads and writes)
     @property

@@ -110,7 +110,7 @@ class TCELoss(EpisodicLoss):
     :mod:`erl.algos.loss`.
 
     Args:
-        policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel: see
+        policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel, max_acc: see
             :class:`erl.algos.loss.EpisodicLoss`; the critic reads the step observations
             (``critic_in_key``), with the phase appended.
         mp: the :class:`mp.base.MovementPrimitive` whose segment marginals give the ratios.
@@ -182,8 +182,9 @@ class TCELoss(EpisodicLoss):
         kinodynamic_coeff: float = 1.0,
         max_vel=None,
         replan_every: int | None = None,
+        max_acc=None,
     ):
-        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel)
+        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc)
         self.register_buffer("times", torch.as_tensor(times))
         steps = self.times.shape[0]
         if replan_every is not None:

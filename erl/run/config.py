@@ -90,7 +90,7 @@ TRAINER_GIVEN = {
     "policy": ("context_dim", "num_params"),
     "critic": ("in_dim", "in_key"),
     "loss": ("policy", "critic", "trust_region", "mp", "times", "shared_cov", "kinodynamic", "kinodynamic_coeff",
-             "max_vel", "replan_every"),
+             "max_vel", "max_acc", "replan_every"),
 }
 
 
@@ -160,6 +160,11 @@ class AlgoConfig:
     kinodynamic_coeff: float = 1.0
     #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
     max_vel: Optional[list[float]] = None
+    #: acceleration limits per DoF (rad/s²) bounded with the velocities (penalty: a loss on BMP's
+    #: acceleration control points too; hard: a map that bounds both); null: none, unless bound_acc
+    max_acc: Optional[list[float]] = None
+    #: bound accelerations at the task's joint_acc_limits (the Panda's for box pushing) when max_acc is null
+    bound_acc: bool = False
     #: null: one plan per episode; R: re-plan every R control steps (a divisor of the task's steps) from
     #: the state then (erl.collect.replanning_env): the policy sees the step observation at each
     #: replanning point, BBRL's actions are the decisions, TCE's segments lie inside their intervals

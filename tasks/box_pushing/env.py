@@ -20,7 +20,7 @@ from tasks.box_pushing.ik import solve_ik
 from tasks.sharding import check_shard
 from tasks.box_pushing.model import (
     BOX_REGION, BOX_REST_Z, CONTROL_DT, FIXED_START, KD, KP, MIN_GOAL_DISTANCE, NUM_DOF, NUM_STEPS,
-    NUM_SUBSTEPS, PD_TORQUE_LIMIT, Q_MAX, Q_MIN, QD_MAX, TAU_MAX, TIP_HEIGHT, SceneIndex, load_model,
+    NUM_SUBSTEPS, PD_TORQUE_LIMIT, Q_MAX, Q_MIN, QD_MAX, QDD_MAX, TAU_MAX, TIP_HEIGHT, SceneIndex, load_model,
     render_geoms,
 )
 
@@ -144,6 +144,8 @@ class BoxPushingEnv(EnvBase):
     num_dof = NUM_DOF
     #: the Panda's joint velocity limits (rad/s, Franka's datasheet)
     joint_vel_limits = tuple(float(v) for v in QD_MAX)
+    #: the Panda's joint acceleration limits (rad/s², Franka's datasheet; bounded with algo.bound_acc)
+    joint_acc_limits = tuple(float(v) for v in QDD_MAX)
     num_steps = NUM_STEPS
     dt = CONTROL_DT
     duration = NUM_STEPS * CONTROL_DT

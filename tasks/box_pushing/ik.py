@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "DH_A", "DH_D", "DH_ALPHA", "Q_MIN", "Q_MAX", "QD_MAX", "TAU_MAX", "BASE_POS", "ROD_LENGTH",
+    "DH_A", "DH_D", "DH_ALPHA", "Q_MIN", "Q_MAX", "QD_MAX", "QDD_MAX", "TAU_MAX", "BASE_POS", "ROD_LENGTH",
     "HAND_YAW", "Q_REST", "ROD_DOWN_ROT", "forward_kinematics", "solve_ik",
 ]
 
@@ -34,10 +34,11 @@ __all__ = [
 DH_A = np.array([0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088, 0.0])  # a_{i-1} (m)
 DH_D = np.array([0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.0, 0.107])  # d_i (m)
 DH_ALPHA = np.array([0.0, -np.pi / 2, np.pi / 2, np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2, 0.0])  # (rad)
-# Joint position (rad), velocity (rad/s) and torque (N m) limits [1].
+# Joint position (rad), velocity (rad/s), acceleration (rad/s²) and torque (N m) limits [1].
 Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 QD_MAX = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+QDD_MAX = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])  # joint acceleration limits (rad/s²)
 TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 BASE_POS = np.array([0.05, 0.0, 0.0])  # link0 in the world (m), as in panda_rod.xml
 HAND_YAW = -np.pi / 4  # hand about the flange z axis (rad) [1]

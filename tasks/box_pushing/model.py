@@ -8,12 +8,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from tasks.box_pushing.ik import Q_MAX, Q_MIN, QD_MAX, TAU_MAX
+from tasks.box_pushing.ik import Q_MAX, Q_MIN, QD_MAX, QDD_MAX, TAU_MAX
 
 __all__ = [
     "SCENE_PATH", "ROBOT_PATH", "NUM_DOF", "NUM_SUBSTEPS", "NUM_STEPS", "TIMESTEP", "CONTROL_DT",
     "KP", "KD", "PD_TORQUE_LIMIT", "BOX_REGION", "BOX_REST_Z", "TIP_HEIGHT", "MIN_GOAL_DISTANCE",
-    "FIXED_START", "SceneIndex", "load_model", "render_geoms", "Q_MIN", "Q_MAX", "QD_MAX", "TAU_MAX",
+    "FIXED_START", "SceneIndex", "load_model", "render_geoms", "Q_MIN", "Q_MAX", "QD_MAX", "QDD_MAX", "TAU_MAX",
 ]
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"

@@ -13,8 +13,8 @@ import torch
 from scipy.stats import multivariate_normal
 from torchrl.collectors import Collector
 
-from erl.algos.kinodynamic import (DecisionBounds, decision_velocity_penalty, decision_velocity_violations,
-                                   velocity_penalty, velocity_violations)
+from erl.algos.kinodynamic import (DecisionBounds, decision_velocity_penalty, decision_violations, velocity_penalty,
+                                   velocity_violations)
 from erl.algos.tce import TCELoss
 from erl.algos.trust_region import TrustRegion
 from erl.collect.execution import boundary_values
@@ -78,7 +78,8 @@ def test_every_replanned_hard_plan_is_bounded_and_continuous():
             torch.testing.assert_close(roll["plan_start_pos"][n, k + 1], prev.pos[0, 0], rtol=0, atol=1e-9)
             torch.testing.assert_close(roll["plan_start_vel"][n, k + 1], prev.vel[0, 0], rtol=0, atol=1e-9)
     # the trainer's per-decision check agrees
-    assert not decision_velocity_violations(mps, latent, init_pos, init_vel, decision, limits, R * dt, bounds).any()
+    assert not decision_violations(velocity_violations, mps, latent, init_pos, init_vel, decision, limits, R * dt,
+                                   bounds).any()
 
 
 def test_tce_replanned_hard_likelihoods_are_the_latent_plans_marginals():
