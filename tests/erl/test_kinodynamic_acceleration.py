@@ -13,6 +13,7 @@ from erl.algos.kinodynamic import (KinodynamicBound, acceleration_violations, ma
                                    velocity_violations)
 from erl.collect.execution import boundary_values
 from mp import BMP
+from short_runs import train_via_point
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -137,20 +138,8 @@ def test_penalty_adds_the_acceleration_control_points_excess():
 
 
 def _train(tmp_path, *overrides):
-    from hydra import compose, initialize_config_dir
-
-    from erl.run.metrics import read_metrics
-    from erl.run.paths import conf_dir
-    from erl.train import train
-
-    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
-        cfg = compose("config", overrides=["task=via_point", "mp=bmp", "progress=false", "num_threads=1",
-                                           "eval_every=0", "algo.num_envs=8", "algo.episodes_per_env=2",
-                                           "algo.policy_epochs=2", "algo.critic_epochs=2", "algo.critic.hidden=[16]",
-                                           "logger=[csv]", "iterations=3", "algo.max_vel=[1.0]",
-                                           "algo.max_acc=[2.0]", *overrides])
-    train(cfg, tmp_path)
-    return read_metrics(tmp_path / "metrics.csv")
+    return train_via_point(tmp_path, "mp=bmp", "eval_every=0", "iterations=3", "algo.max_vel=[1.0]",
+                           "algo.max_acc=[2.0]", *overrides)
 
 
 @pytest.mark.parametrize("algo", ["tce", "bbrl"])

@@ -22,6 +22,7 @@ from erl.collect.replanning_env import DecisionMPs, ReplanningEnv, decisions
 from erl.nets.policy import WeightSampler, make_policy
 from erl.nets.value import make_value_net
 from mp import BMP
+from short_runs import train_via_point
 from tasks.via_point import ViaPointEnv
 
 torch.set_num_threads(1)
@@ -149,21 +150,8 @@ def test_replanned_penalty_takes_each_decisions_control_points():
 
 
 def _train(tmp_path, *overrides):
-    from hydra import compose, initialize_config_dir
-
-    from erl.run.paths import conf_dir
-    from erl.train import train
-
-    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
-        cfg = compose("config", overrides=["task=via_point", "mp=bmp", "progress=false", "num_threads=1",
-                                           "eval_every=2", "num_eval=8", "algo.num_envs=8", "algo.episodes_per_env=2",
-                                           "algo.policy_epochs=2", "algo.critic_epochs=2", "algo.critic.hidden=[16]",
-                                           "logger=[csv]", "iterations=3", "algo.replan_every=25",
-                                           "algo.max_vel=[1.0]", *overrides])
-    train(cfg, tmp_path)
-    from erl.run.metrics import read_metrics
-
-    return read_metrics(tmp_path / "metrics.csv")
+    return train_via_point(tmp_path, "mp=bmp", "eval_every=2", "num_eval=8", "iterations=3", "algo.replan_every=25",
+                           "algo.max_vel=[1.0]", *overrides)
 
 
 @pytest.mark.parametrize("algo", ["tce", "bbrl"])

@@ -1,0 +1,23 @@
+"""Short in-process training runs on the via-point task, shared by the tests of erl.train's options."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+#: a few seconds per run: 16 episodes per iteration, 2 epochs, a small critic
+VIA_POINT = ["task=via_point", "progress=false", "num_threads=1", "algo.num_envs=8", "algo.episodes_per_env=2",
+             "algo.policy_epochs=2", "algo.critic_epochs=2", "algo.critic.hidden=[16]", "logger=[csv]"]
+
+
+def train_via_point(run_dir: Path, *overrides: str) -> list[dict]:
+    """Train with :data:`VIA_POINT` and ``overrides`` (later ones win) in ``run_dir``; its metrics rows."""
+    from hydra import compose, initialize_config_dir
+
+    from erl.run.metrics import read_metrics
+    from erl.run.paths import conf_dir
+    from erl.train import train
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+        cfg = compose("config", overrides=[*VIA_POINT, *overrides])
+    train(cfg, run_dir)
+    return read_metrics(Path(run_dir) / "metrics.csv")
