@@ -317,10 +317,17 @@ class KinodynamicBound(VelocityBound):
         acc_m = m @ self.M_free.to(v).T + vf @ self.M_fixed.to(v).T  # [*B, D, n-2]
         vmax, amax = self.squash_vel.to(v).unsqueeze(-1), self.squash_acc.to(v).unsqueeze(-1)
         slack = (vmax - m, vmax + m, amax - acc_m, amax + acc_m)
-        if any(bool((x <= 0).any()) for x in slack):
-            raise ValueError("algo.kinodynamic='hard' with algo.max_acc: the boundary conditions leave no plan inside "
-                             "both bounds here (a start velocity beyond max_vel, or one that cannot reach the end "
-                             "velocity within max_acc over the plan's duration); loosen max_acc or start slower")
+        bad = torch.stack([(x <= 0).any(-1) for x in slack]).any(0)  # [*B, D]
+        if bool(bad.any()):
+            rows = bad.any(-1).nonzero()
+            first = tuple(rows[0].tolist())
+            dof = int(bad[first].nonzero()[0])
+            raise ValueError(
+                f"algo.kinodynamic='hard' with algo.max_acc: the boundary conditions of {len(rows)} plan(s) leave no "
+                f"plan inside both bounds from the interpolated start (plan {list(first)}, DoF {dof}: start velocity "
+                f"{float(init_vel[first + (dof,)]):.4g}, max_vel {float(self.max_vel[dof]):.4g}, max_acc "
+                f"{float(self.max_acc[dof]):.4g} over {self.mp.duration:.4g} s): a start velocity beyond max_vel, or "
+                "one that cannot reach the end velocity within max_acc; loosen max_acc or start slower")
         return v, m, slack
 
     def _gauge(self, x: Tensor, slack) -> Tensor:
