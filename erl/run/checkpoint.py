@@ -147,6 +147,8 @@ ADDED_KEYS: dict[str, Any] = {
     "algo.max_vel": None,
     "algo.replan_every": None,
     "algo.condition_on": "measured",
+    "algo.max_acc": None,
+    "algo.bound_acc": False,
 }
 
 

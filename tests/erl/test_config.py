@@ -158,6 +158,8 @@ def test_schema_names_are_not_options():
     ("algo.max_grad_norm=0", "algo.max_grad_norm", "null or a finite number > 0"),
     ("algo.policy.init_std=0", "algo.policy.init_std", "> 0"),
     ("mp.duration=-2", "mp.duration", "> 0"),
+    ("algo.max_vel=[1.0,-2.0]", "algo.max_vel", "finite numbers > 0"),
+    ("algo.max_acc=[0]", "algo.max_acc", "finite numbers > 0"),
 ])
 def test_values_out_of_range_are_named(override, key, allowed):
     cfg = _compose(*override.split())

@@ -89,6 +89,28 @@ def test_resume_refuses_a_different_config(tmp_path):
           tmp_path)
 
 
+def test_checkpoints_of_earlier_versions_still_resume():
+    """The committed box-pushing sweep's TCE+BMP seed-0 checkpoint predates every algo key added
+    since (kinodynamic, max_vel, max_acc, replanning, ...): the resume check (``config_diff``) finds
+    its config equal to today's for the command that made it, and names a key set otherwise."""
+    from omegaconf import OmegaConf
+
+    from erl.run.checkpoint import config_diff
+
+    run = ROOT / "docs/results/box_pushing_medium/runs/tce_bmp_box_pushing_dense/seed_0"
+    old = load_checkpoint(run)["config"]
+    assert "kinodynamic" not in old["algo"]  # an artifact of an earlier version
+    command = ["seed=0", "algo=tce", "mp=bmp", "task=box_pushing_dense", "iterations=329", "name=experiments_box_pushing",
+               "budget=full", "eval_every=10", "checkpoint_every=10", "num_threads=1", "task.num_threads=1",
+               "progress=false"]
+    with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
+        for extra, changed in (([], None), (["algo.bound_acc=true"], "algo.bound_acc"),
+                               (["algo.max_acc=[1.0]"], "algo.max_acc"), (["algo.kinodynamic=hard"], "algo.kinodynamic")):
+            new = OmegaConf.to_container(compose("config", overrides=command + extra), resolve=True, enum_to_str=True)
+            diff = config_diff(old, new)
+            assert diff == [] if changed is None else [d.split(":")[0] for d in diff] == [changed], diff
+
+
 def test_nan_stops_the_run_naming_the_tensor(tmp_path, monkeypatch):
     from tasks.via_point import ViaPointEnv
 
