@@ -168,16 +168,22 @@ class BMP(MovementPrimitive):
     def _spline_bases(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Position, velocity and acceleration bases over all ``n`` control points.
 
-        The last result is kept for the same (unchanged, grad-free) ``times`` tensor:
-        :meth:`basis` and :meth:`offset` are usually called on the same times one after the
-        other, and the Cox–de Boor recursion costs more than both products.
+        The last result is kept for the same (unchanged, grad-free) ``times`` tensor, or on the CPU
+        for equal times: :meth:`basis` and :meth:`offset` are usually called on the same times one
+        after the other, a loss's marginals evaluate the same points at every policy step (a new
+        tensor each time), and the Cox–de Boor recursion costs more than both products.
         """
         last = self._last_bases
-        if last is not None and last[0] is times and last[1] == times._version:
-            return last[2]
+        if last is not None and not times.requires_grad:
+            same = last[0] is times and last[1] == times._version
+            if not same and times.device.type == "cpu" and last[3].shape == times.shape:
+                same = last[3].dtype == times.dtype and last[3].device == times.device and torch.equal(last[3], times)
+            if same:
+                return last[2]
         bases = self._spline_bases_uncached(times)
         if not times.requires_grad:
-            self._last_bases = (times, times._version, bases)  # holds times: its id stays unique
+            # holds times (its id stays unique) and a copy of its values (the caller may change it)
+            self._last_bases = (times, times._version, bases, times.detach().clone())
         return bases
 
     _last_bases: tuple | None = None
