@@ -383,7 +383,7 @@ class TrajectoryDistribution:
         Q = rows.shape[-2]
         n = K * Q * D
         batch = torch.broadcast_shapes(self.batch_shape, index.shape[:-2])
-        sel_loc = _points_flat(loc[..., inv, :, :]).expand(*batch, S, n)  # [*B, S, D·Q·K]
+        sel_loc = _points_flat(_select_points(loc, inv)).expand(*batch, S, n)  # [*B, S, D·Q·K]
         L = self.weight_scale_tril
         if rows.dim() == 3:
             # shared basis rows (times [T], index [S, K]): the covariances differ only where L
@@ -408,7 +408,7 @@ class TrajectoryDistribution:
         Q = rows.shape[-2]
         n = K * Q * D
         num = L.shape[0]
-        sel_rows = rows[..., inv, :, :].transpose(-2, -3)  # [*, S, Q, K, W]
+        sel_rows = _select_points(rows, inv).transpose(-2, -3)  # [*, S, Q, K, W]
         sel_rows = sel_rows.reshape(*sel_rows.shape[:-3], Q * K, W).double()
         # C[s, d, a, e, b] = Σ_kl Σ[d, k, e, l] Ψ_a[k] Ψ_b[l]: outer products of basis rows
         # contracted with Σ_de in one matmul; the (D·T)² covariance is never formed.
@@ -602,6 +602,13 @@ def _points_flat(points: Tensor) -> Tensor:
     return points.permute(*range(points.dim() - 3), -1, -2, -3).reshape(*points.shape[:-3], -1)
 
 
+def _select_points(x: Tensor, inv: Tensor) -> Tensor:
+    """``x[..., inv, :, :]`` (``x`` ``[*B, U, *E]``, ``inv`` ``[S, K]``) → ``[*B, S, K, *E]`` by
+    ``index_select``, whose backward adds into the rows (advanced indexing's backward is an
+    accumulating ``index_put``, 1.5x slower for TCE's shared segment points)."""
+    return x.index_select(-3, inv.reshape(-1)).reshape(*x.shape[:-3], *inv.shape, *x.shape[-2:])
+
+
 def _gather_time(x: Tensor, index: Tensor) -> Tensor:
     """``x`` ``[*Bx, T, *E]`` at ``index`` ``[*Bi, S, K]`` → ``[*B, S, K, *E]`` (B broadcast).
 
@@ -610,6 +617,8 @@ def _gather_time(x: Tensor, index: Tensor) -> Tensor:
     event = x.shape[-2:]
     bx = x.shape[:-3]
     bi = index.shape[:-2]
+    if not bi:  # one index for the batch: select along time
+        return _select_points(x, index)
     batch = torch.broadcast_shapes(bx, bi)
     S, K = index.shape[-2:]
     T = x.shape[-3]
