@@ -222,7 +222,7 @@ class VelocityBound(torch.nn.Module):
         """``v`` ``[*B, D, W]``: the free velocity control points of ``params``."""
         bv = boundary_values(self.mp, init_pos.to(params), init_vel.to(params))
         vcp = self.mp.velocity_control_points(params, **bv)  # [*B, n-1, D]
-        return vcp[..., self.rows, :].transpose(-1, -2)
+        return vcp[..., self.rows.to(vcp.device), :].transpose(-1, -2)
 
     def forward(self, params: Tensor, init_pos: Tensor, init_vel: Tensor) -> Tensor:
         """The executed weights ``h(params)`` ``[*B, P]`` of latent weights ``params``."""
@@ -312,7 +312,7 @@ class KinodynamicBound(VelocityBound):
         constraint at it: ``(v, m, up_v, lo_v, up_a, lo_a)`` (upper and lower, each positive inside)."""
         bv = boundary_values(self.mp, init_pos.to(params), init_vel.to(params))
         vcp = self.mp.velocity_control_points(params, **bv).transpose(-1, -2)  # [*B, D, n-1]
-        v, vf = vcp[..., self.rows], vcp[..., self.fixed]
+        v, vf = vcp[..., self.rows.to(vcp.device)], vcp[..., self.fixed.to(vcp.device)]  # maps may live on another device
         m = vf @ self.interp.to(v).T  # [*B, D, W]
         acc_m = m @ self.M_free.to(v).T + vf @ self.M_fixed.to(v).T  # [*B, D, n-2]
         vmax, amax = self.squash_vel.to(v).unsqueeze(-1), self.squash_acc.to(v).unsqueeze(-1)
