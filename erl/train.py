@@ -282,7 +282,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                 )
         for stale in ("metrics.csv", CHECKPOINT_NAME):
             (run_dir / stale).unlink(missing_ok=True)
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    if start_iter < cfg.iterations or not (run_dir / "config.yaml").exists():
+        # a finished run keeps the config it was trained with (a later version's schema has more keys)
+        OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
     loggers = _make_loggers(cfg, run_dir, env.dt)
     for lg in loggers:
         if isinstance(lg, MetricsLogger):

@@ -89,6 +89,20 @@ def test_resume_refuses_a_different_config(tmp_path):
           tmp_path)
 
 
+def test_a_finished_run_keeps_its_config_file(tmp_path):
+    """Running a finished run's command again does nothing, and leaves its config.yaml as it was
+    (the config it was trained with), not rewritten in today's schema."""
+    args = ("iterations=1", "algo.policy_epochs=1", "algo.critic_epochs=1")
+    train(_cfg(*args), tmp_path)
+    path = tmp_path / "config.yaml"
+    marked = path.read_text() + "# trained with an earlier version\n"
+    path.write_text(marked)
+    train(_cfg(*args), tmp_path)
+    assert path.read_text() == marked
+    train(_cfg("iterations=2", "extend=true", *args[1:]), tmp_path)  # trained on: its config is today's
+    assert "earlier version" not in path.read_text() and "iterations: 2" in path.read_text()
+
+
 def test_checkpoints_of_earlier_versions_still_resume():
     """The committed box-pushing sweep's TCE+BMP seed-0 checkpoint predates every algo key added
     since (kinodynamic, max_vel, max_acc, replanning, ...): the resume check (``config_diff``) finds
