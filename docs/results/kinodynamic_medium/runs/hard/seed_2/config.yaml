@@ -33,6 +33,8 @@ algo:
   kinodynamic: hard
   kinodynamic_coeff: 1.0
   max_vel: null
+  max_acc: null
+  bound_acc: false
   replan_every: null
   condition_on: measured
   policy:
