@@ -216,8 +216,11 @@ class ViaPointEnv(EnvBase):
         u = torch.stack([act[:, :d], act[:, d:]], -1)  # [N, D, 2]
         x = torch.stack([self._q, self._dq], -1)  # [N, D, 2]
         torque = self.kp * (u[..., 0] - self._q) + self.kd * (u[..., 1] - self._dq)
-        x = x @ self._a.T + u @ self._b.T
-        self._q, self._dq = x[..., 0].contiguous(), x[..., 1].contiguous()
+        # x' = A x + B u written out per entry: a batched matmul's rounding depends on the batch size
+        # (BLAS picks its kernel by shape), and a shard's episodes must step as the whole batch's do
+        a, b = self._a, self._b
+        self._q = a[0, 0] * x[..., 0] + a[0, 1] * x[..., 1] + b[0, 0] * u[..., 0] + b[0, 1] * u[..., 1]
+        self._dq = a[1, 0] * x[..., 0] + a[1, 1] * x[..., 1] + b[1, 0] * u[..., 0] + b[1, 1] * u[..., 1]
         self._t = self._t + 1
         reward = -self.action_weight * (torque**2).sum(-1) * self.dt
         via_pos, via_step = self._via()
