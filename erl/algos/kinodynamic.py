@@ -251,7 +251,7 @@ class VelocityBound(torch.nn.Module):
 
 
 class KinodynamicBound(VelocityBound):
-    """``mode="hard"`` with acceleration limits: ``h(w̃)`` maps the free velocity control points of
+    r"""``mode="hard"`` with acceleration limits: ``h(w̃)`` maps the free velocity control points of
     ``w̃`` into the polytope where every velocity control point is within ``v_max`` and every
     acceleration control point within ``a_max`` (acceleration control points are differences of
     velocity ones, ``c''_i = (p-1)/(u_{i+p+1} - u_{i+2}) (c'_{i+1} - c'_i)``, so the box of
@@ -388,3 +388,7 @@ class DecisionBounds:
         if k not in self._maps:
             self._maps[k] = make_bound(self.mps[k], self.max_vel, self.max_acc, self.margin).to(self.device)
         return self._maps[k]
+
+    def cpu(self) -> "DecisionBounds":
+        """The same bounds on the CPU (a collector's workers), each map built there when first used."""
+        return DecisionBounds(self.mps, self.max_vel, self.margin, "cpu", self.max_acc)
