@@ -434,6 +434,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             "perf/wall_time": wall_offset + time.perf_counter() - t_start,
         })
 
+        if replan_every is not None:
+            # re-planned decisions were sampled, and the policy updated, with the normaliser as of the
+            # iteration's start (a shard's decision inputs depend on physics the others do not see);
+            # every decision's inputs join it now, for the next iteration
+            sampler.merge_inputs(batch["context"])
+
         # 6. log
         for lg in loggers:
             lg.log_metrics(metrics, step=it)
@@ -462,32 +468,31 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
     batch (the task's config with ``shard=``) in worker processes or Ray actors."""
     kind = cfg.collector.kind
     replan_every = cfg.algo.get("replan_every")
-    if replan_every is not None:  # whole episodes of K decisions each (local only: _check_replanning)
-        replanning = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
-                                   weight_maps=weight_map)
-        return make_collector("local", sampler, env=replanning, policy_device=device,
-                              frames_per_batch=env.batch_size[0] * replanning.num_decisions)
+    # re-planned episodes are K steps of a ReplanningEnv each (K decisions), one-shot ones one step
+    steps = 1 if replan_every is None else env.num_steps // replan_every
     if kind == "local":
-        return make_collector("local", sampler, env=EpisodicEnv(env, mp, reset_seed=reset_seed, weight_map=weight_map),
-                              policy_device=device)
+        if replan_every is not None:
+            local = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
+                                  weight_maps=weight_map)
+        else:
+            local = EpisodicEnv(env, mp, reset_seed=reset_seed, weight_map=weight_map)
+        return make_collector("local", sampler, env=local, policy_device=device, steps_per_episode=steps)
     total = env.batch_size[0]
     sizes = shard_sizes(total, cfg.collector.workers)
     task_cfg = OmegaConf.to_container(cfg.task, resolve=True)
     factory = hydra.utils.get_class(task_cfg.pop("_target_"))
     threads = cfg.collector.threads_per_worker
     cpu_map = None if weight_map is None else copy.deepcopy(weight_map).cpu()  # the workers run on their CPU
+    replanning = {} if replan_every is None else {"replan_every": replan_every, "condition_on": cfg.algo.condition_on}
     shards = [ShardFactory(factory, mp, sum(sizes[:w]), size, total, reset_seed, threads, cpu_map, seed=cfg.seed,
-                           **task_cfg)
+                           **replanning, **task_cfg)
               for w, size in enumerate(sizes)]
     return make_collector(kind, sampler, shards=shards, policy_device=device, address=cfg.collector.address,
-                          threads_per_worker=threads)
+                          threads_per_worker=threads, steps_per_episode=steps)
 
 
 def _check_replanning(cfg: DictConfig) -> None:
-    """What ``algo.replan_every`` does not combine with (yet), as errors that say what to use."""
-    if cfg.collector.kind != "local":
-        raise ValueError(f"algo.replan_every runs one whole batch in this process; use collector=local, got "
-                         f"collector={cfg.collector.kind}")
+    """What ``algo.replan_every`` does not combine with, as errors that say what to use."""
     if cfg.algo.get("kinodynamic", "none") == "hard" and cfg.algo.condition_on != "desired":
         # a plan conditioned on the measured velocity starts at it (exact continuity), and tracking
         # errors can put it beyond the bound, which the squash of the free control points cannot undo

@@ -7,7 +7,9 @@ it into ``workers`` shards of consecutive episodes (tasks built with ``shard=(of
 (processes) or ``RayCollector`` (Ray actors) with a copy of the sampler. Shards draw the whole
 batch's contexts and keep their own rows, and :class:`erl.nets.policy.WeightSampler` draws episode
 ``i``'s noise as row ``i`` of the batch's, so every kind collects the same batch for the same seed
-(:func:`erl.collect.episodic_env.episodes` puts the rows back in episode order).
+(:func:`erl.collect.episodic_env.episodes` puts the rows back in episode order). With
+``algo.replan_every`` the shards are :class:`erl.collect.replanning_env.ReplanningEnv`s, ``K``
+steps per episode, and :func:`erl.collect.replanning_env.decisions` puts them back in order.
 
 What erl adds to TorchRL here, and why: the shard factories (TorchRL splits frames over workers,
 not one env's episodes), :func:`sync_weights` (a sampler's normaliser buffers must travel with
@@ -27,6 +29,7 @@ from torchrl.envs import EnvBase
 from torchrl.weight_update import MultiProcessWeightSyncScheme
 
 from erl.collect.episodic_env import EpisodicEnv
+from erl.collect.replanning_env import ReplanningEnv
 from erl.run.signatures import parameters
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
@@ -70,16 +73,20 @@ def shard_sizes(num_episodes: int, workers: int) -> list[int]:
 class ShardFactory:
     """Builds, in a worker, the episodic env of episodes ``offset .. offset + size - 1`` of a batch of
     ``total``: ``task_factory(batch_size=[size], shard=(offset, total), **task_kwargs)`` seen by
-    :class:`EpisodicEnv` with ``reset_seed`` (and ``weight_map``). Torch (and, where the task takes ``num_threads``,
-    the physics) run on ``threads`` threads."""
+    :class:`EpisodicEnv` with ``reset_seed`` (and ``weight_map``), or, with ``replan_every``, by
+    :class:`erl.collect.replanning_env.ReplanningEnv` (``condition_on``; ``weight_map`` then holds
+    one map per decision). Torch (and, where the task takes ``num_threads``, the physics) run on
+    ``threads`` threads."""
 
     def __init__(self, task_factory: Callable[..., EnvBase], mp, offset: int, size: int, total: int,
-                 reset_seed: Callable[[int], int] | None, threads: int = 1, weight_map=None, **task_kwargs: Any):
+                 reset_seed: Callable[[int], int] | None, threads: int = 1, weight_map=None,
+                 replan_every: int | None = None, condition_on: str = "measured", **task_kwargs: Any):
         self.task_factory, self.mp, self.weight_map = task_factory, mp, weight_map
         self.offset, self.size, self.total = offset, size, total
         self.reset_seed, self.threads, self.task_kwargs = reset_seed, threads, task_kwargs
+        self.replan_every, self.condition_on = replan_every, condition_on
 
-    def __call__(self) -> EpisodicEnv:
+    def __call__(self) -> EpisodicEnv | ReplanningEnv:
         torch.set_num_threads(self.threads)
         kwargs = dict(self.task_kwargs)
         if _accepts(self.task_factory, "num_threads") and kwargs.get("num_threads") is None:
@@ -88,6 +95,9 @@ class ShardFactory:
             raise ValueError(f"{self.task_factory!r} takes no shard=(offset, total), so its episodes cannot be "
                              "split over workers; use collector=local")
         task = self.task_factory(batch_size=[self.size], shard=(self.offset, self.total), **kwargs)
+        if self.replan_every is not None:
+            return ReplanningEnv(task, self.mp, self.replan_every, self.condition_on, reset_seed=self.reset_seed,
+                                 weight_maps=self.weight_map)
         return EpisodicEnv(task, self.mp, reset_seed=self.reset_seed, weight_map=self.weight_map)
 
 
@@ -100,7 +110,7 @@ def _accepts(factory, name: str) -> bool:
 
 def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards: list[ShardFactory] | None = None,
                    policy_device=None, address: str | None = None, threads_per_worker: int = 1,
-                   frames_per_batch: int | None = None):
+                   frames_per_batch: int | None = None, steps_per_episode: int = 1):
     """A TorchRL collector of one batch per iteration (``total_frames=-1``: it runs until shut down).
 
     Args:
@@ -113,20 +123,23 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
             update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
         threads_per_worker: torch threads (and Ray CPUs) of each worker.
-        frames_per_batch: local only: steps of ``env`` per batch (default: one per episode; a
-            :class:`erl.collect.replanning_env.ReplanningEnv` takes ``N · K``).
+        frames_per_batch: local only: steps of ``env`` per batch (default: ``steps_per_episode`` per
+            episode).
+        steps_per_episode: steps of the env per episode: 1, or the ``K`` decisions of a
+            :class:`erl.collect.replanning_env.ReplanningEnv` (shards: their factories' ``replan_every``).
     """
     if kind not in KINDS:
         raise ValueError(f"collector.kind must be one of {KINDS}, got {kind!r}")
     if kind == "local":
         if env is None:
             raise ValueError("collector=local needs the episodic env")
-        return Collector(env, sampler, frames_per_batch=frames_per_batch or env.batch_size[0], total_frames=-1,
+        frames = frames_per_batch or env.batch_size[0] * steps_per_episode
+        return Collector(env, sampler, frames_per_batch=frames, total_frames=-1,
                          policy_device=policy_device,
                          env_device=env.device, auto_register_policy_transforms=False)
     if not shards:
         raise ValueError(f"collector={kind} needs the shard factories")
-    frames = [s.size for s in shards]
+    frames = [s.size * steps_per_episode for s in shards]
     if kind == "multiprocess":
         # copies of the weights through queues (MultiProcessWeightSyncScheme): with TorchRL's default,
         # shared memory, the workers' normaliser updates would add up in the trainer's policy
@@ -140,8 +153,9 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
     except ImportError as err:
         raise ImportError("collector=ray needs Ray: pip install 'erl[ray]'") from err
     if len(set(frames)) > 1:  # RayCollector stacks its collectors' batches
-        raise ValueError(f"collector=ray needs the batch's {sum(frames)} episodes to split evenly over "
-                         f"collector.workers={len(frames)}; choose a divisor of {sum(frames)}")
+        episodes = sum(s.size for s in shards)
+        raise ValueError(f"collector=ray needs the batch's {episodes} episodes to split evenly over "
+                         f"collector.workers={len(frames)}; choose a divisor of {episodes}")
     init = {"address": address} if address else {"num_cpus": len(shards) * threads_per_worker, "include_dashboard": False}
     # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
     collector = RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62,

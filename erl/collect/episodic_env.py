@@ -12,7 +12,8 @@ collectors can then drive it; :func:`episodes` turns a collected batch into the 
 Every observation also carries ``"sampling"``: what a policy needs to draw this batch's weights the
 same way however its episodes are split over processes (a task built with ``shard=``, see
 :mod:`tasks.sharding`): each episode's index in the whole batch, the batch's size and seed, the
-reset's number, and the mean and variance of the whole batch's contexts
+reset's number (0 for re-planned decisions, whose inputs the trainer merges after collection), and
+the mean and variance of the whole batch's contexts
 (:class:`erl.nets.policy.WeightSampler` reads them).
 
 Examples:
@@ -168,11 +169,16 @@ def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, de
     """A reset's ``"sampling"`` entry (see the module docstring); the context moments are those of
     the whole batch (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update`
     computes them. ``contexts`` are this reset's, used when the task cannot be sharded or when
-    ``whole_batch`` is False (they are then the policy inputs of one unsharded batch)."""
+    ``whole_batch`` is False: then they are policy inputs the env's own rows hold (re-planned
+    decisions), their moments are this shard's, and ``reset_index`` must be 0: there is nothing for
+    a sampler to merge (:class:`erl.collect.replanning_env.ReplanningEnv`: merged after collection)."""
+    if not whole_batch and reset_index != 0:
+        raise ValueError(f"a sampling entry of the env's own rows (whole_batch=False) is never merged by a "
+                         f"sampler: its reset_index must be 0, got {reset_index}")
     n = task.batch_size[0]
     offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
     batch = getattr(task, "batch_contexts", None) if whole_batch else None  # tasks.sharding: left by every full reset
-    contexts = (contexts if batch is None else batch).reshape(total, -1).float()
+    contexts = (contexts if batch is None else batch).reshape(-1, contexts.shape[-1]).float()
 
     def rows(x):  # one value for every episode of this shard (a view, no copies)
         return x.expand(n, *x.shape[1:]) if x.ndim and x.shape[0] == 1 else x

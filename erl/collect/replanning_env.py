@@ -26,8 +26,12 @@ observation at ``t_k`` and the phase ``t_k / T`` (:attr:`ReplanningEnv.context_d
 ``task_context``, ``observation`` (the task's at ``t_k``), ``init_pos`` / ``init_vel`` (the state the
 plan starts from, float32), ``replan_step`` (``t_k``) and ``"sampling"`` (as in
 :mod:`erl.collect.episodic_env`, one entry per decision: decision ``k > 0`` draws its noise from a
-seed derived from the batch's seed and ``k``, and its policy inputs' moments are merged into the
-normaliser once; the batch is not sharded, since a decision's inputs depend on the shard's physics). Under ``("next", "rollout")``: the interval's per-step
+seed derived from the batch's seed and ``k``, episode ``i``'s as row ``i`` of the whole batch's, so a
+task built with ``shard=`` draws its rows of what one process draws). A decision's policy inputs
+depend on the physics, which a shard holds only part of, so no sampler merges them into its
+normaliser while the episodes run (``reset_index`` 0): the whole iteration samples with the
+normaliser as of its start, and erl.train merges every decision's inputs after its update
+(:meth:`erl.nets.policy.WeightSampler.merge_inputs`). Under ``("next", "rollout")``: the interval's per-step
 ``reward`` ``[N, R]``, ``done``, ``observation`` ``[N, R + 1, O]`` (``s_{t_k} .. s_{t_{k+1}}``),
 ``pos_des`` / ``vel_des`` ``[N, R, D]``, the float64 ``plan_start_pos`` / ``plan_start_vel`` (the plan
 at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), ``success``
@@ -130,9 +134,6 @@ class ReplanningEnv(EnvBase):
                              f"got {task.action_mode!r}")
         if T // replan_every > 1:
             mp.replanned(float(task.dt) * replan_every)  # raises for MPs that cannot re-plan (ProMP, BMP without pos+vel)
-        if getattr(task, "episodes_total", task.batch_size[0]) != task.batch_size[0]:
-            raise ValueError("a ReplanningEnv runs one whole batch (collector=local): its decisions' policy inputs "
-                             "come from the physics, which a shard does not share")
         super().__init__(device=task.device, batch_size=task.batch_size)
         self.task, self.mp, self.replan_every, self.condition_on = task, mp, replan_every, condition_on
         self.weight_maps = weight_maps
@@ -185,9 +186,8 @@ class ReplanningEnv(EnvBase):
         n, k = self.batch_size[0], self._k
         phase = torch.full((n, 1), k * self.replan_every / self.task.num_steps, device=self.device)
         context = torch.cat([self._context.float(), obs.float(), phase], dim=-1)
-        # one sampling entry per decision: its own noise seed, its inputs merged into the normaliser once
-        sampling = sampling_entry(self.task, context, _decision_seed(self._seed, k),
-                                  (self._resets - 1) * self.num_decisions + k + 1, self.device, whole_batch=False)
+        # one sampling entry per decision: its own noise seed; its inputs are merged after collection
+        sampling = sampling_entry(self.task, context, _decision_seed(self._seed, k), 0, self.device, whole_batch=False)
         return TensorDict({
             "context": context, "task_context": self._context, "observation": obs.float(),
             "init_pos": self._start[0].float(), "init_vel": self._start[1].float(),
@@ -254,7 +254,8 @@ class ReplanningEnv(EnvBase):
 
 def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     """A collected batch of re-planned episodes ``[N, K]`` (episodes x decisions, e.g. from TorchRL's
-    ``Collector`` with ``frames_per_batch = N · K``) as
+    ``Collector`` with ``frames_per_batch = N · K``; shards' batches in any order, or stacked
+``[workers, N / workers, K]``, are put back in episode order) as
 
     * ``rows`` ``[N · K]``, one per decision in episode order, the losses' layout: ``context`` (the
       policy's input), ``weights``, the behaviour policy's ``weight_mean`` / ``weight_scale_tril``,
@@ -271,9 +272,14 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     from erl.collect.execution import WEIGHTS_KEY
     from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 
+    if data.ndim == 3:  # [workers, N / workers, K] from a RayCollector
+        data = data.reshape(-1, data.shape[-1])
     if data.ndim != 2:
         raise ValueError(f"decisions() expects a batch of [episodes, decisions], got shape {list(data.shape)}")
     n, K = data.shape
+    index = data.get((SAMPLING_KEY, "episode_index"), None)
+    if index is not None and n > 1 and not bool((index[1:, 0] > index[:-1, 0]).all()):
+        data = data[index[:, 0].argsort()]  # collectors over shards may return them in any order
     step = data.get("replan_step")
     if not bool((step == step[:1]).all()) or step[0, 0] != 0:
         raise ValueError("decisions() expects whole episodes, their decisions in order (collect N · K frames "

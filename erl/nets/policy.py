@@ -191,6 +191,10 @@ class WeightSampler(TensorDictModuleBase):
       context normaliser (from the moments in ``"sampling"``) before the mean is computed, as
       erl.train does once per iteration. :meth:`observe` does the same from a collected batch, for
       the trainer's copy of a policy that sampled in other processes; each reset is merged once.
+      Re-planned decisions (:class:`erl.collect.replanning_env.ReplanningEnv`, ``reset_index`` 0)
+      are not merged while sampling: their inputs come from the physics, which a shard holds only
+      part of, so the whole iteration samples with the normaliser as of its start, and the trainer
+      merges every decision's inputs after its update (:meth:`merge_inputs`).
 
     Without ``"sampling"`` (or a seed of -1), ``ε = randn_like(μ)`` from torch's global generator.
     TorchRL's ``ProbabilisticActor`` (:func:`weight_actor`) draws the same distribution with other numbers.
@@ -217,6 +221,12 @@ class WeightSampler(TensorDictModuleBase):
             self.merged_reset.fill_(reset)
             self.policy.module.norm.merge(_batch_value(sampling, "context_mean"), _batch_value(sampling, "context_var"),
                                           int(_batch_value(sampling, "episodes")))
+
+    def merge_inputs(self, inputs: Tensor) -> None:
+        """Merge policy inputs ``[*B, F]`` into the normaliser (with ``update_norm``): a collected batch
+        of re-planned decisions' ``context``, which :meth:`observe` leaves out."""
+        if self.update_norm:
+            self.policy.module.norm.update(inputs)
 
     def forward(self, tensordict):
         self.observe(tensordict)

@@ -172,7 +172,6 @@ def test_training_with_replanning_runs_and_evaluates(tmp_path, algo, kind, condi
 
 
 @pytest.mark.parametrize("override,match", [
-    ("collector=multiprocess", "collector=local"),
     ("algo.kinodynamic=hard", "algo.condition_on=desired"),
     ("algo.condition_on=planned", "measured or desired"),
 ])
