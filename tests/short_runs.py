@@ -21,3 +21,17 @@ def train_via_point(run_dir: Path, *overrides: str) -> list[dict]:
         cfg = compose("config", overrides=[*VIA_POINT, *overrides])
     train(cfg, run_dir)
     return read_metrics(Path(run_dir) / "metrics.csv")
+
+
+def without_perf(rows: list[dict]) -> list[dict]:
+    """Metrics rows without their ``perf/`` timings: what two runs of the same batches share exactly."""
+    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
+
+
+def nudge(module, scale: float = 0.05) -> None:
+    """Change every parameter of ``module`` a little, in place, as an update would."""
+    import torch
+
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn_like(p))

@@ -24,6 +24,7 @@ from erl.nets.policy import WeightSampler, make_policy
 from mp.bmp import BMP
 from tasks.sharding import check_shard
 from tasks.via_point import ViaPointEnv
+from short_runs import nudge, without_perf
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -118,9 +119,7 @@ def _collect(kind: str, iterations: int = 3, n: int = 12, workers: int = 2):
             sampler.observe(data)
             norm = policy.module.norm
             out.append((episodes(data), norm.mean.clone(), norm.var.clone(), float(norm.count)))
-            with torch.no_grad():
-                for p in policy.parameters():
-                    p.add_(0.05 * torch.randn_like(p))
+            nudge(policy)
     finally:
         close_collector(collector)
     return out
@@ -162,10 +161,6 @@ def _train(run_dir: Path, *extra: str, timeout: int = 400) -> subprocess.Complet
                           env=env, capture_output=True, text=True, timeout=timeout)
 
 
-def _strip(rows):
-    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
-
-
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("local")
@@ -178,14 +173,14 @@ def test_train_on_two_ray_workers_equals_local(tmp_path, local_run):
     run = tmp_path / "ray"
     res = _train(run, "iterations=2", "collector=ray", "collector.workers=2")
     assert res.returncode == 0, res.stderr[-3000:]
-    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(local_run / "metrics.csv"))
+    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(local_run / "metrics.csv"))
 
 
 def test_train_on_two_processes_equals_local(tmp_path, local_run):
     run = tmp_path / "mp"
     res = _train(run, "iterations=2", "collector=multiprocess", "collector.workers=2")
     assert res.returncode == 0, res.stderr[-3000:]
-    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(local_run / "metrics.csv"))
+    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(local_run / "metrics.csv"))
 
 
 def _ray_actor_pids() -> list[int]:
@@ -226,7 +221,7 @@ def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     full = _train(tmp_path / "full", f"iterations={iterations}")
     assert full.returncode == 0, full.stderr[-3000:]
-    assert _strip(read_metrics(run / "metrics.csv")) == _strip(read_metrics(tmp_path / "full" / "metrics.csv"))
+    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(tmp_path / "full" / "metrics.csv"))
 
 
 def test_hard_velocity_bound_on_two_processes_equals_local(tmp_path):
@@ -237,5 +232,5 @@ def test_hard_velocity_bound_on_two_processes_equals_local(tmp_path):
         res = _train(run, *hard, *extra)
         assert res.returncode == 0, res.stderr[-3000:]
     rows = read_metrics(split / "metrics.csv")
-    assert _strip(rows) == _strip(read_metrics(local / "metrics.csv"))
+    assert without_perf(rows) == without_perf(read_metrics(local / "metrics.csv"))
     assert [r["train/vel_violation_rate"] for r in rows] == [0.0, 0.0]

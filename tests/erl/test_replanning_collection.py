@@ -5,10 +5,6 @@ normaliser as of the iteration's start, which then merges all decisions' inputs.
 from __future__ import annotations
 
 import copy
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,12 +13,11 @@ from tensordict import TensorDict
 from erl.collect.collection import IterationSeeds, ShardFactory, close_collector, make_collector, shard_sizes, sync_weights
 from erl.collect.replanning_env import ReplanningEnv, decisions
 from erl.nets.policy import MEAN_KEY, WeightSampler, make_policy
-from erl.run.metrics import read_metrics
 from mp.bmp import BMP
 from tasks.via_point import ViaPointEnv
+from short_runs import nudge, train_via_point, without_perf
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[2]
 N, R = 12, 25  # episodes per batch, control steps per decision (via point: 100 steps, so K = 4)
 
 
@@ -55,9 +50,7 @@ def _collect(kind: str, iterations: int = 3, workers: int = 2):
             sampler.merge_inputs(rows["context"])
             norm = policy.module.norm
             out.append((rows, before, norm.mean.clone(), norm.var.clone(), float(norm.count)))
-            with torch.no_grad():
-                for p in policy.parameters():
-                    p.add_(0.05 * torch.randn_like(p))
+            nudge(policy)
     finally:
         close_collector(collector)
     return out
@@ -103,19 +96,7 @@ def test_every_decision_samples_with_the_normaliser_of_the_iteration_start(local
 
 
 # ---------------------------------------------------------------------- erl.train
-ARGS = ["task=via_point", "mp=bmp", "progress=false", "eval_every=2", "num_eval=8", "num_threads=1",
-        "algo.num_envs=8", "algo.episodes_per_env=2", "algo.policy_epochs=2", "algo.critic_epochs=2",
-        "algo.critic.hidden=[16]", "checkpoint_every=1", "seed=3", "iterations=2", "algo.replan_every=25"]
-
-
-def _train(run_dir: Path, *extra: str, timeout: int = 400) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "erl.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def _strip(rows):
-    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
+ARGS = ["mp=bmp", "eval_every=2", "num_eval=8", "checkpoint_every=1", "seed=3", "iterations=2", "algo.replan_every=25"]
 
 
 @pytest.mark.parametrize("extra", [
@@ -123,13 +104,10 @@ def _strip(rows):
     ["algo=bbrl", "algo.kinodynamic=hard", "algo.max_vel=[1.0]", "algo.condition_on=desired"],
 ], ids=["tce", "bbrl-hard"])
 def test_replanning_train_on_two_processes_equals_local(tmp_path, extra):
-    runs = {}
-    for name, collector in (("local", []), ("mp", ["collector=multiprocess", "collector.workers=2"])):
-        res = _train(tmp_path / name, *extra, *collector)
-        assert res.returncode == 0, res.stderr[-3000:]
-        runs[name] = read_metrics(tmp_path / name / "metrics.csv")
+    runs = {name: train_via_point(tmp_path / name, *ARGS, *extra, *collector)
+            for name, collector in (("local", []), ("mp", ["collector=multiprocess", "collector.workers=2"]))}
     assert len(runs["mp"]) == 2
-    assert _strip(runs["mp"]) == _strip(runs["local"])
+    assert without_perf(runs["mp"]) == without_perf(runs["local"])
     if "algo.kinodynamic=hard" in extra:
         assert [r["train/vel_violation_rate"] for r in runs["mp"]] == [0.0, 0.0]
 

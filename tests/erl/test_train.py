@@ -14,6 +14,7 @@ from erl.collect.episodic_env import EpisodicEnv
 from erl.run.metrics import read_metrics
 from erl.run.optim import NonFiniteError
 from erl.train import train
+from short_runs import without_perf
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,10 +46,6 @@ def test_learns_on_via_point(tmp_path, algo, mp):
         assert key in rows[0]
 
 
-def _strip(rows):
-    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
-
-
 def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypatch):
     overrides = ["algo=tce", "mp=bmp", "iterations=7", "checkpoint_every=3", "eval_every=2", "num_eval=8",
                  "algo.policy_epochs=3", "algo.critic_epochs=3"]
@@ -76,7 +73,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
 
     a, b = read_metrics(full / "metrics.csv"), read_metrics(broken / "metrics.csv")
     assert [int(r["iteration"]) for r in b] == list(range(7))  # no loss, no duplicates
-    assert _strip(a) == _strip(b)
+    assert without_perf(a) == without_perf(b)
     pa, pb = load_checkpoint(full)["policy"], load_checkpoint(broken)["policy"]
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
 

@@ -22,6 +22,7 @@ import pytest
 
 from erl.logging import read_mcap
 from erl.run.metrics import read_metrics
+from short_runs import without_perf
 
 ROOT = Path(__file__).resolve().parents[2]
 ITERATIONS = 40
@@ -44,10 +45,6 @@ def _rows(run: Path) -> int:
         return max(0, len((run / "metrics.csv").read_text().splitlines()) - 1)
     except OSError:
         return 0
-
-
-def _strip(rows):
-    return [{k: v for k, v in r.items() if not k.startswith("perf/")} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +90,7 @@ def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
 
     rows = read_metrics(run / "metrics.csv")
     assert [int(r["iteration"]) for r in rows] == list(range(ITERATIONS))  # none lost, none twice
-    assert _strip(rows) == _strip(read_metrics(reference / "metrics.csv"))  # and the same numbers
+    assert without_perf(rows) == without_perf(read_metrics(reference / "metrics.csv"))  # and the same numbers
     assert not list(run.glob("*.tmp"))
 
     with warnings.catch_warnings(record=True):  # files of killed launches may be cut or empty
