@@ -4,8 +4,12 @@ Times ``--batches`` collections of one ``budget=full`` batch (38 envs x 4 episod
 15,200 control steps) after one warm-up batch, for the in-process collector (the baseline: one
 task whose physics runs on ``--threads`` threads) and for the batch split over ``--threads``
 processes or Ray actors of one thread each. Prints interactions/s and the ratio to the baseline.
+With ``--replan-every R`` the episodes re-plan every R control steps
+(:class:`erl.collect.replanning_env.ReplanningEnv`, stepped through the task's ``step``; shards of
+them on the workers), the baseline again the in-process collector of the same episodes.
 
     python benchmarks/collection_throughput.py --batches 5
+    python benchmarks/collection_throughput.py --batches 3 --replan-every 25
 """
 
 from __future__ import annotations
@@ -17,27 +21,36 @@ import torch
 
 from erl.collect.collection import IterationSeeds, ShardFactory, close_collector, make_collector, shard_sizes, sync_weights
 from erl.collect.episodic_env import EpisodicEnv, episodes
+from erl.collect.replanning_env import ReplanningEnv, decisions
 from erl.nets.policy import WeightSampler, make_policy
 from mp import BMP
 from tasks.box_pushing import BoxPushingEnv
 
 
-def _time(kind: str, episodes_per_batch: int, threads: int, batches: int) -> tuple[float, float]:
+def _time(kind: str, episodes_per_batch: int, threads: int, batches: int,
+          replan_every: int | None = None) -> tuple[float, float]:
     """(seconds per batch, seconds to start the collector)."""
     torch.manual_seed(0)
     mp = BMP(7, 8, 3, duration=BoxPushingEnv.duration, start="pos+vel", end="vel")
-    policy = make_policy(4, mp.num_params)
-    sampler = WeightSampler(policy)
     seeds = IterationSeeds(0)
+    steps = 1 if replan_every is None else BoxPushingEnv.num_steps // replan_every
     t0 = time.perf_counter()
     if kind == "local":
-        env = EpisodicEnv(BoxPushingEnv(batch_size=[episodes_per_batch], num_threads=threads), mp, reset_seed=seeds)
-        collector = make_collector("local", sampler, env=env)
+        task = BoxPushingEnv(batch_size=[episodes_per_batch], num_threads=threads)
+        env = (EpisodicEnv(task, mp, reset_seed=seeds) if replan_every is None
+               else ReplanningEnv(task, mp, replan_every, reset_seed=seeds))
+        sampler = WeightSampler(make_policy(env.observation_spec["context"].shape[-1], mp.num_params))
+        collector = make_collector("local", sampler, env=env, steps_per_episode=steps)
     else:
+        probe = BoxPushingEnv(batch_size=[1])
+        inputs = ReplanningEnv(probe, mp, replan_every).context_dim if replan_every else probe.context_dim
+        sampler = WeightSampler(make_policy(inputs, mp.num_params))
         sizes = shard_sizes(episodes_per_batch, threads)
-        shards = [ShardFactory(BoxPushingEnv, mp, sum(sizes[:w]), n, episodes_per_batch, seeds, threads=1)
+        shards = [ShardFactory(BoxPushingEnv, mp, sum(sizes[:w]), n, episodes_per_batch, seeds, threads=1,
+                               replan_every=replan_every)
                   for w, n in enumerate(sizes)]
-        collector = make_collector(kind, sampler, shards=shards, threads_per_worker=1)
+        collector = make_collector(kind, sampler, shards=shards, threads_per_worker=1, steps_per_episode=steps)
+    gather = episodes if replan_every is None else decisions
     it = iter(collector)
     sync_weights(collector, sampler)
     sampler.observe(next(it))  # warm-up (and, for the workers, their start)
@@ -47,7 +60,7 @@ def _time(kind: str, episodes_per_batch: int, threads: int, batches: int) -> tup
         sync_weights(collector, sampler)
         data = next(it)
         sampler.observe(data)
-        episodes(data)
+        gather(data)
     per_batch = (time.perf_counter() - t0) / batches
     close_collector(collector)
     return per_batch, start
@@ -59,13 +72,14 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=152, help="episodes per batch (budget=full: 152)")
     ap.add_argument("--threads", type=int, default=2, help="cores: physics threads in-process, or workers")
     ap.add_argument("--kinds", default="local,multiprocess,ray")
+    ap.add_argument("--replan-every", type=int, default=None, help="re-plan every R control steps (default: one plan)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     steps = args.episodes * BoxPushingEnv.num_steps
     rows = []
     for kind in args.kinds.split(","):
         try:
-            per_batch, start = _time(kind, args.episodes, args.threads, args.batches)
+            per_batch, start = _time(kind, args.episodes, args.threads, args.batches, args.replan_every)
         except ImportError as err:
             print(f"{kind}: skipped ({err})")
             continue
