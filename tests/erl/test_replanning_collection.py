@@ -150,3 +150,29 @@ def test_a_shard_own_sampling_entry_is_never_merged():
     assert entry["episode_index"].tolist() == [3, 4, 5] and entry["episodes"].tolist() == [6] * 3
     with pytest.raises(ValueError, match="reset_index must be 0, got 2"):
         sampling_entry(task, torch.ones(3, 5), 7, 2, "cpu", whole_batch=False)
+
+
+def test_a_resumed_replanning_run_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    """The normaliser merged after each update is in the checkpoint: a run stopped right after its
+    checkpoint at iteration 2 and run again gives the metrics of one run straight through (the
+    replanning sweep resumes so across sessions)."""
+    import erl.train
+
+    args = [*ARGS, "algo=tce", "eval_every=1", "iterations=4"]
+    full = train_via_point(tmp_path / "full", *args)
+    save = erl.train.save_checkpoint
+
+    class Stop(Exception):
+        pass
+
+    def save_then_stop(run_dir, state):
+        save(run_dir, state)
+        if state["iteration"] == 2:
+            raise Stop
+
+    monkeypatch.setattr(erl.train, "save_checkpoint", save_then_stop)
+    with pytest.raises(Stop):
+        train_via_point(tmp_path / "split", *args)
+    monkeypatch.setattr(erl.train, "save_checkpoint", save)
+    split = train_via_point(tmp_path / "split", *args)
+    assert len(split) == 4 and without_perf(split) == without_perf(full)
