@@ -255,7 +255,7 @@ class ReplanningEnv(EnvBase):
 def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     """A collected batch of re-planned episodes ``[N, K]`` (episodes x decisions, e.g. from TorchRL's
     ``Collector`` with ``frames_per_batch = N · K``; shards' batches in any order, or stacked
-``[workers, N / workers, K]``, are put back in episode order) as
+    ``[workers, N / workers, K]``, are put back in episode order) as
 
     * ``rows`` ``[N · K]``, one per decision in episode order, the losses' layout: ``context`` (the
       policy's input), ``weights``, the behaviour policy's ``weight_mean`` / ``weight_scale_tril``,
