@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from mp.base import BoundaryValues, MovementPrimitive, check_finite
+from mp._last_result import LastResult
 from mp.bspline import bspline_basis, clamped_uniform_knots, derivative_matrix
 
 __all__ = ["BMP"]
@@ -82,6 +83,7 @@ class BMP(MovementPrimitive):
         clamp_times: bool = False,
     ):
         super().__init__(num_dof, duration, t0, clamp_times)
+        self._bases_cache = LastResult()
         if isinstance(weights_scale, bool) or not (isinstance(weights_scale, (int, float)) and 0 < weights_scale < float("inf")):
             raise ValueError(f"weights_scale must be a positive finite number, got {weights_scale!r}")
         if isinstance(degree, bool) or not isinstance(degree, int) or degree < 1:
@@ -166,27 +168,10 @@ class BMP(MovementPrimitive):
 
     # ------------------------------------------------------------------ basis
     def _spline_bases(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Position, velocity and acceleration bases over all ``n`` control points.
-
-        The last result is kept for the same (unchanged, grad-free) ``times`` tensor, or on the CPU
-        for equal times: :meth:`basis` and :meth:`offset` are usually called on the same times one
-        after the other, a loss's marginals evaluate the same points at every policy step (a new
-        tensor each time), and the Cox–de Boor recursion costs more than both products.
-        """
-        last = self._last_bases
-        if last is not None and not times.requires_grad:
-            same = last[0] is times and last[1] == times._version
-            if not same and times.device.type == "cpu" and last[3].shape == times.shape:
-                same = last[3].dtype == times.dtype and last[3].device == times.device and torch.equal(last[3], times)
-            if same:
-                return last[2]
-        bases = self._spline_bases_uncached(times)
-        if not times.requires_grad:
-            # holds times (its id stays unique) and a copy of its values (the caller may change it)
-            self._last_bases = (times, times._version, bases, times.detach().clone())
-        return bases
-
-    _last_bases: tuple | None = None
+        """Position, velocity and acceleration bases over all ``n`` control points, kept for the same
+        times (:class:`mp._last_result.LastResult`): the Cox–de Boor recursion costs more than the
+        products of :meth:`basis` and :meth:`offset` that follow."""
+        return self._bases_cache(times, self._spline_bases_uncached)
 
     def _spline_bases_uncached(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         u = self.phase(times)

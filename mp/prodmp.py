@@ -46,6 +46,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from mp._last_result import LastResult
 from mp._rbf import check_rbf_args, normalized_rbf, rbf_centers
 from mp.base import BoundaryValues, MovementPrimitive
 
@@ -175,6 +176,7 @@ class ProDMP(MovementPrimitive):
             self._bandwidth_x = self.width_factor / (centers_x[1:] - centers_x[:-1]) ** 2  # [N]
         self._precompute()
         self._cache: dict = {}
+        self._basis_cache = LastResult()
         self._condition_s = 0.0  # scaled time of the initial conditions (replanned: > 0)
 
     # ------------------------------------------------------------------ precomputation
@@ -248,6 +250,7 @@ class ProDMP(MovementPrimitive):
         mp = copy.copy(self)  # shares the read-only tables
         mp._condition_s = (at - self.t0) / self.duration
         mp._cache = self._cache
+        mp._basis_cache = LastResult()  # its basis differs from this one's at the same times
         return mp
 
     def _scaled_time(self, times: Tensor) -> Tensor:
@@ -263,8 +266,13 @@ class ProDMP(MovementPrimitive):
 
         Returns:
             ``(psi, dpsi, ddpsi)``, each ``[*B, T, num_basis + 1]`` (the last column is the goal):
-            value, first and second time derivative (1/s, 1/s²).
+            value, first and second time derivative (1/s, 1/s²); kept for the same times
+            (:class:`mp._last_result.LastResult`: a loss's marginals read the same points at every
+            policy step), so read-only.
         """
+        return self._basis_cache(times, self._basis_uncached)
+
+    def _basis_uncached(self, times: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         s = self._scaled_time(times)
         psi, dpsi, ddpsi = self._global_basis(s)
         if self._condition_s == 0.0:
