@@ -232,33 +232,26 @@ def test_bad_inputs_raise():
     assert torch.isfinite(out.pos).all()
 
 
-def test_basis_cache_hits_equal_times_and_misses_changed_ones(monkeypatch):
+def test_basis_cache_hits_equal_times_and_misses_changed_ones(count_calls):
     """The B-spline bases are computed once for the same times, whether the same tensor or a new one
     with equal values (a loss's marginals at every policy step), and again after any change,
     including an in-place one of the cached tensor; cached results equal fresh ones."""
     from mp.bmp import BMP as _BMP
 
     mp = _BMP(2, 7, 3, duration=1.0)
-    calls = {"n": 0}
-    original = _BMP._spline_bases_uncached
-
-    def counting(self, times):
-        calls["n"] += 1
-        return original(self, times)
-
-    monkeypatch.setattr(_BMP, "_spline_bases_uncached", counting)
+    calls, original = count_calls(_BMP, "_spline_bases_uncached")
     t = torch.linspace(0.1, 0.9, 5, dtype=torch.float64)
     first = mp.basis(t)
     mp.basis(t)
     mp.basis(t.clone())  # equal values, another tensor
-    assert calls["n"] == 1
+    assert len(calls) == 1
     t2 = t.clone()
     t2[2] += 1e-3
     moved = mp.basis(t2)
-    assert calls["n"] == 2
+    assert len(calls) == 2
     t2[2] -= 1e-3  # in place: the cached values are a copy, so this is a miss, not a stale hit
     back = mp.basis(t2)
-    assert calls["n"] == 3
+    assert len(calls) == 3
     fresh = original(mp, t2 + 0.0)
     coef = mp._coef[:, : mp.num_weights].to(torch.float64)
     for a, b in zip(back, fresh):

@@ -229,35 +229,28 @@ def test_bad_inputs_raise_value_error():
                       init_pos=torch.zeros(4, 2), init_vel=torch.zeros(4, 2))
 
 
-def test_basis_cache_hits_equal_times_and_a_replanned_copy_keeps_its_own(monkeypatch):
+def test_basis_cache_hits_equal_times_and_a_replanned_copy_keeps_its_own(count_calls):
     """The basis is computed once for the same times (the same tensor, or equal values in a new one)
     and again after an in-place change; a replanned ProDMP (a copy of this one) never returns this
     one's cached basis, whose initial conditions sit elsewhere."""
     mp = ProDMP(2, 6, 1.0, alpha=10.0, auto_scale_basis=True)
-    calls = {"n": 0}
-    original = ProDMP._basis_uncached
-
-    def counting(self, times):
-        calls["n"] += 1
-        return original(self, times)
-
-    monkeypatch.setattr(ProDMP, "_basis_uncached", counting)
+    calls, original = count_calls(ProDMP, "_basis_uncached")
     t = torch.linspace(0.55, 0.95, 5, dtype=torch.float64)
     first = mp.basis(t)
     mp.basis(t)
     again = mp.basis(t.clone())
-    assert calls["n"] == 1 and all(a is b for a, b in zip(first, again))
+    assert len(calls) == 1 and all(a is b for a, b in zip(first, again))
     t2 = t.clone()
     mp.basis(t2)
     t2[1] += 1e-3  # in place: a miss
     moved = mp.basis(t2)
-    assert calls["n"] == 2 and not torch.equal(moved[0], first[0])
+    assert len(calls) == 2 and not torch.equal(moved[0], first[0])
     for a, b in zip(moved, original(mp, t2.clone())):
         assert torch.equal(a, b)
     mp.basis(t)  # this one's cache now holds t
-    assert calls["n"] == 3
+    assert len(calls) == 3
     replanned = mp.replanned(0.5)
     mine = replanned.basis(t)
-    assert calls["n"] == 4
+    assert len(calls) == 4
     for a, b, parent in zip(mine, original(replanned, t.clone()), first):
         assert torch.equal(a, b) and not torch.allclose(a, parent)
