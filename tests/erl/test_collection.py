@@ -102,6 +102,9 @@ def test_task_without_shard_is_refused_for_workers():
 # ---------------------------------------------------------------------- the same batches
 def _collect(kind: str, iterations: int = 3, n: int = 12, workers: int = 2):
     """Batches of ``iterations`` collections with a policy that changes between them (as after an update)."""
+    # one thread, as the workers (threads_per_worker=1): BLAS results depend on the thread count,
+    # and an earlier test of the session may have changed it
+    torch.set_num_threads(1)
     torch.manual_seed(0)
     mp = BMP(num_dof=2, duration=2.0, num_basis=5)
     policy = make_policy(2 + 1, mp.num_params)

@@ -29,6 +29,9 @@ def _collect(kind: str, iterations: int = 3, workers: int = 2):
     """``iterations`` collections of re-planned episodes, the policy changed between them (as by an
     update); per iteration: the decisions' rows, the policy as it was before the collection, and the
     normaliser's statistics after the batch's inputs were merged."""
+    # one thread, as the workers (threads_per_worker=1): BLAS results depend on the thread count,
+    # and an earlier test of the session may have changed it
+    torch.set_num_threads(1)
     torch.manual_seed(0)
     mp = _mp()
     probe = ReplanningEnv(ViaPointEnv(batch_size=[N], seed=4), mp, R)
