@@ -35,3 +35,15 @@ def nudge(module, scale: float = 0.05) -> None:
     with torch.no_grad():
         for p in module.parameters():
             p.add_(scale * torch.randn_like(p))
+
+
+def run_decisions(env, weights_of) -> list:
+    """One episode of a ReplanningEnv, decision by decision through ``env.step`` with the action
+    ``weights_of(k, observation)``: the list of the decisions' step outputs (``"next"``)."""
+    td, outs = env.reset(), []
+    for k in range(env.num_decisions):
+        td.set("action", weights_of(k, td))
+        td = env.step(td)
+        outs.append(td["next"].clone())
+        td = td["next"]
+    return outs

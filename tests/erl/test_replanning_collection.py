@@ -15,7 +15,7 @@ from erl.collect.replanning_env import ReplanningEnv, decisions
 from erl.nets.policy import MEAN_KEY, WeightSampler, make_policy
 from mp.bmp import BMP
 from tasks.via_point import ViaPointEnv
-from short_runs import nudge, train_via_point, without_perf
+from short_runs import nudge, run_decisions, train_via_point, without_perf
 
 torch.set_num_threads(1)
 N, R = 12, 25  # episodes per batch, control steps per decision (via point: 100 steps, so K = 4)
@@ -126,15 +126,8 @@ def test_box_pushing_shards_replan_as_the_whole_batch():
     weights = [torch.randn(4, mp.num_params, generator=gen) for _ in range(4)]
 
     def run(task):
-        env = ReplanningEnv(task, mp, 25, reset_seed=IterationSeeds(5))
         rows = slice(getattr(task, "episode_offset", 0), getattr(task, "episode_offset", 0) + task.batch_size[0])
-        td, outs = env.reset(), []
-        for k in range(env.num_decisions):
-            td.set("action", weights[k][rows])
-            td = env.step(td)
-            outs.append(td["next"].clone())
-            td = td["next"]
-        return outs
+        return run_decisions(ReplanningEnv(task, mp, 25, reset_seed=IterationSeeds(5)), lambda k, td: weights[k][rows])
 
     whole = run(BoxPushingEnv(batch_size=[4], seed=1))
     parts = [run(BoxPushingEnv(batch_size=[2], seed=1, shard=(offset, 4))) for offset in (0, 2)]

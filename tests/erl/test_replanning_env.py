@@ -13,6 +13,7 @@ from erl.collect.replanning_env import ReplanningEnv
 from mp import BMP, ProDMP, ProMP
 from tasks.box_pushing import BoxPushingEnv
 from tasks.via_point import ViaPointEnv
+from short_runs import run_decisions
 
 F64 = torch.float64
 
@@ -24,17 +25,6 @@ def _mp(kind: str, num_dof: int, duration: float = 2.0):
                   relative_goal=True)
 
 
-def _run(env, weights_of):
-    """One episode, decision by decision through env.step: the list of step outputs."""
-    td, outs = env.reset(), []
-    for k in range(env.num_decisions):
-        td.set("action", weights_of(k, td))
-        td = env.step(td)
-        outs.append(td["next"].clone())
-        td = td["next"]
-    return outs
-
-
 @pytest.mark.parametrize("kind", ["bmp", "prodmp"])
 @pytest.mark.parametrize("condition_on", ["measured", "desired"])
 def test_plans_start_where_the_robot_is(kind, condition_on):
@@ -43,7 +33,7 @@ def test_plans_start_where_the_robot_is(kind, condition_on):
     env = ReplanningEnv(task, mp, replan_every=20, condition_on=condition_on)
     gen = torch.Generator().manual_seed(0)
     weights = [torch.randn(6, mp.num_params, generator=gen) for _ in range(env.num_decisions)]
-    outs = _run(env, lambda k, td: weights[k])
+    outs = run_decisions(env, lambda k, td: weights[k])
     assert len(outs) == env.num_decisions == 5
     for k, out in enumerate(outs):
         roll = out["rollout"]
@@ -78,7 +68,7 @@ def test_one_decision_is_the_black_box_episode(task_kind):
     task_a, task_b, task_c = make(), make(), make()
     mp = _mp("bmp", task_a.num_dof)
     weights = 0.3 * torch.randn(task_a.batch_size[0], mp.num_params, generator=torch.Generator().manual_seed(1))
-    (out,) = _run(ReplanningEnv(task_a, mp, replan_every=task_a.num_steps), lambda k, td: weights)
+    (out,) = run_decisions(ReplanningEnv(task_a, mp, replan_every=task_a.num_steps), lambda k, td: weights)
     black = EpisodicEnv(task_b, mp)
     td = black.reset()
     td.set("action", weights)
@@ -98,7 +88,7 @@ def test_box_pushing_replans_from_the_measured_state():
     env = ReplanningEnv(task, _mp("prodmp", 7), replan_every=25)
     check_env_specs(env)
     gen = torch.Generator().manual_seed(2)
-    outs = _run(env, lambda k, td: 0.5 * torch.randn(3, env.mp.num_params, generator=gen))
+    outs = run_decisions(env, lambda k, td: 0.5 * torch.randn(3, env.mp.num_params, generator=gen))
     for k, out in enumerate(outs[1:], start=1):
         roll = out["rollout"]
         assert (roll["plan_start_pos"] - roll["start_pos"]).abs().max() < 1e-9
