@@ -34,17 +34,18 @@ def _time(kind: str, episodes_per_batch: int, threads: int, batches: int,
     mp = BMP(7, 8, 3, duration=BoxPushingEnv.duration, start="pos+vel", end="vel")
     seeds = IterationSeeds(0)
     steps = 1 if replan_every is None else BoxPushingEnv.num_steps // replan_every
+
+    def view(task):  # what a collector steps: one episode per step, or K decisions
+        return (EpisodicEnv(task, mp, reset_seed=seeds) if replan_every is None
+                else ReplanningEnv(task, mp, replan_every, reset_seed=seeds))
+
+    sampler = WeightSampler(make_policy(view(BoxPushingEnv(batch_size=[1])).observation_spec["context"].shape[-1],
+                                        mp.num_params))
     t0 = time.perf_counter()
     if kind == "local":
-        task = BoxPushingEnv(batch_size=[episodes_per_batch], num_threads=threads)
-        env = (EpisodicEnv(task, mp, reset_seed=seeds) if replan_every is None
-               else ReplanningEnv(task, mp, replan_every, reset_seed=seeds))
-        sampler = WeightSampler(make_policy(env.observation_spec["context"].shape[-1], mp.num_params))
+        env = view(BoxPushingEnv(batch_size=[episodes_per_batch], num_threads=threads))
         collector = make_collector("local", sampler, env=env, steps_per_episode=steps)
     else:
-        probe = BoxPushingEnv(batch_size=[1])
-        inputs = ReplanningEnv(probe, mp, replan_every).context_dim if replan_every else probe.context_dim
-        sampler = WeightSampler(make_policy(inputs, mp.num_params))
         sizes = shard_sizes(episodes_per_batch, threads)
         shards = [ShardFactory(BoxPushingEnv, mp, sum(sizes[:w]), n, episodes_per_batch, seeds, threads=1,
                                replan_every=replan_every)

@@ -38,6 +38,3 @@ class LastResult:
         if not times.requires_grad:
             self._last = (times, times._version, result, times.detach().clone())
         return result
-
-    def clear(self) -> None:
-        self._last = None
