@@ -13,6 +13,7 @@ seeds: [0]
 run_name: experiments_replanning
 launcher: null
 skip_train: false
+finished_only: false      # report only runs that reached `iterations` (an interim look at a running sweep)
 sweep_dir: null
 results_dir: null
 success_column: train/success_rate

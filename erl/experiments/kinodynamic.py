@@ -20,7 +20,7 @@ from pathlib import Path
 
 import hydra
 
-from erl.experiments.box_pushing import launch_sweep, learning_curves
+from erl.experiments.box_pushing import finished_runs, launch_sweep, learning_curves
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "sweep_modes", "curve_rows", "main"]
@@ -110,6 +110,9 @@ def sweep_modes(s: dict, out_dir, command, name: str, modes) -> tuple[Path, dict
     if not s.get("skip_train", False):
         results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=command, name=name)
     runs = find_runs(sweep_dir, modes)
+    if s.get("finished_only", False):  # an interim look at a sweep still running
+        runs = finished_runs(runs, int(s["iterations"]))
+        results["finished_only"] = True
     if not runs:
         raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
     return out_dir, runs, results

@@ -6,8 +6,10 @@
    task=box_pushing_friction_change …`` (run directories ``replan_<R>/seed_<k>``, ``replan_None`` for
    one plan per episode; rerunning resumes and skips finished runs, as every erl sweep does).
 2. Plots success against interactions per mode, mean and 95 % bootstrap CI over seeds
-   (:mod:`erl.run.curves`), and writes the curves (``replanning_curves.csv``) and the final success per
-   mode (``replanning_table.csv``).
+   (:mod:`erl.run.curves`): ``success_column`` (the mean policy's evaluation in ``size=medium``) and
+   the training success of the sampled plans beside it; writes the curves (``replanning_curves.csv``)
+   and the final success per mode (``replanning_table.csv``). ``finished_only=true`` reports only the
+   runs that reached ``iterations``, for an interim look at a sweep still running.
 3. Measures the continuity at replanning points on the task itself: episodes of
    :class:`erl.collect.replanning_env.ReplanningEnv` with random weights, for each MP of
    ``continuity_mps``, and the largest ``|plan(t_k) - state(t_k)|`` over positions and velocities of
@@ -25,7 +27,7 @@ import torch
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 from erl.experiments.kinodynamic import curve_rows, mode_curves, sweep_modes
 
-__all__ = ["run", "sweep_command", "continuity", "main"]
+__all__ = ["run", "sweep_command", "continuity", "summary_table", "main"]
 
 NAME = "replanning"
 
@@ -99,7 +101,12 @@ def _compose(overrides: list[str]):
         restore_gh_from_backup(backup)
 
 
-def plot(success: dict, success_column: str, path: Path, s: dict) -> Path:
+COLUMN_LABELS = {"eval/success_rate": "evaluation success rate (mean policy)",
+                 "train/success_rate": "training success rate (sampled plans)"}
+
+
+def plot(curves: dict, path: Path, s: dict) -> Path:
+    """One panel per column of ``curves`` (``{column: {mode: Curve}}``), success against interactions."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,33 +114,56 @@ def plot(success: dict, success_column: str, path: Path, s: dict) -> Path:
 
     from erl.run.curves import format_interactions
 
-    fig, ax = plt.subplots(figsize=(7.2, 4.4))
-    for k, (mode, c) in enumerate(sorted(success.items())):
-        ax.plot(c.x, c.mean, color=f"C{k}", label=f"{_label(mode)} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)})")
-        ax.fill_between(c.x, c.lo, c.hi, color=f"C{k}", alpha=0.18, lw=0)
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_ylabel({"eval/success_rate": "evaluation success rate (mean policy)",
-                   "train/success_rate": "training success rate"}.get(success_column, success_column))
-    ax.set_xlabel("environment interactions")
-    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: format_interactions(v) if v else "0"))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(f"{s['algo'].upper()} + {s['mp'].upper()}, {s['task'].replace('_', ' ')}\n"
+    fig, axes = plt.subplots(1, len(curves), figsize=(6.2 * len(curves), 4.4), squeeze=False)
+    for ax, (column, success) in zip(axes[0], curves.items()):
+        for k, (mode, c) in enumerate(sorted(success.items())):
+            ax.plot(c.x, c.mean, color=f"C{k}", label=f"{_label(mode)} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)})")
+            ax.fill_between(c.x, c.lo, c.hi, color=f"C{k}", alpha=0.18, lw=0)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel(COLUMN_LABELS.get(column, column), fontsize=9)
+        ax.set_xlabel("environment interactions")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: format_interactions(v) if v else "0"))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{s['algo'].upper()} + {s['mp'].upper()}, {s['task'].replace('_', ' ')}: "
                  "mean and 95 % bootstrap CI over seeds", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
 
 
+def _final(prefix: str, c) -> dict:
+    return {f"{prefix}final_interactions": int(c.x[-1]), f"{prefix}final_success": float(c.mean[-1]),
+            f"{prefix}final_success_ci95_low": float(c.lo[-1]), f"{prefix}final_success_ci95_high": float(c.hi[-1])}
+
+
+def summary_table(curves: dict, success_column: str) -> list[dict]:
+    """Per mode: the final success of ``success_column`` (mean and 95 % CI over seeds), and of every
+    other column of ``curves`` under its name's prefix (``train_final_success`` for
+    ``train/success_rate``)."""
+    rows = []
+    for mode, c in sorted(curves[success_column].items()):
+        row = {"mode": mode, "seeds": c.num_seeds, **_final("", c)}
+        for column, other in curves.items():
+            if column != success_column and mode in other:
+                row.update(_final(column.split("/")[0] + "_", other[mode]))
+        rows.append(row)
+    return rows
+
+
 def run(cfg, out_dir) -> dict:
-    """Run (or re-plot) the sweep and measure continuity; writes ``replanning.png``, CSVs, JSON."""
+    """Run (or re-plot) the sweep and measure continuity; writes ``replanning.png``, CSVs, JSON.
+
+    The figure and the table hold ``success_column`` and the training success beside it: with
+    exploration noise a re-planned episode can correct a sampled plan, the mean policy's cannot
+    show that."""
     s = settings(cfg)
     out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, [_mode(r) for r in s["replan_every"]])
-    success = mode_curves(runs, s["success_column"])
-    paths = [plot(success, s["success_column"], out_dir / "replanning.png", s)]
-    paths.append(save_table(out_dir / "replanning_curves.csv", curve_rows(s["success_column"], success)))
-    table = [{"mode": mode, "seeds": c.num_seeds, "final_interactions": int(c.x[-1]), "final_success": float(c.mean[-1]),
-              "final_success_ci95_low": float(c.lo[-1]), "final_success_ci95_high": float(c.hi[-1])}
-             for mode, c in sorted(success.items())]
+    columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))
+    curves = {column: mode_curves(runs, column) for column in columns}
+    paths = [plot(curves, out_dir / "replanning.png", s)]
+    rows = [r for column in columns for r in curve_rows(column, curves[column])]
+    paths.append(save_table(out_dir / "replanning_curves.csv", rows))
+    table = summary_table(curves, s["success_column"])
     paths.append(save_table(out_dir / "replanning_table.csv", table))
     gaps = continuity(s["task"], s["continuity_mps"])
     paths.append(save_table(out_dir / "replanning_continuity.csv", gaps))
@@ -149,7 +179,8 @@ def main(cfg) -> None:
 
     out = run(cfg, HydraConfig.get().runtime.output_dir)
     for row in out["table"]:
-        print(f"[{NAME}] {_label(row['mode'])}: final success {row['final_success']:.3f} "
+        train = f", training success {row['train_final_success']:.3f}" if "train_final_success" in row else ""
+        print(f"[{NAME}] {_label(row['mode'])}: final success {row['final_success']:.3f}{train} "
               f"at {row['final_interactions']:,} interactions over {row['seeds']} seeds")
     for row in out["continuity"]:
         print(f"[{NAME}] continuity {row['mp']} from the {row['condition_on']} state: max gap position "

@@ -235,3 +235,41 @@ def test_replanning_replot_from_metrics_and_measure_continuity(tmp_path):
     for name in ("replanning.png", "replanning_curves.csv", "replanning_table.csv", "replanning_continuity.csv",
                  "replanning.json"):
         assert (tmp_path / "out" / name).exists()
+
+
+def test_replanning_report_holds_evaluation_and_training_success_and_can_skip_unfinished_runs(tmp_path):
+    """size=medium's report: the evaluation success is the headline, the training success stands
+    beside it (table and curves); finished_only=true drops a seed that has not reached `iterations`."""
+    import csv
+
+    from erl.experiments import replanning
+    from erl.run.metrics import MetricsLogger
+
+    finals = {("replan_None", 0): (0.4, 0.1), ("replan_None", 1): (0.6, 0.3), ("replan_25", 0): (0.5, 0.5)}
+    for (mode, seed), (eval_final, train_final) in finals.items():
+        logger = MetricsLogger(tmp_path / "sweep" / mode / f"seed_{seed}")
+        for it in range(4):
+            logger.log_metrics({"train/interactions": 1000 * (it + 1), "train/success_rate": train_final * it / 3,
+                                "eval/success_rate": eval_final * it / 3}, step=it)
+        logger.flush()
+    unfinished = MetricsLogger(tmp_path / "sweep" / "replan_25" / "seed_1")  # 2 of 4 iterations so far
+    for it in range(2):
+        unfinished.log_metrics({"train/interactions": 1000 * (it + 1), "train/success_rate": 0.9,
+                                "eval/success_rate": 0.9}, step=it)
+    unfinished.flush()
+    common = dict(skip_train=True, sweep_dir=str(tmp_path / "sweep"), success_column="eval/success_rate",
+                  continuity_mps=[], iterations=4)
+    out = replanning.run(load_config("replanning", "short", finished_only=True, **common), tmp_path / "out")
+    table = {row["mode"]: row for row in out["table"]}
+    assert table["replan_None"]["seeds"] == 2 and table["replan_25"]["seeds"] == 1
+    assert table["replan_None"]["final_success"] == pytest.approx(0.5)  # mean of 0.4 and 0.6
+    assert table["replan_None"]["train_final_success"] == pytest.approx(0.2)
+    assert table["replan_25"]["final_success"] == pytest.approx(0.5)
+    assert table["replan_25"]["train_final_success"] == pytest.approx(0.5)
+    with open(tmp_path / "out" / "replanning_curves.csv") as f:
+        metrics = {row["metric"] for row in csv.DictReader(f)}
+    assert metrics == {"eval/success_rate", "train/success_rate"}
+    # without finished_only the unfinished seed counts, on the interactions both seeds reached
+    out = replanning.run(load_config("replanning", "short", **common), tmp_path / "all")
+    table = {row["mode"]: row for row in out["table"]}
+    assert table["replan_25"]["seeds"] == 2
