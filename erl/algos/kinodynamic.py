@@ -164,9 +164,12 @@ def acceleration_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Ten
 
 
 def _check_times(mp, times_per_second: float, until: float | None, like: Tensor) -> Tensor:
-    end = mp.t0 + mp.duration if until is None else float(until)
-    num = max(2, int((end - mp.t0) * times_per_second) + 1)
-    return torch.linspace(mp.t0, end, num, dtype=like.dtype, device=like.device)
+    """From the MP's start (``condition_time``: ``t0``, or where a re-planned ProDMP starts, whose
+    ``t0`` stays the episode's) to ``until`` (default the MP's end)."""
+    start = mp.condition_time
+    end = mp.end_time if until is None else float(until)
+    num = max(2, int((end - start) * times_per_second) + 1)
+    return torch.linspace(start, end, num, dtype=like.dtype, device=like.device)
 
 
 @torch.no_grad()
@@ -181,7 +184,8 @@ def decision_violations(check, mps, weights: Tensor, init_pos: Tensor, init_vel:
         mp, w = mps[k], weights[rows]
         if maps is not None:
             w = maps[k](w, init_pos[rows], init_vel[rows])
-        out[rows] = check(mp, w, init_pos[rows], init_vel[rows], limit, times_per_second, until=mp.t0 + interval)
+        out[rows] = check(mp, w, init_pos[rows], init_vel[rows], limit, times_per_second,
+                          until=mp.condition_time + interval)
     return out
 
 

@@ -149,6 +149,36 @@ def test_replanned_penalty_takes_each_decisions_control_points():
         torch.testing.assert_close(loss(batch)["loss_kinodynamic"].to(F64), ref, rtol=1e-4, atol=0)
 
 
+def test_violation_check_of_replanned_prodmps_covers_each_decisions_interval():
+    """A re-planned ProDMP keeps the episode's t0 and starts at its condition time: the trainer's
+    check covers [t_k, t_k + R·dt] of each decision (brute force at 10× the check's density)."""
+    from mp import ProDMP
+
+    task = ViaPointEnv(batch_size=[N], seed=0, random_start=True)
+    mp = ProDMP(task.num_dof, 6, duration=2.0, weights_scale=20.0)
+    mps = DecisionMPs(mp, task.control_times.to(F64), R)
+    K, dt = task.num_steps // R, float(task.dt)
+    gen = torch.Generator().manual_seed(3)
+    decision = torch.arange(K).repeat(N)
+    weights = torch.randn(N * K, mp.num_params, generator=gen, dtype=F64)
+    init_pos = torch.randn(N * K, mp.num_dof, generator=gen, dtype=F64)
+    init_vel = torch.randn(N * K, mp.num_dof, generator=gen, dtype=F64)
+    peaks = torch.empty(N * K, dtype=F64)
+    for i in range(N * K):
+        m = mps[int(decision[i])]
+        start = float(task.control_times[int(decision[i]) * R - 1]) if decision[i] > 0 else 0.0
+        assert m.condition_time == pytest.approx(start)
+        times = torch.linspace(start, start + R * dt, 5001, dtype=F64)
+        vel = m.velocity(weights[i:i + 1], times, **boundary_values(m, init_pos[i:i + 1], init_vel[i:i + 1]))
+        peaks[i] = vel.abs().max()
+    limit = peaks.median()
+    got = decision_violations(velocity_violations, mps, weights, init_pos, init_vel, decision,
+                              torch.full((mp.num_dof,), float(limit), dtype=F64), R * dt)
+    clear = (peaks - limit).abs() > 1e-2 * limit  # away from the limit, where grid density cannot matter
+    assert clear.sum() >= N * K // 2 and got[clear].any() and not got[clear].all()
+    assert torch.equal(got[clear], (peaks > limit)[clear])
+
+
 def _train(tmp_path, *overrides):
     return train_via_point(tmp_path, "mp=bmp", "eval_every=2", "num_eval=8", "iterations=3", "algo.replan_every=25",
                            "algo.max_vel=[1.0]", *overrides)
@@ -168,3 +198,11 @@ def test_training_replanned_hard_never_executes_a_violation(tmp_path, algo):
 def test_replanned_hard_from_measured_states_is_refused(tmp_path):
     with pytest.raises(ValueError, match="algo.condition_on=desired"):
         _train(tmp_path, "algo=tce", "algo.kinodynamic=hard", "algo.condition_on=measured")
+
+
+@pytest.mark.parametrize("algo", ["tce", "bbrl"])
+def test_training_replanned_prodmps_checks_their_violations(tmp_path, algo):
+    """ProDMP re-plans with the velocity check on (it crashed on the re-planned MPs' start)."""
+    rows = train_via_point(tmp_path, "mp=prodmp", "eval_every=0", "iterations=2", "algo.replan_every=25",
+                           "algo.max_vel=[1.0]", f"algo={algo}", *(["algo.loss.interval=4"] if algo == "tce" else []))
+    assert len(rows) == 2 and all(0.0 <= r["train/vel_violation_rate"] <= 1.0 for r in rows)
