@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
@@ -232,3 +233,13 @@ def test_algo_networks_and_losses_default_to_their_signatures(algo, loss_target)
     for key, value in raw.items():
         old = base[key].value if hasattr(base[key], "value") else base[key]
         assert value != old, f"conf/algo/{algo}.yaml restates {key}={value!r}, AlgoConfig's default"
+
+
+@pytest.mark.parametrize("name,kind", [("box_pushing_friction_change", "friction"), ("box_pushing_mass_change", "mass")])
+def test_change_tasks_build_envs_that_change_that_physics(name, kind):
+    env = instantiate(_compose(f"task={name}").task, batch_size=[2], seed=0, num_threads=1)
+    assert env._change.kind == kind and env.reward_type == "dense"
+    hold = env.reset()["init_pos"].unsqueeze(1).expand(2, env.num_steps, env.num_dof)
+    out = env.run_episodes(hold, torch.zeros_like(hold))
+    assert ((out["change_factor"] >= 0.2 - 1e-7) & (out["change_factor"] <= 0.5 + 1e-7)).all()
+    assert ((out["change_time"] >= 20 * env.dt - 1e-7) & (out["change_time"] <= 70 * env.dt + 1e-7)).all()
