@@ -493,7 +493,8 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
 
 def _check_replanning(cfg: DictConfig) -> None:
     """What ``algo.replan_every`` does not combine with, as errors that say what to use."""
-    if cfg.algo.get("kinodynamic", "none") == "hard" and cfg.algo.condition_on != "desired":
+    is_bmp = str(cfg.mp.get("_target_", "")).rsplit(".", 1)[-1] == "BMP"  # others fail on the MP itself, later
+    if is_bmp and cfg.algo.get("kinodynamic", "none") == "hard" and cfg.algo.condition_on != "desired":
         # a plan conditioned on the measured velocity starts at it (exact continuity), and tracking
         # errors can put it beyond the bound, which the squash of the free control points cannot undo
         raise ValueError(f"algo.kinodynamic=hard with algo.replan_every bounds every plan only from a start inside "

@@ -171,13 +171,15 @@ def test_training_with_replanning_runs_and_evaluates(tmp_path, algo, kind, condi
     assert plain["train/return"] != pytest.approx(metrics["train/return"], rel=1e-6)
 
 
-@pytest.mark.parametrize("override,match", [
-    ("algo.kinodynamic=hard", "algo.condition_on=desired"),
-    ("algo.condition_on=planned", "measured or desired"),
+@pytest.mark.parametrize("mp,override,match", [
+    ("bmp", "algo.kinodynamic=hard", "algo.condition_on=desired"),
+    ("bmp", "algo.condition_on=planned", "measured or desired"),
+    # not the condition_on advice, which would not help: ProMP has no control points to bound
+    ("promp", "algo.kinodynamic=hard", "ProMP has none"),
 ])
-def test_replanning_errors_say_what_to_use(tmp_path, override, match):
-    with pytest.raises(ValueError, match=match):
-        _train(tmp_path, "algo=tce", "mp=bmp", "algo.replan_every=25", override)
+def test_replanning_errors_say_what_to_use(tmp_path, mp, override, match):
+    with pytest.raises(Exception, match=match):  # Hydra's InstantiationException holds the loss's ValueError
+        _train(tmp_path, "algo=tce", f"mp={mp}", "algo.replan_every=25", override)
 
 
 def test_replanned_episodes_are_logged_with_their_replanning_points(tmp_path):
