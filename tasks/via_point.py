@@ -258,6 +258,16 @@ class ViaPointEnv(EnvBase):
         """The episode's fixed keys of :attr:`render_spec` (the via-points), ``[N, ...]``."""
         return {k: v for k, v in self._render_keys(self._q, self._via()[0]).items() if k == "via_points"}
 
+    @property
+    def summary_keys(self) -> tuple[str, ...]:
+        """The per-episode keys of :meth:`run_episodes` that :meth:`episode_summary` gives."""
+        return ("via_error", "final_vel")
+
+    def episode_summary(self) -> dict[str, Tensor]:
+        """``{key: [N]}`` for :attr:`summary_keys` of the episode stepped so far: the worst via-point
+        error of the via-points passed and the speed now (at an episode's end, :meth:`run_episodes`')."""
+        return {"via_error": self._via_error.clone(), "final_vel": self._dq.norm(dim=-1)}
+
     def success(self) -> Tensor:
         """``[N]`` bool: :meth:`run_episodes`' success test on the steps taken so far through ``step``
         (every via-point passed within ``via_tol``, speed now below ``stop_tol``)."""
@@ -351,6 +361,7 @@ class ViaPointEnv(EnvBase):
         ctx = self._context.unsqueeze(1).expand(n, t + 1, self.context_dim)
         obs = torch.cat([pos, vel, phase, ctx], -1)
         self._q, self._dq = pos[:, -1].contiguous(), vel[:, -1].contiguous()
+        self._via_error = via_err.amax(-1)  # success() and episode_summary() of the episode run
         self._t = torch.full_like(self._t, t)
         return TensorDict(
             {

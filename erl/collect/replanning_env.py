@@ -36,9 +36,12 @@ normaliser as of its start, and erl.train merges every decision's inputs after i
 ``pos_des`` / ``vel_des`` ``[N, R, D]``, the float64 ``plan_start_pos`` / ``plan_start_vel`` (the plan
 at ``t_k``) and ``start_pos`` / ``start_vel`` (the state it was conditioned on), ``success``
 (the task's success test on the state at ``t_{k+1}``; the last decision's is the episode's), the
-measured ``pos`` / ``vel`` ``[N, R + 1, D]`` of the interval's states, and what the task's
+measured ``pos`` / ``vel`` ``[N, R + 1, D]`` of the interval's states, what the task's
 ``render_state()`` (per state, ``[N, R + 1, ...]``) and ``render_static()`` give for the rollout
-loggers (box pushing: the bodies, the box, the rod tip, the goal).
+loggers (box pushing: the bodies, the box, the rod tip, the goal), and ``summary``: the task's
+``episode_summary()`` at the episode's last decision (zeros before), the per-episode values its
+``run_episodes`` returns (box pushing: final errors, energy, jerk, the physics change's time and
+factor; via point: via-point error, final speed).
 """
 
 from __future__ import annotations
@@ -146,6 +149,11 @@ class ReplanningEnv(EnvBase):
         f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)
         render = {k: f(R + 1, *v.shape[1:], dtype=v.dtype) for k, v in self._render_state().items()}
         render.update({k: f(*v.shape[1:], dtype=v.dtype) for k, v in self._render_static().items()})
+        if hasattr(task, "episode_summary"):  # the task's per-episode values, at the episode's last decision
+            shapes = task.episode_spec() if hasattr(task, "episode_spec") else {}
+            render["summary"] = Composite({k: f(*shapes.get(k, ((), torch.float32))[0],
+                                                dtype=shapes.get(k, ((), torch.float32))[1])
+                                           for k in task.summary_keys}, shape=(n,), device=dev)
         rollout = Composite(
             reward=f(R), done=Binary(shape=(n, R), dtype=torch.bool, device=dev), observation=f(R + 1, obs_dim),
             pos_des=f(R, D), vel_des=f(R, D), plan_start_pos=f(D, dtype=F64), plan_start_vel=f(D, dtype=F64),
@@ -230,8 +238,14 @@ class ReplanningEnv(EnvBase):
             reward.append(step["reward"].reshape(-1))
             done.append(step["done"].reshape(-1))
             states.append(self._render_state())
+        last = k + 1 == self.num_decisions
+        summary = {}
+        if "summary" in self.observation_spec["rollout"].keys():
+            spec = self.observation_spec["rollout", "summary"]
+            summary = {"summary": TensorDict(task.episode_summary(), batch_size=self.batch_size,
+                                             device=self.device) if last else spec.zero()}
         rollout = TensorDict({
-            "reward": torch.stack(reward, 1).float(), "done": torch.stack(done, 1),
+            **summary, "reward": torch.stack(reward, 1).float(), "done": torch.stack(done, 1),
             "observation": torch.stack(obs, 1).float(), "pos_des": pos_des.float(), "vel_des": vel_des.float(),
             "plan_start_pos": plan.pos[:, 0], "plan_start_vel": plan.vel[:, 0],
             "start_pos": start_pos, "start_vel": start_vel, "success": task.success(),
@@ -243,7 +257,6 @@ class ReplanningEnv(EnvBase):
         else:
             self._start = (plan.pos[:, -1], plan.vel[:, -1])
         self._k = k + 1
-        last = self._k == self.num_decisions
         out = self._observation(obs[-1], rollout)
         n = self.batch_size[0]
         out.set("reward", rollout["reward"].sum(1, keepdim=True))
@@ -266,7 +279,8 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
       ``pos_des`` / ``vel_des`` ``[N, T, D]``, ``episode_return``, ``success`` (at the episode's end),
       ``unstable`` (the task ended it early), ``context`` (the task's), ``init_pos`` / ``init_vel``,
       ``replan_step`` ``[N, K]`` (the state index of every decision), the measured ``pos`` / ``vel``
-      ``[N, T + 1, D]`` and the task's render keys (per state ``[N, T + 1, ...]``, or per episode).
+      ``[N, T + 1, D]``, the task's render keys (per state ``[N, T + 1, ...]``, or per episode) and
+      its episode summary (``energy``, ``jerk``, ... ``[N]``: what ``run_episodes`` gives per episode).
     """
     from erl.collect.episodic_env import _shared_if_equal
     from erl.collect.execution import WEIGHTS_KEY
@@ -302,15 +316,16 @@ def decisions(data: TensorDictBase) -> tuple[TensorDict, TensorDict]:
     done = cat(roll.get("done"))
     per_state = lambda x: episode_states(flat(x), K)  # [N, K, R+1, ...] -> [N, T+1, ...]
     known = {"reward", "done", "observation", "pos_des", "vel_des", "plan_start_pos", "plan_start_vel",
-             "start_pos", "start_vel", "success"}
+             "start_pos", "start_vel", "success", "summary"}
     extra = {}
     for key in roll.keys():
         if key in known:
             continue
         x = roll.get(key)
         extra[key] = per_state(x) if x.ndim >= 3 and x.shape[2] == R + 1 else x[:, 0]  # per state, or static
+    summary = roll.get("summary")[:, -1].to_dict() if "summary" in roll.keys() else {}
     episodes = TensorDict({
-        **extra, "replan_step": step[0].expand(n, K),
+        **extra, **summary, "replan_step": step[0].expand(n, K),
         "reward": cat(roll.get("reward")), "done": done,
         "observation": per_state(obs),
         "pos_des": cat(roll.get("pos_des")), "vel_des": cat(roll.get("vel_des")),

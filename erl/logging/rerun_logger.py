@@ -190,6 +190,8 @@ def _summary_row(record: EpisodeRecord, k: int, slot: int) -> dict[str, Any]:
         "return": scalar("episode_return"),
         "final pos error": scalar("final_pos_error"),
         "final rot error": scalar("final_rot_error"),
+        **({"change time": scalar("change_time"), "change factor": scalar("change_factor")}
+           if record.get("change_time", k) is not None else {}),  # tasks.box_pushing.change
     }
 
 
@@ -200,7 +202,8 @@ def _summary_markdown(iteration: int, rows: list[dict]) -> str:
     fmt = lambda v: "–" if v is None else (str(v) if isinstance(v, (bool, int)) else f"{v:.4g}")  # noqa: E731
     lines = [f"# iteration {iteration}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
-    lines += ["", "errors: position in m, rotation in rad"]
+    lines += ["", "errors: position in m, rotation in rad" + ("; change time in s, the factor multiplies the box's "
+                                                             "friction or mass" if "change time" in cols else "")]
     return "\n".join(lines)
 
 

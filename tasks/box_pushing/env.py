@@ -229,6 +229,9 @@ class BoxPushingEnv(EnvBase):
         self._init_pos = np.zeros((n, NUM_DOF))
         self._init_vel = np.zeros((n, NUM_DOF))
         self._t = np.zeros(n, dtype=np.int64)
+        # the episode so far for episode_summary(): joint positions [N, T + 1, 7], applied torques [N, T, 7]
+        self._hist_q = np.zeros((n, NUM_STEPS + 1, NUM_DOF))
+        self._hist_tau = np.zeros((n, NUM_STEPS, NUM_DOF))
         self._unstable = np.zeros(n, dtype=bool)
         self._fresh = np.zeros(n, dtype=bool)
         self._fixed_state = None  # cached settled physics state for the fixed start
@@ -372,6 +375,8 @@ class BoxPushingEnv(EnvBase):
             mujoco.mj_forward(self.model, d)
             self._init_pos[i] = d.qpos[:NUM_DOF]
             self._init_vel[i] = d.qvel[:NUM_DOF]
+        self._hist_q[envs] = self._init_pos[envs, None]
+        self._hist_tau[envs] = 0.0
         self._t[envs] = 0
         self._unstable[envs] = False
         self._fresh[envs] = True
@@ -514,6 +519,7 @@ class BoxPushingEnv(EnvBase):
         self._track(pos_des, vel_des, buf)
         self._fresh[:] = False
         self._t[:] = T
+        self._hist_q[:], self._hist_tau[:] = buf["qpos"][..., :D], buf["tau"]
         return self._episode_output(buf, pos_des, vel_des)
 
     def _episode_batch(self) -> Batch:
@@ -713,13 +719,36 @@ class BoxPushingEnv(EnvBase):
         ok = R.is_success(box[:, :3], box[:, 3:], self._goal_pos, self._goal_quat) & ~self._unstable
         return torch.as_tensor(ok, device=self.device)
 
+    @property
+    def summary_keys(self) -> tuple[str, ...]:
+        """The per-episode keys of :meth:`run_episodes` that :meth:`episode_summary` gives."""
+        keys = ("final_pos_error", "final_rot_error", "energy", "jerk")
+        return keys + (("change_time", "change_factor") if self._change is not None else ())
+
+    def episode_summary(self) -> dict[str, torch.Tensor]:
+        """``{key: [N]}`` for :attr:`summary_keys`: :meth:`run_episodes`' per-episode values of the
+        episode stepped so far (``step``, or ``run_episodes`` itself), with the same definitions and
+        float64 inputs; at an episode's end the values :meth:`run_episodes` gives for its states. An
+        env whose physics failed holds its last state, as in :meth:`run_episodes`."""
+        held = np.arange(NUM_STEPS + 1)[None, :] > self._t[:, None]
+        q = np.where(held[..., None], self._hist_q[np.arange(self.num_envs), self._t][:, None], self._hist_q)
+        bq = self._idx.box_qpos
+        box = self._gather("qpos")[:, bq:bq + 7]
+        f = self._tensor
+        out = {"final_pos_error": f(np.linalg.norm(box[:, :3] - self._goal_pos, axis=-1)),
+               "final_rot_error": f(R.rotation_distance(box[:, 3:], self._goal_quat)),
+               "energy": f(R.episode_energy(self._hist_tau, q)), "jerk": f(R.episode_jerk(q, self.dt))}
+        if self._change is not None:
+            out.update(change_time=f(self._change.step * CONTROL_DT), change_factor=f(self._change.value))
+        return out
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.num_envs
         width = 2 * NUM_DOF if self.action_mode == "pd" else NUM_DOF
         action = self._as_array(tensordict.get("action"), f"action ({self.action_mode} mode)", (n, width))
         active = (self._t < NUM_STEPS) & ~self._unstable
         out = {
-            "obs": np.empty((n, OBS_DIM)), "reward": np.zeros(n), "a": np.zeros((n, NUM_DOF)),
+            "obs": np.empty((n, OBS_DIM)), "reward": np.zeros(n), "a": np.zeros((n, NUM_DOF)), "tau": np.zeros((n, NUM_DOF)),
             "tip": np.zeros((n, 3)), "rodz": np.zeros(n), "bad": np.zeros(n, dtype=bool),
         }
         envs = np.flatnonzero(active)
@@ -728,7 +757,9 @@ class BoxPushingEnv(EnvBase):
         for i in np.flatnonzero(~active):
             out["obs"][i] = self._observe(self._datas[i], i)
         self._fresh[envs] = False
+        self._hist_tau[envs, self._t[envs]] = out["tau"][envs]
         self._t[envs] += 1
+        self._hist_q[envs, self._t[envs]] = out["obs"][envs, :NUM_DOF]  # a failed step's: the state held
         self._leave_batch(envs[self._t[envs] >= NUM_STEPS])  # finished: the MjData hold the last state
         obs = out["obs"]
         is_last = self._t >= NUM_STEPS
@@ -803,7 +834,7 @@ class BoxPushingEnv(EnvBase):
             # Effort is charged on the torque beyond gravity/Coriolis compensation, which is
             # the PD part a in "pd" mode (and fancy_gym's step-level action).
             a = tau - bias
-        out["a"][envs] = a
+        out["a"][envs], out["tau"][envs] = a, tau
         v["ctrl"][envs] = tau
         raised = np.zeros(envs.size, dtype=bool)
         try:

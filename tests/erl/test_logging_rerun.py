@@ -188,3 +188,21 @@ def test_write_failures_warn_and_never_raise(tmp_path, logged_run):
     with pytest.warns(LoggingFailedWarning, match="closing"):
         logger.close()
     real.disconnect()
+
+
+def test_a_physics_change_is_in_the_episode_table_and_curves(tmp_path):
+    """Episodes of tasks.box_pushing.change carry when the box's physics changed and by how much."""
+    episodes, body_names, geoms = synthetic_episodes(N, T, D, B, seed=3)
+    episodes["change_time"] = torch.tensor([0.4, 1.2])
+    episodes["change_factor"] = torch.tensor([0.25, 0.5])
+    logger = RerunLogger(tmp_path, log_every=1, num_episodes=N, dt=DT)
+    logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
+    logger.close()
+    rec = read_rrd(tmp_path)
+    _, (doc,) = rec.column(f"{rollout_path(0)}/summary", "TextDocument:text")
+    text = doc[0] if isinstance(doc, list) else doc
+    header, rule, first, second = [line for line in text.splitlines() if line.startswith("|")]
+    assert "change time" in header and "change factor" in header
+    assert "0.4" in first and "0.25" in first and "1.2" in second and "0.5" in second
+    t, v = rec.scalars("/curves/logged_episodes/ep_1/change_time", "iteration")
+    assert list(v) == [pytest.approx(1.2)]

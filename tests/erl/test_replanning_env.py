@@ -98,6 +98,42 @@ def test_box_pushing_replans_from_the_measured_state():
         assert int(out["replan_step"][0]) == 25 * (k + 1)
 
 
+@pytest.mark.parametrize("task_kind", ["via_point", "box_pushing"])
+def test_replanned_episodes_carry_the_tasks_episode_summary(task_kind):
+    """decisions()' episodes hold the per-episode values run_episodes gives for the executed desired
+    trajectory (box pushing with the friction change: final errors, energy, jerk, the change's time
+    and factor, bit for bit; via point: via-point error and final speed), taken from the last decision."""
+    from erl.collect.replanning_env import decisions
+    from erl.nets.policy import WeightSampler, make_policy
+
+    make = (lambda: ViaPointEnv(batch_size=[4], seed=3)) if task_kind == "via_point" else (
+        lambda: BoxPushingEnv(batch_size=[2], seed=3, num_threads=1, change="friction", change_steps=(10, 60),
+                              change_factor=(0.2, 0.5)))
+    task, ref_task = make(), make()
+    check_env_specs(ReplanningEnv(make(), _mp("prodmp", task.num_dof), replan_every=25))
+    env = ReplanningEnv(task, _mp("prodmp", task.num_dof), replan_every=25)
+    torch.manual_seed(0)
+    policy = WeightSampler(make_policy(env.context_dim, env.mp.num_params, hidden=(8,), init_std=0.5))
+    n = task.batch_size[0]
+    collector = Collector(env, policy, frames_per_batch=n * env.num_decisions, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    data = next(iter(collector))
+    collector.shutdown()
+    summary = data["next", "rollout", "summary"]
+    for key in task.summary_keys:  # zeros until the last decision
+        assert (summary[key][:, :-1] == 0).all(), key
+    _, episodes = decisions(data)
+    ref_task.reset()
+    ref = ref_task.run_episodes(episodes["pos_des"], episodes["vel_des"])
+    exact = dict(rtol=0, atol=0) if task_kind == "box_pushing" else dict(rtol=1e-5, atol=1e-5)
+    assert set(task.summary_keys) <= set(episodes.keys())
+    for key in task.summary_keys:
+        torch.testing.assert_close(episodes[key], ref[key], **exact, msg=key)
+    if task_kind == "box_pushing":
+        assert set(task.summary_keys) >= {"energy", "jerk", "final_pos_error", "change_time", "change_factor"}
+        assert (episodes["energy"] > 0).all() and (episodes["change_time"] >= 10 * task.dt - 1e-6).all()
+
+
 def test_specs_and_a_torchrl_collector_over_decisions():
     task = ViaPointEnv(batch_size=[4], seed=0)
     env = ReplanningEnv(task, _mp("bmp", task.num_dof), replan_every=25)

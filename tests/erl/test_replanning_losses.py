@@ -163,7 +163,8 @@ def test_training_with_replanning_runs_and_evaluates(tmp_path, algo, kind, condi
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
     assert float(rows[-1]["train/interactions"]) == 4 * 16 * 100
-    for key in ("train/return", "loss/policy", "loss/critic", "eval/return"):
+    # the task's per-episode values too, as without replanning
+    for key in ("train/return", "loss/policy", "loss/critic", "eval/return", "train/via_error", "eval/final_vel"):
         assert math.isfinite(float(rows[-1][key])), key
     assert metrics["eval/success_rate"] >= 0.0
     # the returns differ from those of the same run without replanning: it did re-plan

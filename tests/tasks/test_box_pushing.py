@@ -372,6 +372,41 @@ def test_step_api_matches_run_episodes():
     env.close()
 
 
+@pytest.mark.parametrize("case", ["friction_change", "unstable"])
+def test_step_api_episode_summary_is_run_episodes_per_episode_values(case, tmp_path, monkeypatch):
+    """episode_summary() after 100 steps: run_episodes' final errors, energy, jerk (and the change's
+    time and factor) bit for bit, also for an env whose physics fails and holds its state."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warnings to MUJOCO_LOG.TXT in the cwd
+    kw = dict(change="friction") if case == "friction_change" else {}
+    env = BoxPushingEnv(batch_size=[3], seed=2, num_threads=1, **kw)
+    td = env.reset()
+    pos, vel = hold(td)
+    pos = pos + 0.3 * torch.sin(torch.linspace(0, 3, 100)).view(1, 100, 1)
+    if case == "unstable":
+        pos[0] += 0.5
+        env.model.opt.timestep = 0.5
+    out = env.run_episodes(pos, vel)
+    env.set_seed(2)
+    env.reset()
+    summaries = []
+    for t in range(100):
+        env.step(TensorDict({"action": torch.cat([pos[:, t], vel[:, t]], dim=-1)}, batch_size=[3]))
+        summaries.append(env.episode_summary())
+    if case == "unstable":
+        assert out["unstable"].any()
+    assert set(env.summary_keys) == {"final_pos_error", "final_rot_error", "energy", "jerk"} | (
+        {"change_time", "change_factor"} if kw else set())
+    for key in env.summary_keys:
+        assert torch.equal(summaries[-1][key], out[key]), key
+    # energy so far only grows (|τ Δq| per step), and is the hand sum of the first 50 steps at step 50
+    energy = torch.stack([s["energy"] for s in summaries])
+    assert (energy[1:] >= energy[:-1]).all()
+    q, tau = out["pos"].double(), out["action"].double()
+    by_hand = (tau[:, :50] * (q[:, 1:51] - q[:, :50])).abs().sum((1, 2))
+    torch.testing.assert_close(energy[49].double(), by_hand, rtol=1e-5, atol=1e-6)
+    env.close()
+
+
 @pytest.mark.parametrize("kwargs", [dict(), dict(action_mode="torque"), dict(random_start=True, reward="temporal_sparse")])
 def test_check_env_specs(kwargs):
     env = BoxPushingEnv(batch_size=[2], seed=0, **kwargs)
