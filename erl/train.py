@@ -58,7 +58,8 @@ from erl.algos.trust_region import TrustRegion
 for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
     importlib.import_module(_module)
 
-__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits"]
+__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits", "episodic_env",
+           "executed_weight_map", "evaluate", "evaluation_episodes", "episode_metrics", "EVAL_SEED_OFFSET"]
 
 log = logging.getLogger(__name__)
 
@@ -170,19 +171,48 @@ def _gradient_step(name: str, loss, optimizer, module, net, max_grad_norm: float
     optimizer.step()
 
 
-def evaluate(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> dict[str, float]:
-    """Mean policy on the held-out contexts of the evaluation task (same contexts every call)."""
+def executed_weight_map(cfg: DictConfig, mp, limits, acc, decision_mps=None, device: str | torch.device = "cpu"):
+    """``algo.kinodynamic=hard``: the bound every executed weight vector passes through (one per
+    decision's MP with ``algo.replan_every``); None for the other modes."""
+    if cfg.algo.get("kinodynamic", "none") != "hard":
+        return None
+    if cfg.algo.get("replan_every") is None:
+        return make_bound(mp, limits, acc).to(device)
+    return DecisionBounds(decision_mps, limits, device=device, max_acc=acc)
+
+
+def episodic_env(cfg: DictConfig, task, mp, weight_map=None, reset_seed=None) -> EpisodicEnv | ReplanningEnv:
+    """``task`` as the trainer's episodes run it: a :class:`ReplanningEnv` with ``algo.replan_every``,
+    else one plan per episode (:class:`EpisodicEnv`)."""
+    replan_every = cfg.algo.get("replan_every")
+    if replan_every is not None:
+        return ReplanningEnv(task, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
+                             weight_maps=weight_map)
+    return EpisodicEnv(task, mp, reset_seed=reset_seed, weight_map=weight_map)
+
+
+def evaluation_episodes(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> TensorDict:
+    """One batch of whole episodes of ``actor`` (the mean policy) from the contexts of ``seed``."""
     eval_env.set_seed(seed)
     with torch.no_grad():
         if isinstance(eval_env, ReplanningEnv):
-            out = decisions(eval_env.rollout(eval_env.num_decisions, actor, auto_reset=True))[1]
-        else:
-            out = episodes(eval_env.rollout(1, actor, auto_reset=True))
-    metrics = {"eval/success_rate": out["success"].float().mean().item(), "eval/return": out["episode_return"].mean().item()}
+            return decisions(eval_env.rollout(eval_env.num_decisions, actor, auto_reset=True))[1]
+        return episodes(eval_env.rollout(1, actor, auto_reset=True))
+
+
+def episode_metrics(out: TensorDict, prefix: str = "eval") -> dict[str, float]:
+    """Success rate, mean return and the task's per-episode values (energy, jerk, ...) of ``out``."""
+    metrics = {f"{prefix}/success_rate": out["success"].float().mean().item(),
+               f"{prefix}/return": out["episode_return"].mean().item()}
     for key in _EPISODE_STATS:
         if key in out.keys():
-            metrics[f"eval/{key}"] = out[key].float().mean().item()
+            metrics[f"{prefix}/{key}"] = out[key].float().mean().item()
     return metrics
+
+
+def evaluate(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> dict[str, float]:
+    """Mean policy on the held-out contexts of the evaluation task (same contexts every call)."""
+    return episode_metrics(evaluation_episodes(eval_env, actor, seed))
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
@@ -215,15 +245,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     hard = cfg.algo.get("kinodynamic", "none") == "hard"
     replan_every = cfg.algo.get("replan_every")
     decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.to(torch.float64), replan_every)
-    weight_map = None
-    if hard:
-        weight_map = make_bound(mp, limits, acc).to(device) if replan_every is None else DecisionBounds(
-            decision_mps, limits, device=device, max_acc=acc)
-    if replan_every is not None:
-        eval_episodic = (ReplanningEnv(eval_env, mp, replan_every, cfg.algo.condition_on, weight_maps=weight_map)
-                         if eval_env is not None else None)
-    else:
-        eval_episodic = EpisodicEnv(eval_env, mp, weight_map=weight_map) if eval_env is not None else None
+    weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps, device)
+    eval_episodic = None if eval_env is None else episodic_env(cfg, eval_env, mp, weight_map)
     eval_actor = WeightSampler(policy, deterministic=True)
 
     # ---------------------------------------------------------------- optimisers
@@ -471,11 +494,7 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
     # re-planned episodes are K steps of a ReplanningEnv each (K decisions), one-shot ones one step
     steps = 1 if replan_every is None else env.num_steps // replan_every
     if kind == "local":
-        if replan_every is not None:
-            local = ReplanningEnv(env, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
-                                  weight_maps=weight_map)
-        else:
-            local = EpisodicEnv(env, mp, reset_seed=reset_seed, weight_map=weight_map)
+        local = episodic_env(cfg, env, mp, weight_map, reset_seed)
         return make_collector("local", sampler, env=local, policy_device=device, steps_per_episode=steps)
     total = env.batch_size[0]
     sizes = shard_sizes(total, cfg.collector.workers)

@@ -1,0 +1,159 @@
+"""Evaluate a trained run's checkpoint: its mean policy on held-out contexts, optionally on a changed task.
+
+``python -m erl.evaluate RUN_DIR [--episodes 256] [--set task.change=mass ...] [--rrd FILE] [--json FILE]``
+
+The run's checkpoint holds its resolved config and the policy (with its input normaliser). The
+evaluation rebuilds the task, MP and policy from that config as :func:`erl.train.build` does, with
+``--set key=value`` overrides of keys the config has (e.g. ``task.change=mass`` to evaluate a policy
+trained on ``box_pushing_dense`` under a mid-episode mass change, or ``algo.replan_every=25`` ...
+only where the policy was trained with that input), and runs ``--episodes`` episodes of the mean
+policy from the contexts of ``seed + EVAL_SEED_OFFSET + --seed-offset`` (``--seed-offset 0``: the
+training's own evaluation contexts, so the first ``num_eval`` episodes are those of its evaluations).
+It reports the success rate with a 95 % Wilson interval, the mean return and the task's per-episode
+values (final errors, energy, jerk, ...), as JSON (``--json``, default ``RUN_DIR/eval/eval.json``),
+and with ``--rrd`` writes the first ``--log-episodes`` episodes for the rerun viewer.
+
+A one-shot run's checkpoint gives the run's last logged evaluation exactly. With ``algo.replan_every``
+the trainer logs its evaluation before it merges the iteration's decision inputs into the policy's
+input normaliser, and the checkpoint holds the merged one: the two evaluations can differ by an
+episode or two near a decision boundary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+__all__ = ["evaluate_run", "apply_overrides", "wilson_interval", "main"]
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % for the default ``z``)."""
+    if n <= 0:
+        raise ValueError(f"need at least one episode, got n={n}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def apply_overrides(config: dict, overrides: Sequence[str]) -> dict:
+    """``config`` (a run's resolved config, plain data) with ``key=value`` overrides of existing keys,
+    the values read as YAML (``0.5``, ``null``, ``[1, 2]``); an unknown key or a missing ``=`` raises
+    ``ValueError`` naming it and the keys allowed there."""
+    import copy
+
+    import yaml
+
+    out = copy.deepcopy(config)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"an override is key=value (e.g. task.change=mass), got {item!r}")
+        node, parts = out, key.split(".")
+        for depth, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                where = ".".join(parts[:depth]) or "the config"
+                allowed = sorted(node) if isinstance(node, dict) else []
+                raise ValueError(f"the run's config has no key {key!r} (nothing named {part!r} in {where}; "
+                                 f"allowed there: {allowed})")
+            if depth < len(parts) - 1:
+                node = node[part]
+        node[parts[-1]] = yaml.safe_load(text)
+    return out
+
+
+def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[str] = (), seed_offset: int = 0,
+                 num_threads: int | None = None, rrd: str | Path | None = None, log_episodes: int = 4) -> dict[str, Any]:
+    """Evaluate ``run_dir``'s checkpoint (see the module docstring); returns the report as a dict."""
+    from omegaconf import OmegaConf
+
+    import erl.run.config  # noqa: F401  (registers the schemas)
+    from erl.nets.policy import WeightSampler
+    from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from erl.train import (EVAL_SEED_OFFSET, acceleration_limits, build, episode_metrics, episodic_env,
+                           evaluation_episodes, executed_weight_map, velocity_limits)
+    from erl.collect.replanning_env import DecisionMPs
+
+    run_dir = Path(run_dir)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    ckpt = load_checkpoint(run_dir)
+    if ckpt is None:
+        raise FileNotFoundError(f"{run_dir / CHECKPOINT_NAME} does not exist: evaluate a run directory erl.train "
+                                "wrote (it checkpoints every checkpoint_every iterations and at the end)")
+    config = apply_overrides(ckpt["config"], overrides)
+    config.update(num_eval=episodes, eval_every=max(int(config.get("eval_every") or 0), 1))
+    if num_threads is not None:
+        config["num_threads"] = num_threads
+    cfg = OmegaConf.create(config)
+    torch.set_num_threads(int(cfg.num_threads))
+    parts = build(cfg)
+    task, mp, policy = parts["eval_env"], parts["mp"], parts["policy"]
+    policy.load_state_dict(ckpt["policy"])
+    policy.eval()
+    replan_every = cfg.algo.get("replan_every")
+    decision_mps = None if replan_every is None else DecisionMPs(mp, task.control_times.to(torch.float64), replan_every)
+    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, task), acceleration_limits(cfg, task), decision_mps)
+    env = episodic_env(cfg, task, mp, weight_map)
+    seed = int(cfg.seed) + EVAL_SEED_OFFSET + int(seed_offset)
+    out = evaluation_episodes(env, WeightSampler(policy, deterministic=True), seed)
+    successes = int(out["success"].sum())
+    lo, hi = wilson_interval(successes, episodes)
+    report = {"run_dir": str(run_dir), "iteration": int(ckpt["iteration"]), "interactions": int(ckpt["interactions"]),
+              "episodes": episodes, "seed": seed, "overrides": list(overrides), "successes": successes,
+              **episode_metrics(out), "eval/success_rate_ci95": [lo, hi]}
+    if rrd is not None:
+        from erl.logging import RerunLogger
+        from erl.train import _log_episodes
+
+        rrd = Path(rrd)
+        logger = RerunLogger(rrd.parent, filename=rrd.name, log_every=1, num_episodes=min(log_episodes, episodes),
+                             dt=task.dt)
+        _log_episodes(logger, int(ckpt["iteration"]), out, task, mp, task.control_times, band=False)
+        logger.close()
+        report["rrd"] = str(rrd)
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="erl-evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", help="a run directory of erl.train (holding checkpoint.pt)")
+    parser.add_argument("--episodes", "-n", type=int, default=256, help="episodes of the mean policy (default 256)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a key of the run's config, e.g. task.change=mass (repeatable)")
+    parser.add_argument("--seed-offset", type=int, default=0,
+                        help="0: the training's evaluation contexts (and more); other values: other contexts")
+    parser.add_argument("--threads", type=int, default=None, help="torch and physics threads (default the run's)")
+    parser.add_argument("--json", default=None, help="where to write the report (default RUN_DIR/eval/eval.json)")
+    parser.add_argument("--rrd", default=None, help="also write the first --log-episodes episodes to this .rrd")
+    parser.add_argument("--log-episodes", type=int, default=4)
+    args = parser.parse_args(argv)
+    try:
+        report = evaluate_run(args.run_dir, args.episodes, args.overrides, args.seed_offset, args.threads, args.rrd,
+                              args.log_episodes)
+    except (ValueError, FileNotFoundError, KeyError) as err:
+        print(f"erl-evaluate: {err}", file=sys.stderr)
+        return 2
+    path = Path(args.json) if args.json else Path(args.run_dir) / "eval" / "eval.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")
+    lo, hi = report["eval/success_rate_ci95"]
+    print(f"{args.run_dir} (iteration {report['iteration']}, {report['interactions']:,} interactions): "
+          f"success {report['eval/success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {report['episodes']} episodes, "
+          f"return {report['eval/return']:.1f}")
+    for key, value in report.items():
+        if key.startswith("eval/") and key not in ("eval/success_rate", "eval/return", "eval/success_rate_ci95"):
+            print(f"  {key.removeprefix('eval/')}: {value:.4g}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

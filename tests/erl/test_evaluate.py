@@ -1,0 +1,88 @@
+"""erl.evaluate: a run's checkpoint evaluated again gives the run's own last evaluation (one plan per
+episode, the same contexts), overrides change the task, the Wilson interval is scipy's, and bad
+input fails with what is allowed."""
+
+import json
+
+import pytest
+import torch
+from scipy.stats import binomtest
+
+from erl.evaluate import apply_overrides, evaluate_run, main, wilson_interval
+from erl.logging import read_rrd
+from erl.logging.rerun_logger import rollout_path
+from short_runs import train_via_point
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("evaluate_run")
+    rows = train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=3", "eval_every=3", "num_eval=16")
+    return run_dir, rows
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (10, 10), (117, 256)])
+def test_wilson_interval_is_scipys(k, n):
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    assert wilson_interval(k, n) == pytest.approx((ci.low, ci.high), abs=1e-6)
+
+
+def test_the_checkpoint_gives_the_runs_last_evaluation(run, tmp_path):
+    run_dir, rows = run
+    report = evaluate_run(run_dir, episodes=16)
+    assert report["iteration"] == 3 and report["episodes"] == 16
+    assert report["eval/success_rate"] == pytest.approx(rows[-1]["eval/success_rate"], abs=0)
+    assert report["eval/return"] == pytest.approx(rows[-1]["eval/return"], rel=1e-6)
+    assert report["eval/via_error"] == pytest.approx(rows[-1]["eval/via_error"], rel=1e-6)
+    assert report["successes"] == round(16 * report["eval/success_rate"])
+    # more episodes start with the same 16 contexts; other contexts give other returns
+    more = evaluate_run(run_dir, episodes=64)
+    other = evaluate_run(run_dir, episodes=16, seed_offset=1)
+    assert more["episodes"] == 64 and other["eval/return"] != pytest.approx(report["eval/return"], rel=1e-6)
+
+
+def test_overrides_change_the_task(run):
+    run_dir, _ = run
+    base = evaluate_run(run_dir, episodes=32)
+    loose = evaluate_run(run_dir, episodes=32, overrides=["task.via_tol=10.0", "task.stop_tol=100"])
+    assert loose["eval/success_rate"] == 1.0  # every episode within 10 m and 100 m/s
+    assert loose["eval/return"] == pytest.approx(base["eval/return"], rel=1e-6)  # the reward does not read them
+    assert loose["overrides"] == ["task.via_tol=10.0", "task.stop_tol=100"]
+
+
+def test_cli_writes_the_report_and_the_episodes(run, tmp_path, capsys):
+    run_dir, _ = run
+    out, rrd = tmp_path / "report.json", tmp_path / "eval.rrd"
+    assert main([str(run_dir), "-n", "8", "--json", str(out), "--rrd", str(rrd), "--log-episodes", "2"]) == 0
+    report = json.loads(out.read_text())
+    assert report["episodes"] == 8 and 0.0 <= report["eval/success_rate_ci95"][0] <= report["eval/success_rate_ci95"][1]
+    assert "success" in capsys.readouterr().out
+    paths = read_rrd(rrd).entity_paths
+    assert {rollout_path(3, 0), rollout_path(3, 1)} <= paths and rollout_path(3, 2) not in paths
+
+
+def test_bad_input_names_what_is_allowed(run, tmp_path, capsys):
+    run_dir, _ = run
+    with pytest.raises(ValueError, match=r"no key 'task.via_tolerance'.*allowed there: \[.*'via_tol'"):
+        apply_overrides({"task": {"via_tol": 0.05}}, ["task.via_tolerance=1"])
+    with pytest.raises(ValueError, match="key=value"):
+        apply_overrides({"task": {}}, ["task.via_tol"])
+    with pytest.raises(ValueError, match="positive integer"):
+        evaluate_run(run_dir, episodes=0)
+    with pytest.raises(FileNotFoundError, match="checkpoint.pt does not exist"):
+        evaluate_run(tmp_path)
+    assert main([str(run_dir), "--set", "algo.nope=1"]) == 2
+    assert "algo.nope" in capsys.readouterr().err
+    assert apply_overrides({"a": {"b": 1}}, ["a.b=[1, 2]", "a.b=null"]) == {"a": {"b": None}}
+
+
+def test_a_replanning_run_is_evaluated_as_it_trained(tmp_path):
+    """Its episodes re-plan (four decisions of 25 steps) and report the task's per-episode values."""
+    run_dir = tmp_path / "replan"
+    train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=2", "eval_every=2", "num_eval=8", "algo.replan_every=25")
+    report = evaluate_run(run_dir, episodes=8, rrd=tmp_path / "replan.rrd", log_episodes=1)
+    assert 0.0 <= report["eval/success_rate"] <= 1.0 and report["eval/via_error"] > 0
+    rec = read_rrd(tmp_path / "replan.rrd")
+    assert f"{rollout_path(2, 0)}/joints/vel/q0/replan" in rec.entity_paths  # the replanning points are marked
