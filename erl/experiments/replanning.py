@@ -10,6 +10,10 @@
    the training success of the sampled plans beside it; writes the curves (``replanning_curves.csv``)
    and the final success per mode (``replanning_table.csv``). ``finished_only=true`` reports only the
    runs that reached ``iterations``, for an interim look at a sweep still running.
+   With ``final_eval_episodes`` (``size=medium``: 256), every finished run's checkpoint is evaluated
+   again on that many held-out contexts (:mod:`erl.evaluate`; the training evaluated 32):
+   ``replanning_final_eval.csv`` per mode (success with a bootstrap CI over seeds, return, final
+   errors, energy, jerk) and ``replanning_final_eval_seeds.csv`` per run.
 3. Measures the continuity at replanning points on the task itself: episodes of
    :class:`erl.collect.replanning_env.ReplanningEnv` with random weights, for each MP of
    ``continuity_mps``, and the largest ``|plan(t_k) - state(t_k)|`` over positions and velocities of
@@ -150,6 +154,49 @@ def summary_table(curves: dict, success_column: str) -> list[dict]:
     return rows
 
 
+FINAL_KEYS = ("success_rate", "return", "final_pos_error", "final_rot_error", "energy", "jerk")
+
+
+def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
+    """The finished runs' checkpoints evaluated again (:func:`erl.evaluate.evaluate_run`) on
+    ``final_eval_episodes`` held-out contexts each, far more than the training's ``num_eval``:
+    ``(per-seed rows, per-mode rows)``, the latter the mean over seeds with a 95 % bootstrap CI of
+    the success rate and the means of return, final errors, energy and jerk. Runs whose checkpoint
+    is short of ``iterations`` are left out (still training)."""
+    import numpy as np
+
+    from erl.evaluate import evaluate_run
+    from erl.run.checkpoint import CHECKPOINT_NAME
+    from erl.run.curves import bootstrap_ci
+
+    episodes = int(s.get("final_eval_episodes") or 0)
+    if episodes < 1:
+        return [], []
+    per_seed, per_mode = [], []
+    for mode, seeds in sorted(runs.items()):
+        rows = []
+        for seed, run_dir in sorted(seeds.items()):
+            if not (run_dir / CHECKPOINT_NAME).exists():
+                continue
+            report = evaluate_run(run_dir, episodes=episodes, num_threads=1)
+            if report["iteration"] < int(s["iterations"]):
+                continue
+            lo, hi = report["eval/success_rate_ci95"]
+            rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
+                         **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
+                         "success_ci95_low": lo, "success_ci95_high": hi})
+        if not rows:
+            continue
+        per_seed += rows
+        success = np.array([[r["success_rate"] for r in rows]]).T  # [seeds, 1]
+        lo, hi = bootstrap_ci(success)
+        per_mode.append({"mode": mode, "seeds": len(rows), "episodes_per_seed": episodes,
+                         "success_rate": float(success.mean()), "success_ci95_low": float(lo[0]),
+                         "success_ci95_high": float(hi[0]),
+                         **{k: float(np.mean([r[k] for r in rows])) for k in FINAL_KEYS[1:] if k in rows[0]}})
+    return per_seed, per_mode
+
+
 def run(cfg, out_dir) -> dict:
     """Run (or re-plot) the sweep and measure continuity; writes ``replanning.png``, CSVs, JSON.
 
@@ -165,9 +212,13 @@ def run(cfg, out_dir) -> dict:
     paths.append(save_table(out_dir / "replanning_curves.csv", rows))
     table = summary_table(curves, s["success_column"])
     paths.append(save_table(out_dir / "replanning_table.csv", table))
+    per_seed, final = final_evaluation(runs, s)
+    if final:
+        paths.append(save_table(out_dir / "replanning_final_eval_seeds.csv", per_seed))
+        paths.append(save_table(out_dir / "replanning_final_eval.csv", final))
     gaps = continuity(s["task"], s["continuity_mps"])
     paths.append(save_table(out_dir / "replanning_continuity.csv", gaps))
-    results.update(table=table, continuity=gaps)
+    results.update(table=table, continuity=gaps, final_evaluation=final)
     paths.append(save_json(out_dir / "replanning.json", results))
     results["paths"] = [str(p) for p in paths]
     return results
@@ -182,6 +233,11 @@ def main(cfg) -> None:
         train = f", training success {row['train_final_success']:.3f}" if "train_final_success" in row else ""
         print(f"[{NAME}] {_label(row['mode'])}: final success {row['final_success']:.3f}{train} "
               f"at {row['final_interactions']:,} interactions over {row['seeds']} seeds")
+    for row in out["final_evaluation"]:
+        print(f"[{NAME}] {_label(row['mode'])}: checkpoints evaluated on {row['episodes_per_seed']} contexts each: "
+              f"success {row['success_rate']:.3f} [{row['success_ci95_low']:.3f}, {row['success_ci95_high']:.3f}] "
+              f"over {row['seeds']} seeds" + (f", energy {row['energy']:.1f} J, jerk {row['jerk']:.3g}"
+                                              if "energy" in row else ""))
     for row in out["continuity"]:
         print(f"[{NAME}] continuity {row['mp']} from the {row['condition_on']} state: max gap position "
               f"{row['max_pos_gap']:.2e}, velocity {row['max_vel_gap']:.2e} ({row['dtype']})")

@@ -273,3 +273,29 @@ def test_replanning_report_holds_evaluation_and_training_success_and_can_skip_un
     out = replanning.run(load_config("replanning", "short", **common), tmp_path / "all")
     table = {row["mode"]: row for row in out["table"]}
     assert table["replan_25"]["seeds"] == 2
+
+
+def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
+    """Each finished run's checkpoint evaluated again on final_eval_episodes contexts; a mode's row is
+    the mean over its seeds; a run whose checkpoint is short of `iterations` is left out."""
+    from erl.evaluate import evaluate_run
+    from erl.experiments import replanning
+    from erl.experiments.kinodynamic import find_runs
+    from short_runs import train_via_point
+
+    sweep = tmp_path / "sweep"
+    for mode, seed, iterations, extra in (("replan_None", 0, 2, []), ("replan_None", 1, 2, []),
+                                          ("replan_25", 0, 2, ["algo.replan_every=25"]),
+                                          ("replan_25", 1, 1, ["algo.replan_every=25"])):
+        train_via_point(sweep / mode / f"seed_{seed}", "algo=bbrl", "mp=bmp", f"iterations={iterations}",
+                        "eval_every=0", f"seed={seed}", *extra)
+    s = load_config("replanning", "short", iterations=2, final_eval_episodes=8)
+    per_seed, per_mode = replanning.final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), s)
+    assert [(r["mode"], r["seed"]) for r in per_seed] == [("replan_25", 0), ("replan_None", 0), ("replan_None", 1)]
+    modes = {r["mode"]: r for r in per_mode}
+    assert modes["replan_25"]["seeds"] == 1 and modes["replan_None"]["seeds"] == 2
+    direct = [evaluate_run(sweep / "replan_None" / f"seed_{k}", episodes=8)["eval/success_rate"] for k in (0, 1)]
+    assert modes["replan_None"]["success_rate"] == pytest.approx(sum(direct) / 2)
+    assert modes["replan_None"]["success_ci95_low"] <= modes["replan_None"]["success_rate"] <= \
+        modes["replan_None"]["success_ci95_high"]
+    assert "via_error" not in modes["replan_None"] and "return" in modes["replan_None"]
