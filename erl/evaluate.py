@@ -10,7 +10,8 @@ only where the policy was trained with that input), and runs ``--episodes`` epis
 policy from the contexts of ``seed + EVAL_SEED_OFFSET + --seed-offset`` (``--seed-offset 0``: the
 training's own evaluation contexts, so the first ``num_eval`` episodes are those of its evaluations).
 It reports the success rate with a 95 % Wilson interval, the mean return and the task's per-episode
-values (final errors, energy, jerk, ...), as JSON (``--json``, default ``RUN_DIR/eval/eval.json``),
+values (final errors, energy, jerk, ...) and, where the task has joint limits (or ``algo.max_vel``),
+the share of episodes whose executed desired trajectory exceeds them (checked as the trainer does), as JSON (``--json``, default ``RUN_DIR/eval/eval.json``),
 and with ``--rrd`` writes the first ``--log-episodes`` episodes for the rerun viewer.
 
 A one-shot run's checkpoint gives the run's last logged evaluation exactly. With ``algo.replan_every``
@@ -78,7 +79,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     from erl.nets.policy import WeightSampler
     from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
     from erl.train import (EVAL_SEED_OFFSET, acceleration_limits, build, episode_metrics, episodic_env,
-                           evaluation_episodes, executed_weight_map, velocity_limits)
+                           evaluation_batch, executed_weight_map, velocity_limits, violation_rates)
     from erl.collect.replanning_env import DecisionMPs
 
     run_dir = Path(run_dir)
@@ -100,15 +101,20 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     policy.eval()
     replan_every = cfg.algo.get("replan_every")
     decision_mps = None if replan_every is None else DecisionMPs(mp, task.control_times.to(torch.float64), replan_every)
-    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, task), acceleration_limits(cfg, task), decision_mps)
+    limits, acc = velocity_limits(cfg, task), acceleration_limits(cfg, task)
+    weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps)
     env = episodic_env(cfg, task, mp, weight_map)
     seed = int(cfg.seed) + EVAL_SEED_OFFSET + int(seed_offset)
-    out = evaluation_episodes(env, WeightSampler(policy, deterministic=True), seed)
+    rows, out = evaluation_batch(env, WeightSampler(policy, deterministic=True), seed)
+    as_tensor = lambda x: None if x is None else torch.tensor(x, dtype=torch.float64)  # noqa: E731
+    rates = violation_rates(mp, rows, episodes, as_tensor(limits), as_tensor(acc), weight_map, decision_mps,
+                            None if replan_every is None else replan_every * task.dt)
     successes = int(out["success"].sum())
     lo, hi = wilson_interval(successes, episodes)
     report = {"run_dir": str(run_dir), "iteration": int(ckpt["iteration"]), "interactions": int(ckpt["interactions"]),
               "episodes": episodes, "seed": seed, "overrides": list(overrides), "successes": successes,
-              **episode_metrics(out), "eval/success_rate_ci95": [lo, hi]}
+              **episode_metrics(out), "eval/success_rate_ci95": [lo, hi],
+              **{f"eval/{name}_violation_rate": rate for name, rate in rates.items()}}
     if rrd is not None:
         from erl.logging import RerunLogger
         from erl.train import _log_episodes

@@ -59,7 +59,8 @@ for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.pr
     importlib.import_module(_module)
 
 __all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits", "episodic_env",
-           "executed_weight_map", "evaluate", "evaluation_episodes", "episode_metrics", "EVAL_SEED_OFFSET"]
+           "executed_weight_map", "evaluate", "evaluation_batch", "evaluation_episodes", "episode_metrics",
+           "violation_rates", "EVAL_SEED_OFFSET"]
 
 log = logging.getLogger(__name__)
 
@@ -191,13 +192,44 @@ def episodic_env(cfg: DictConfig, task, mp, weight_map=None, reset_seed=None) ->
     return EpisodicEnv(task, mp, reset_seed=reset_seed, weight_map=weight_map)
 
 
-def evaluation_episodes(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> TensorDict:
-    """One batch of whole episodes of ``actor`` (the mean policy) from the contexts of ``seed``."""
+def violation_rates(mp, rows: TensorDict, num_episodes: int, vel_limits: torch.Tensor | None,
+                    acc_limits: torch.Tensor | None = None, weight_map=None, decision_mps=None,
+                    interval: float | None = None, decision_key: str = "decision") -> dict[str, float]:
+    """``{"vel" | "acc": share}``: the share of the ``num_episodes`` episodes whose executed desired
+    trajectory exceeds the limits somewhere (dense check, :func:`erl.algos.kinodynamic.velocity_violations`),
+    from ``rows`` (episodes, or with ``decision_mps`` re-planned decisions, each over its ``interval``
+    s); the executed weights are ``weight_map``'s of the rows' (``algo.kinodynamic=hard``)."""
+    out = {}
+    for name, check, limit in (("vel", velocity_violations, vel_limits), ("acc", acceleration_violations, acc_limits)):
+        if limit is None:
+            continue
+        if decision_mps is not None:  # each decision's plan over its interval
+            bad = decision_violations(check, decision_mps, rows[WEIGHTS_KEY], rows["init_pos"], rows["init_vel"],
+                                      rows[decision_key], limit, interval, weight_map)
+            out[name] = bad.reshape(num_episodes, -1).any(-1).float().mean().item()
+        else:
+            executed = rows[WEIGHTS_KEY]
+            if weight_map is not None:
+                executed = weight_map(executed, rows["init_pos"], rows["init_vel"])
+            out[name] = check(mp, executed, rows["init_pos"], rows["init_vel"], limit).float().mean().item()
+    return out
+
+
+def evaluation_batch(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> tuple[TensorDict, TensorDict]:
+    """``(rows, episodes)`` of one batch of ``actor``'s episodes from the contexts of ``seed``: for a
+    :class:`ReplanningEnv` the rows of decisions and the whole episodes (:func:`decisions`), else the
+    episodes twice."""
     eval_env.set_seed(seed)
     with torch.no_grad():
         if isinstance(eval_env, ReplanningEnv):
-            return decisions(eval_env.rollout(eval_env.num_decisions, actor, auto_reset=True))[1]
-        return episodes(eval_env.rollout(1, actor, auto_reset=True))
+            return decisions(eval_env.rollout(eval_env.num_decisions, actor, auto_reset=True))
+        out = episodes(eval_env.rollout(1, actor, auto_reset=True))
+        return out, out
+
+
+def evaluation_episodes(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> TensorDict:
+    """One batch of whole episodes of ``actor`` (the mean policy) from the contexts of ``seed``."""
+    return evaluation_batch(eval_env, actor, seed)[1]
 
 
 def episode_metrics(out: TensorDict, prefix: str = "eval") -> dict[str, float]:
@@ -418,21 +450,9 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             if key in whole.keys():
                 metrics[f"train/{key}"] = whole[key].float().mean().item()
         # the share of executed desired trajectories beyond the limits, checked 10x denser than control
-        checks = [(name, check, lim) for name, check, lim in (("vel", velocity_violations, vel_limits),
-                                                              ("acc", acceleration_violations, acc_limits))
-                  if lim is not None]
-        if checks and replan_every is not None:  # each decision's plan over its interval
-            for name, check, lim in checks:
-                bad = decision_violations(check, decision_mps, batch[WEIGHTS_KEY], batch["init_pos"], batch["init_vel"],
-                                          batch[keys.decision], lim, replan_every * env.dt, weight_map)
-                metrics[f"train/{name}_violation_rate"] = bad.reshape(num_episodes, -1).any(-1).float().mean().item()
-        elif checks:
-            executed = batch[WEIGHTS_KEY]
-            if weight_map is not None:
-                executed = weight_map(executed, batch["init_pos"], batch["init_vel"])
-            for name, check, lim in checks:
-                metrics[f"train/{name}_violation_rate"] = check(
-                    mp, executed, batch["init_pos"], batch["init_vel"], lim).float().mean().item()
+        rates = violation_rates(mp, batch, num_episodes, vel_limits, acc_limits, weight_map, decision_mps,
+                                None if replan_every is None else replan_every * env.dt, keys.decision)
+        metrics.update({f"train/{name}_violation_rate": rate for name, rate in rates.items()})
         metrics.update(_mean(policy_stats))
         metrics.update(_mean(critic_stats))
         metrics.update({f"diag/{k}": float(v) for k, v in tr_stats.items()})

@@ -17,6 +17,7 @@ sweep_dir: null
 results_dir: null
 success_column: train/success_rate
 violation_column: train/vel_violation_rate
+final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
 sizes:
   short:
     iterations: 10
@@ -28,6 +29,7 @@ sizes:
     sweep_dir: docs/results/kinodynamic_medium/runs
     results_dir: docs/results/kinodynamic_medium
     success_column: eval/success_rate
+    final_eval_episodes: 256
     overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
 hydra:
   run:

@@ -11,6 +11,10 @@
    over seeds (:mod:`erl.run.curves`); writes the curves (``kinodynamic_curves.csv``) and a summary
    per mode (``kinodynamic_table.csv``: the largest violation share over all iterations and seeds,
    which must be exactly 0 for ``hard``, and the final success).
+3. With ``final_eval_episodes`` (``size=medium``: 256), evaluates every finished run's checkpoint
+   again on that many held-out contexts (:mod:`erl.experiments.final_evaluation`): the mean policy's
+   success with a bootstrap CI over seeds and its share of episodes beyond the limits
+   (``kinodynamic_final_eval.csv``, per run ``kinodynamic_final_eval_seeds.csv``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import hydra
 
 from erl.experiments.box_pushing import finished_runs, launch_sweep, learning_curves
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
+from erl.experiments.final_evaluation import final_evaluation
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "sweep_modes", "curve_rows", "main"]
 
@@ -136,7 +141,11 @@ def run(cfg, out_dir) -> dict:
     paths.append(save_table(out_dir / "kinodynamic_curves.csv", rows))
     table = summary_table(runs, s["violation_column"], success)
     paths.append(save_table(out_dir / "kinodynamic_table.csv", table))
-    results["table"] = table
+    per_seed, final = final_evaluation(runs, s)
+    if final:
+        paths.append(save_table(out_dir / "kinodynamic_final_eval_seeds.csv", per_seed))
+        paths.append(save_table(out_dir / "kinodynamic_final_eval.csv", final))
+    results.update(table=table, final_evaluation=final)
     paths.append(save_json(out_dir / "kinodynamic.json", results))
     results["paths"] = [str(p) for p in paths]
     return results
@@ -151,6 +160,10 @@ def main(cfg) -> None:
         print(f"[{NAME}] {row['mode']}: violation share max {row['max_violation_share']:.3f} "
               f"mean {row['mean_violation_share']:.3f} over {row['iterations']} iterations x {row['seeds']} seeds; "
               f"final success {row['final_success']:.3f} at {row['final_interactions']:,} interactions")
+    for row in out["final_evaluation"]:
+        print(f"[{NAME}] {row['mode']}: checkpoints evaluated on {row['episodes_per_seed']} contexts each: success "
+              f"{row['success_rate']:.3f} [{row['success_ci95_low']:.3f}, {row['success_ci95_high']:.3f}] over "
+              f"{row['seeds']} seeds, mean policy beyond the velocity limits in {row.get('vel_violation_rate', 0):.1%}")
     report(NAME, out["paths"])
 
 

@@ -86,3 +86,15 @@ def test_a_replanning_run_is_evaluated_as_it_trained(tmp_path):
     assert 0.0 <= report["eval/success_rate"] <= 1.0 and report["eval/via_error"] > 0
     rec = read_rrd(tmp_path / "replan.rrd")
     assert f"{rollout_path(2, 0)}/joints/vel/q0/replan" in rec.entity_paths  # the replanning points are marked
+
+
+def test_the_mean_policys_share_beyond_the_limits(tmp_path):
+    """With joint limits the report holds the share of episodes beyond them; hard mode's is 0."""
+    for mode in ("none", "hard"):
+        run_dir = tmp_path / mode
+        train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=2", "eval_every=0", "algo.max_vel=[0.3]",
+                        f"algo.kinodynamic={mode}", "algo.policy.init_std=2.0")
+        report = evaluate_run(run_dir, episodes=16)
+        assert 0.0 <= report["eval/vel_violation_rate"] <= 1.0
+        if mode == "hard":
+            assert report["eval/vel_violation_rate"] == 0.0

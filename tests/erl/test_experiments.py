@@ -279,7 +279,7 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     """Each finished run's checkpoint evaluated again on final_eval_episodes contexts; a mode's row is
     the mean over its seeds; a run whose checkpoint is short of `iterations` is left out."""
     from erl.evaluate import evaluate_run
-    from erl.experiments import replanning
+    from erl.experiments.final_evaluation import final_evaluation
     from erl.experiments.kinodynamic import find_runs
     from short_runs import train_via_point
 
@@ -290,7 +290,7 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
         train_via_point(sweep / mode / f"seed_{seed}", "algo=bbrl", "mp=bmp", f"iterations={iterations}",
                         "eval_every=0", f"seed={seed}", *extra)
     s = load_config("replanning", "short", iterations=2, final_eval_episodes=8)
-    per_seed, per_mode = replanning.final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), s)
+    per_seed, per_mode = final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), s)
     assert [(r["mode"], r["seed"]) for r in per_seed] == [("replan_25", 0), ("replan_None", 0), ("replan_None", 1)]
     modes = {r["mode"]: r for r in per_mode}
     assert modes["replan_25"]["seeds"] == 1 and modes["replan_None"]["seeds"] == 2

@@ -1,0 +1,51 @@
+"""A sweep's finished runs evaluated again from their checkpoints, on many more held-out contexts
+than the training's periodic evaluation (:mod:`erl.evaluate`), summarised per mode over seeds."""
+
+from __future__ import annotations
+
+__all__ = ["final_evaluation", "FINAL_KEYS"]
+
+#: what a mode's row holds beside the success rate, where the evaluation reports it
+FINAL_KEYS = ("success_rate", "return", "final_pos_error", "final_rot_error", "energy", "jerk", "vel_violation_rate",
+              "acc_violation_rate")
+
+
+def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
+    """The finished runs' checkpoints evaluated again (:func:`erl.evaluate.evaluate_run`) on
+    ``final_eval_episodes`` held-out contexts each, far more than the training's ``num_eval``:
+    ``(per-seed rows, per-mode rows)``, the latter the mean over seeds with a 95 % bootstrap CI of
+    the success rate and the means of return, final errors, energy, jerk and the share of episodes
+    beyond the joint limits. Runs whose checkpoint is short of ``iterations`` are left out (still
+    training)."""
+    import numpy as np
+
+    from erl.evaluate import evaluate_run
+    from erl.run.checkpoint import CHECKPOINT_NAME
+    from erl.run.curves import bootstrap_ci
+
+    episodes = int(s.get("final_eval_episodes") or 0)
+    if episodes < 1:
+        return [], []
+    per_seed, per_mode = [], []
+    for mode, seeds in sorted(runs.items()):
+        rows = []
+        for seed, run_dir in sorted(seeds.items()):
+            if not (run_dir / CHECKPOINT_NAME).exists():
+                continue
+            report = evaluate_run(run_dir, episodes=episodes, num_threads=1)
+            if report["iteration"] < int(s["iterations"]):
+                continue
+            lo, hi = report["eval/success_rate_ci95"]
+            rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
+                         **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
+                         "success_ci95_low": lo, "success_ci95_high": hi})
+        if not rows:
+            continue
+        per_seed += rows
+        success = np.array([[r["success_rate"] for r in rows]]).T  # [seeds, 1]
+        lo, hi = bootstrap_ci(success)
+        per_mode.append({"mode": mode, "seeds": len(rows), "episodes_per_seed": episodes,
+                         "success_rate": float(success.mean()), "success_ci95_low": float(lo[0]),
+                         "success_ci95_high": float(hi[0]),
+                         **{k: float(np.mean([r[k] for r in rows])) for k in FINAL_KEYS[1:] if k in rows[0]}})
+    return per_seed, per_mode
