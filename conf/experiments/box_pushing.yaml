@@ -20,6 +20,7 @@ results_dir: null         # figures and tables; default: the Hydra output dir
 finished_only: false      # plot only runs that reached `iterations` (an interim look at a running sweep)
 success_column: train/success_rate   # or eval/success_rate (every eval_every iterations)
 return_column: train/return
+final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
 # velocity profile
 joint: 3                  # joint3 (1-based MJCF name), index 2
 duration: 2.0             # s, the box-pushing episode (100 steps x 0.02 s)
@@ -39,6 +40,7 @@ sizes:
     sweep_dir: docs/results/box_pushing_medium/runs
     results_dir: docs/results/box_pushing_medium
     success_column: eval/success_rate
+    final_eval_episodes: 256
     overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
   full:
     iterations: 2000      # the reference budget (38 envs x 4 episodes per iteration)

@@ -399,6 +399,13 @@ def run(cfg, out_dir) -> dict:
             results[f"{algo}_{mp}"] = {"final_interactions": float(c.x[-1]), "final_success": float(c.mean[-1]),
                                        "ci95": [float(c.lo[-1]), float(c.hi[-1])], "seeds": c.seeds,
                                        "short_seeds": c.short_seeds}
+        from erl.experiments.final_evaluation import final_evaluation
+
+        per_seed, final = final_evaluation({f"{algo}_{mp}": seeds for (algo, mp), seeds in runs.items()}, s)
+        if final:
+            paths.append(save_table(out_dir / "box_pushing_final_eval_seeds.csv", per_seed))
+            paths.append(save_table(out_dir / "box_pushing_final_eval.csv", final))
+            results["final_evaluation"] = final
     stored = out_dir / PROFILE_CSV
     if s.get("skip_train", False) and stored.exists() and s.get("profile_source", "auto") == "auto" and not _has_checkpoints(s, runs):
         profiles = load_profiles(stored)  # the committed results hold no checkpoints
@@ -427,6 +434,10 @@ def main(cfg) -> None:
         if row["mean"] is not None:
             print(f"[{NAME}] {row['algo']}+{row['mp']} eval success at {row['interactions']:,} interactions: "
                   f"{row['mean']:.3f} (95 % CI {row['ci95_low']:.3f}-{row['ci95_high']:.3f}, {row['num_seeds']} seeds)")
+    for row in out.get("final_evaluation", []):
+        print(f"[{NAME}] {row['mode']}: checkpoints evaluated on {row['episodes_per_seed']} contexts each: success "
+              f"{row['success_rate']:.3f} [{row['success_ci95_low']:.3f}, {row['success_ci95_high']:.3f}] over "
+              f"{row['seeds']} seeds")
     for name, p in out["profiles"].items():
         print(f"[{NAME}] {name} joint {cfg.joint} velocity: start {p['start_vel']:.3g}, end {p['end_vel']:.3g} rad/s "
               f"[{p['source']}]")
