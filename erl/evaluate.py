@@ -45,9 +45,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 
 def apply_overrides(config: dict, overrides: Sequence[str]) -> dict:
-    """``config`` (a run's resolved config, plain data) with ``key=value`` overrides of existing keys,
-    the values read as YAML (``0.5``, ``null``, ``[1, 2]``); an unknown key or a missing ``=`` raises
-    ``ValueError`` naming it and the keys allowed there."""
+    """``config`` (a run's resolved config, plain data) with ``key=value`` overrides of its keys (and
+    of the constructor arguments of a node with ``_target_``, e.g. ``task.change``), the values read
+    as YAML (``0.5``, ``null``, ``[1, 2]``); an unknown key or a missing ``=`` raises ``ValueError``
+    naming it and the keys allowed there."""
     import copy
 
     import yaml
@@ -59,15 +60,37 @@ def apply_overrides(config: dict, overrides: Sequence[str]) -> dict:
             raise ValueError(f"an override is key=value (e.g. task.change=mass), got {item!r}")
         node, parts = out, key.split(".")
         for depth, part in enumerate(parts):
-            if not isinstance(node, dict) or part not in node:
+            last = depth == len(parts) - 1
+            allowed = _allowed_keys(node) if isinstance(node, dict) else []
+            if part not in allowed or (not last and not isinstance(node.get(part), dict)):
                 where = ".".join(parts[:depth]) or "the config"
-                allowed = sorted(node) if isinstance(node, dict) else []
                 raise ValueError(f"the run's config has no key {key!r} (nothing named {part!r} in {where}; "
                                  f"allowed there: {allowed})")
-            if depth < len(parts) - 1:
+            if not last:
                 node = node[part]
         node[parts[-1]] = yaml.safe_load(text)
     return out
+
+
+def _allowed_keys(node: dict) -> list[str]:
+    """The keys of a config node, and for an instantiated one (``_target_``) also its constructor's
+    arguments: a run made before a task gained an option (``change=``) is evaluated with it."""
+    import inspect
+
+    keys = set(node)
+    target = node.get("_target_")
+    if isinstance(target, str):
+        from hydra.utils import get_object
+
+        try:
+            obj = get_object(target)
+            # a class's own __init__: TorchRL's EnvBase metaclass hides it behind (*args, **kwargs)
+            params = inspect.signature(obj.__init__ if inspect.isclass(obj) else obj).parameters
+        except (ImportError, AttributeError, ValueError, TypeError):
+            params = {}
+        keys |= {name for name, p in params.items()
+                 if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return sorted(keys)
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[str] = (), seed_offset: int = 0,

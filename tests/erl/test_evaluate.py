@@ -98,3 +98,11 @@ def test_the_mean_policys_share_beyond_the_limits(tmp_path):
         assert 0.0 <= report["eval/vel_violation_rate"] <= 1.0
         if mode == "hard":
             assert report["eval/vel_violation_rate"] == 0.0
+
+
+def test_overrides_may_set_a_constructor_argument_the_run_did_not_write():
+    """A run made before a task gained an option is evaluated with it (box pushing's `change`)."""
+    old = {"task": {"_target_": "tasks.box_pushing.BoxPushingEnv", "reward": "dense"}}
+    assert apply_overrides(old, ["task.change=mass"])["task"] == {**old["task"], "change": "mass"}
+    with pytest.raises(ValueError, match=r"'task.chnage'.*allowed there: \[.*'change', 'change_factor'"):
+        apply_overrides(old, ["task.chnage=mass"])
