@@ -19,6 +19,7 @@ results_dir: null
 success_column: train/success_rate
 continuity_mps: [bmp, prodmp]
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 sizes:
   short:
     iterations: 4
@@ -31,6 +32,7 @@ sizes:
     results_dir: docs/results/replanning_medium
     success_column: eval/success_rate
     final_eval_episodes: 256
+    final_eval_variants: {without_change: [task.change=none]}   # do the policies rely on the change?
     overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
 hydra:
   run:

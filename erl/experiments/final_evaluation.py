@@ -15,8 +15,10 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
     ``final_eval_episodes`` held-out contexts each, far more than the training's ``num_eval``:
     ``(per-seed rows, per-mode rows)``, the latter the mean over seeds with a 95 % bootstrap CI of
     the success rate and the means of return, final errors, energy, jerk and the share of episodes
-    beyond the joint limits. Runs whose checkpoint is short of ``iterations`` are left out (still
-    training)."""
+    beyond the joint limits. ``final_eval_variants`` (``{name: [key=value, ...]}``) evaluates each
+    checkpoint also on a changed task (the same contexts; e.g. ``task.change=none``: the friction
+    change removed) and adds ``success_rate_<name>`` (per mode with its bootstrap CI). Runs whose
+    checkpoint is short of ``iterations`` are left out (still training)."""
     import numpy as np
 
     from erl.evaluate import evaluate_run
@@ -26,6 +28,7 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
     episodes = int(s.get("final_eval_episodes") or 0)
     if episodes < 1:
         return [], []
+    variants = dict(s.get("final_eval_variants") or {})
     per_seed, per_mode = [], []
     for mode, seeds in sorted(runs.items()):
         rows = []
@@ -39,13 +42,22 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
             rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
                          **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
                          "success_ci95_low": lo, "success_ci95_high": hi})
+            for name, overrides in variants.items():
+                changed = evaluate_run(run_dir, episodes=episodes, overrides=list(overrides), num_threads=1)
+                rows[-1][f"success_rate_{name}"] = changed["eval/success_rate"]
         if not rows:
             continue
         per_seed += rows
         success = np.array([[r["success_rate"] for r in rows]]).T  # [seeds, 1]
         lo, hi = bootstrap_ci(success)
-        per_mode.append({"mode": mode, "seeds": len(rows), "episodes_per_seed": episodes,
-                         "success_rate": float(success.mean()), "success_ci95_low": float(lo[0]),
-                         "success_ci95_high": float(hi[0]),
-                         **{k: float(np.mean([r[k] for r in rows])) for k in FINAL_KEYS[1:] if k in rows[0]}})
+        row = {"mode": mode, "seeds": len(rows), "episodes_per_seed": episodes,
+               "success_rate": float(success.mean()), "success_ci95_low": float(lo[0]),
+               "success_ci95_high": float(hi[0]),
+               **{k: float(np.mean([r[k] for r in rows])) for k in FINAL_KEYS[1:] if k in rows[0]}}
+        for name in variants:
+            values = np.array([[r[f"success_rate_{name}"] for r in rows]]).T
+            vlo, vhi = bootstrap_ci(values)
+            row.update({f"success_rate_{name}": float(values.mean()), f"success_{name}_ci95_low": float(vlo[0]),
+                        f"success_{name}_ci95_high": float(vhi[0])})
+        per_mode.append(row)
     return per_seed, per_mode

@@ -195,7 +195,9 @@ def main(cfg) -> None:
         print(f"[{NAME}] {_label(row['mode'])}: checkpoints evaluated on {row['episodes_per_seed']} contexts each: "
               f"success {row['success_rate']:.3f} [{row['success_ci95_low']:.3f}, {row['success_ci95_high']:.3f}] "
               f"over {row['seeds']} seeds" + (f", energy {row['energy']:.1f} J, jerk {row['jerk']:.3g}"
-                                              if "energy" in row else ""))
+                                              if "energy" in row else "")
+              + "".join(f"; {k.removeprefix('success_rate_')}: success {v:.3f}" for k, v in row.items()
+                        if k.startswith("success_rate_")))
     for row in out["continuity"]:
         print(f"[{NAME}] continuity {row['mp']} from the {row['condition_on']} state: max gap position "
               f"{row['max_pos_gap']:.2e}, velocity {row['max_vel_gap']:.2e} ({row['dtype']})")

@@ -289,7 +289,8 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
                                           ("replan_25", 1, 1, ["algo.replan_every=25"])):
         train_via_point(sweep / mode / f"seed_{seed}", "algo=bbrl", "mp=bmp", f"iterations={iterations}",
                         "eval_every=0", f"seed={seed}", *extra)
-    s = load_config("replanning", "short", iterations=2, final_eval_episodes=8)
+    s = load_config("replanning", "short", iterations=2, final_eval_episodes=8,
+                    final_eval_variants={"loose": ["task.via_tol=10.0", "task.stop_tol=100"]})
     per_seed, per_mode = final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), s)
     assert [(r["mode"], r["seed"]) for r in per_seed] == [("replan_25", 0), ("replan_None", 0), ("replan_None", 1)]
     modes = {r["mode"]: r for r in per_mode}
@@ -299,3 +300,6 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     assert modes["replan_None"]["success_ci95_low"] <= modes["replan_None"]["success_rate"] <= \
         modes["replan_None"]["success_ci95_high"]
     assert "via_error" not in modes["replan_None"] and "return" in modes["replan_None"]
+    # the variant: every episode succeeds within 10 m and 100 m/s
+    assert all(r["success_rate_loose"] == 1.0 for r in per_seed) and modes["replan_25"]["success_rate_loose"] == 1.0
+    assert modes["replan_None"]["success_loose_ci95_low"] == 1.0
