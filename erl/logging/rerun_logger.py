@@ -9,7 +9,8 @@ on the per-step data of an episode. State ``s`` is at ``s * dt``, control step `
 Entity layout (``{i}`` = iteration, zero-padded to 6 digits; ``{k}`` = logged-episode slot; ``{d}`` = joint)::
 
     /curves/<tag>                                   Scalars on `iteration` (log_scalar: train/success_rate, loss/...)
-    /curves/logged_episodes/ep_{k}/<stat>           return, success, final_pos_error, final_rot_error of slot k
+    /curves/logged_episodes/ep_{k}/<stat>           return, success, final_pos_error, final_rot_error (and a
+                                                    physics change's time and factor) of slot k
     /rollouts/iter_{i}/summary                      TextDocument (markdown table of the logged episodes)
     /rollouts/iter_{i}/ep_{k}                       static Transform3D: episode k offset by k * episode_spacing in y
         scene/<body>                                Transform3D per state step (body_pos, body_quat)
@@ -27,6 +28,8 @@ Entity layout (``{i}`` = iteration, zero-padded to 6 digits; ``{k}`` = logged-ep
         joints/vel/q{d}/actual, joints/vel/q{d}/mp  the same for velocities (rad/s)
         joints/vel/q{d}/replan                      SeriesPoints: the measured velocity at each replanning point
                                                     (episodes with ``replan_step``, erl.collect.replanning_env)
+        joints/vel/q{d}/change                      SeriesPoints: the velocity at the state where the box's physics
+                                                    changed (episodes with ``change_time``, tasks.box_pushing.change)
         reward                                      Scalars, reward per control step
     /hparams                                        static TextDocument (log_hparams)
     /histograms/<tag>, /media/<tag>                 BarChart, Image (log_histogram, log_video)
@@ -237,6 +240,7 @@ def _log_joints(rec, root: str, record: EpisodeRecord, k: int, idx_state, idx_ct
             rec.send_columns(f"{base}/mp", indexes=idx_ctrl, columns=rr.Scalars.columns(scalars=values))
             if kind == "vel":
                 _log_replanning(rec, base, record, k, actual[:, d], d)
+                _log_change(rec, base, record, k, actual[:, d], d)
 
 
 def _log_replanning(rec, base: str, record: EpisodeRecord, k: int, actual, d: int) -> None:
@@ -250,6 +254,23 @@ def _log_replanning(rec, base: str, record: EpisodeRecord, k: int, actual, d: in
     idx = [rr.TimeColumn("iteration", sequence=np.full(steps.size, record.iteration)),
            rr.TimeColumn("sim_time", duration=steps * record.dt)]
     rec.send_columns(f"{base}/replan", indexes=idx, columns=rr.Scalars.columns(scalars=actual[steps]))
+
+
+def _log_change(rec, base: str, record: EpisodeRecord, k: int, actual, d: int) -> None:
+    """Marks on a velocity panel the state at which the box's physics changed (``change_time``,
+    tasks.box_pushing.change): whether the motion, or a re-plan, reacts to it."""
+    when = record.get("change_time", k)
+    if when is None or np.size(when) != 1:
+        return
+    step = int(round(float(np.ravel(when)[0]) / record.dt))
+    if not 0 <= step < actual.shape[0]:
+        return
+    factor = record.get("change_factor", k)
+    label = f"q{d} physics change" + ("" if factor is None else f" (x{float(np.ravel(factor)[0]):.2f})")
+    rec.log(f"{base}/change", rr.SeriesPoints(names=[label], colors=[[250, 160, 0]], markers=["diamond"],
+                                              marker_sizes=[6.0]), static=True)
+    idx = [rr.TimeColumn("iteration", sequence=[record.iteration]), rr.TimeColumn("sim_time", duration=[step * record.dt])]
+    rec.send_columns(f"{base}/change", indexes=idx, columns=rr.Scalars.columns(scalars=actual[step:step + 1]))
 
 
 def _shape(geom: dict, color: list[int]):

@@ -206,3 +206,8 @@ def test_a_physics_change_is_in_the_episode_table_and_curves(tmp_path):
     assert "0.4" in first and "0.25" in first and "1.2" in second and "0.5" in second
     t, v = rec.scalars("/curves/logged_episodes/ep_1/change_time", "iteration")
     assert list(v) == [pytest.approx(1.2)]
+    for k, step in ((0, 20), (1, 60)):  # a mark on every velocity panel at the state of the change
+        times, values = rec.column(f"{rollout_path(0, k)}/joints/vel/q3/change", "Scalars:scalars", timeline="sim_time")
+        np.testing.assert_allclose(times, [step * DT], rtol=1e-9)
+        np.testing.assert_allclose(np.ravel(values[0]), episodes["vel"][k, step, 3].numpy(), rtol=1e-6)
+    assert f"{rollout_path(0, 0)}/joints/pos/q3/change" not in rec.entity_paths
