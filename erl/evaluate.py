@@ -1,6 +1,7 @@
 """Evaluate a trained run's checkpoint: its mean policy on held-out contexts, optionally on a changed task.
 
 ``python -m erl.evaluate RUN_DIR [--episodes 256] [--set task.change=mass ...] [--rrd FILE] [--json FILE]``
+(``RUN_DIR`` may be a sweep's directory: every run below it, one line and one table row each)
 
 The run's checkpoint holds its resolved config and the policy (with its input normaliser). The
 evaluation rebuilds the task, MP and policy from that config as :func:`erl.train.build` does, with
@@ -31,7 +32,7 @@ from typing import Any, Sequence
 
 import torch
 
-__all__ = ["evaluate_run", "apply_overrides", "wilson_interval", "main"]
+__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "wilson_interval", "main"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -151,36 +152,77 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     return report
 
 
+def run_dirs(path: str | Path) -> list[Path]:
+    """``path`` itself if it holds a checkpoint, else every run directory below it that does (a
+    Hydra sweep's), in path order; raises ``FileNotFoundError`` if there is none."""
+    from erl.run.checkpoint import CHECKPOINT_NAME
+
+    path = Path(path)
+    if (path / CHECKPOINT_NAME).exists():
+        return [path]
+    found = sorted(p.parent for p in path.rglob(CHECKPOINT_NAME)) if path.is_dir() else []
+    if not found:
+        raise FileNotFoundError(f"{path / CHECKPOINT_NAME} does not exist and no run directory below {path} holds "
+                                "one: evaluate a run directory erl.train wrote, or a sweep directory of them")
+    return found
+
+
+def _print_report(report: dict) -> None:
+    lo, hi = report["eval/success_rate_ci95"]
+    print(f"{report['run_dir']} (iteration {report['iteration']}, {report['interactions']:,} interactions): "
+          f"success {report['eval/success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {report['episodes']} episodes, "
+          f"return {report['eval/return']:.1f}")
+    for key, value in report.items():
+        if key.startswith("eval/") and key not in ("eval/success_rate", "eval/return", "eval/success_rate_ci95"):
+            print(f"  {key.removeprefix('eval/')}: {value:.4g}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="erl-evaluate", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", help="a run directory of erl.train (holding checkpoint.pt)")
+    parser.add_argument("run_dir", help="a run directory of erl.train (holding checkpoint.pt), or a sweep directory: "
+                                        "every run below it is evaluated")
     parser.add_argument("--episodes", "-n", type=int, default=256, help="episodes of the mean policy (default 256)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the run's config, e.g. task.change=mass (repeatable)")
     parser.add_argument("--seed-offset", type=int, default=0,
                         help="0: the training's evaluation contexts (and more); other values: other contexts")
     parser.add_argument("--threads", type=int, default=None, help="torch and physics threads (default the run's)")
-    parser.add_argument("--json", default=None, help="where to write the report (default RUN_DIR/eval/eval.json)")
-    parser.add_argument("--rrd", default=None, help="also write the first --log-episodes episodes to this .rrd")
+    parser.add_argument("--json", default=None,
+                        help="where to write the report (default RUN_DIR/eval/eval.json; a sweep's: a list, and a "
+                             "table eval.csv beside it)")
+    parser.add_argument("--rrd", default=None, help="also write the first --log-episodes episodes to this .rrd "
+                                                    "(one run only)")
     parser.add_argument("--log-episodes", type=int, default=4)
     args = parser.parse_args(argv)
     try:
-        report = evaluate_run(args.run_dir, args.episodes, args.overrides, args.seed_offset, args.threads, args.rrd,
-                              args.log_episodes)
+        dirs = run_dirs(args.run_dir)
+        if args.rrd and len(dirs) > 1:
+            raise ValueError(f"--rrd writes one run's episodes; {args.run_dir} holds {len(dirs)} runs")
+        reports = []
+        for run_dir in dirs:
+            reports.append(evaluate_run(run_dir, args.episodes, args.overrides, args.seed_offset, args.threads,
+                                        args.rrd, args.log_episodes))
+            _print_report(reports[-1])
     except (ValueError, FileNotFoundError, KeyError) as err:
         print(f"erl-evaluate: {err}", file=sys.stderr)
         return 2
     path = Path(args.json) if args.json else Path(args.run_dir) / "eval" / "eval.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=2) + "\n")
-    lo, hi = report["eval/success_rate_ci95"]
-    print(f"{args.run_dir} (iteration {report['iteration']}, {report['interactions']:,} interactions): "
-          f"success {report['eval/success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {report['episodes']} episodes, "
-          f"return {report['eval/return']:.1f}")
-    for key, value in report.items():
-        if key.startswith("eval/") and key not in ("eval/success_rate", "eval/return", "eval/success_rate_ci95"):
-            print(f"  {key.removeprefix('eval/')}: {value:.4g}")
+    path.write_text(json.dumps(reports[0] if len(reports) == 1 else reports, indent=2) + "\n")
     print(f"wrote {path}")
+    if len(reports) > 1:
+        import csv
+
+        table = path.with_suffix(".csv")
+        columns = list(dict.fromkeys(k for r in reports for k in r if k not in ("overrides", "eval/success_rate_ci95")))
+        with open(table, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns + ["success_ci95_low", "success_ci95_high"], restval="")
+            writer.writeheader()
+            for r in reports:
+                lo, hi = r["eval/success_rate_ci95"]
+                writer.writerow({**{k: r[k] for k in columns if k in r}, "success_ci95_low": lo,
+                                 "success_ci95_high": hi})
+        print(f"wrote {table}")
     return 0
 
 

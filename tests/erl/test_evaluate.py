@@ -106,3 +106,22 @@ def test_overrides_may_set_a_constructor_argument_the_run_did_not_write():
     assert apply_overrides(old, ["task.change=mass"])["task"] == {**old["task"], "change": "mass"}
     with pytest.raises(ValueError, match=r"'task.chnage'.*allowed there: \[.*'change', 'change_factor'"):
         apply_overrides(old, ["task.chnage=mass"])
+
+
+def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
+    import csv
+    import shutil
+
+    run_dir, _ = run
+    for seed in (0, 1):
+        shutil.copytree(run_dir, tmp_path / "sweep" / "bbrl" / f"seed_{seed}", ignore=shutil.ignore_patterns("eval"))
+    (tmp_path / "sweep" / "notes").mkdir()  # no checkpoint: not a run
+    assert main([str(tmp_path / "sweep"), "-n", "8"]) == 0
+    reports = json.loads((tmp_path / "sweep" / "eval" / "eval.json").read_text())
+    assert [r["run_dir"].split("sweep/")[1] for r in reports] == ["bbrl/seed_0", "bbrl/seed_1"]
+    with open(tmp_path / "sweep" / "eval" / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and float(rows[0]["eval/success_rate"]) == reports[0]["eval/success_rate"]
+    assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
+    assert "one run's episodes" in capsys.readouterr().err
+    assert main([str(tmp_path / "sweep" / "notes")]) == 2
