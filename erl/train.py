@@ -127,6 +127,7 @@ def build(cfg: DictConfig) -> dict:
     kinodynamic = cfg.algo.get("kinodynamic", "none")
     loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
                           kinodynamic=kinodynamic, kinodynamic_coeff=cfg.algo.get("kinodynamic_coeff", 1.0),
+                          kinodynamic_scale=cfg.algo.get("kinodynamic_scale", "absolute"),
                           max_vel=None if kinodynamic == "none" else velocity_limits(cfg, env),
                           max_acc=None if kinodynamic == "none" else acceleration_limits(cfg, env))
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,

@@ -45,7 +45,8 @@ class BBRLLoss(EpisodicLoss):
     """Policy and critic losses of BBRL, as a TorchRL ``LossModule`` (see :mod:`erl.algos.loss`).
 
     Args:
-        policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc: see
+        policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc,
+        kinodynamic_scale: see
             :class:`erl.algos.loss.EpisodicLoss`; the critic reads the context (``critic_in_key``); ``mp``
             is only needed for a kinodynamic bound.
         normalize_advantages: normalise ``A = R − V(c)`` over the batch.
@@ -75,8 +76,10 @@ class BBRLLoss(EpisodicLoss):
 
     def __init__(self, policy, critic, trust_region, normalize_advantages: bool = True, entropy_coeff: float = 0.0,
                  shared_cov: bool | None = None, mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0,
-                 max_vel=None, times: Tensor | None = None, replan_every: int | None = None, max_acc=None):
-        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc)
+                 max_vel=None, times: Tensor | None = None, replan_every: int | None = None, max_acc=None,
+                 kinodynamic_scale: str = "absolute"):
+        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc,
+                         kinodynamic_scale)
         self.normalize_advantages = normalize_advantages
         self.entropy_coeff = entropy_coeff
         if replan_every is not None and kinodynamic == "penalty":

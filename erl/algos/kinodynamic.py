@@ -69,7 +69,7 @@ from erl.collect.execution import boundary_values
 from erl.collect.replanning_env import decision_rows
 
 __all__ = ["KINODYNAMIC_MODES", "VelocityBound", "KinodynamicBound", "make_bound", "DecisionBounds", "check_mode",
-           "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty",
+           "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty", "PENALTY_SCALES",
            "velocity_violations", "acceleration_violations", "decision_violations"]
 
 #: ``none``: no bound; ``penalty``: the loss term above; ``hard``: :class:`VelocityBound`
@@ -114,26 +114,42 @@ def same_noise_weights(weights: Tensor, old_mean: Tensor, old_tril: Tensor, mean
     return mean + (tril @ eps).squeeze(-1)
 
 
+#: ``absolute``: the excess in the limits' units (rad/s, rad/s²); ``relative``: as a fraction of the limit
+PENALTY_SCALES = ("absolute", "relative")
+
+
 def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor,
-                     max_acc: Tensor | None = None) -> Tensor:
+                     max_acc: Tensor | None = None, scale: str = "absolute") -> Tensor:
     """Mean over episodes of ``Σ_{i,d} max(|c'_{i,d}| / T − v_max,d, 0)²`` (BMP's velocity control
-    points), plus ``Σ_{i,d} max(|c''_{i,d}| / T² − a_max,d, 0)²`` with acceleration limits."""
+    points), plus ``Σ_{i,d} max(|c''_{i,d}| / T² − a_max,d, 0)²`` with acceleration limits.
+
+    ``scale="relative"`` takes each excess as a fraction of its limit, ``max(|c'| / v_max − 1, 0)²``
+    (and ``max(|c''| / a_max − 1, 0)²``): dimensionless, so the velocity and the acceleration terms
+    weigh alike whatever the limits' units (in absolute terms the Panda's acceleration excesses,
+    in rad/s², outweigh its velocity excesses about fifty-fold)."""
+    if scale not in PENALTY_SCALES:
+        raise ValueError(f"algo.kinodynamic_scale must be one of {list(PENALTY_SCALES)}, got {scale!r}")
     bv = boundary_values(mp, init_pos.to(weights), init_vel.to(weights))
-    out = mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv)
+    if scale == "absolute":
+        out = mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv)
+    else:
+        vcp = mp.velocity_control_points(weights, **bv)
+        out = torch.relu(vcp.abs() / max_vel.to(weights) - 1.0).square().sum(dim=(-1, -2))
     if max_acc is not None:
         acp = mp.acceleration_control_points(weights, **bv)
-        out = out + torch.relu(acp.abs() - max_acc.to(weights)).square().sum(dim=(-1, -2))
+        excess = acp.abs() - max_acc.to(weights) if scale == "absolute" else acp.abs() / max_acc.to(weights) - 1.0
+        out = out + torch.relu(excess).square().sum(dim=(-1, -2))
     return out.mean()
 
 
 def decision_velocity_penalty(mps, weights: Tensor, init_pos: Tensor, init_vel: Tensor, decision: Tensor,
-                              max_vel: Tensor, max_acc: Tensor | None = None) -> Tensor:
+                              max_vel: Tensor, max_acc: Tensor | None = None, scale: str = "absolute") -> Tensor:
     """:func:`velocity_penalty` of re-planned decisions: row ``i``'s control points are those of
     decision ``decision[i]``'s MP (``mps[k]``, its own duration and start state); the mean over all rows."""
     total = weights.new_zeros(())
     for k, rows in decision_rows(decision):
         total = total + velocity_penalty(mps[k], weights[rows], init_pos[rows], init_vel[rows], max_vel,
-                                         max_acc) * rows.numel()
+                                         max_acc, scale) * rows.numel()
     return total / weights.shape[0]
 
 

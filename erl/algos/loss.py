@@ -26,8 +26,8 @@ from torchrl.objectives import LossModule
 
 from erl.collect.execution import WEIGHTS_KEY
 
-from erl.algos.kinodynamic import (check_acceleration, check_mode, decision_velocity_penalty, same_noise_weights,
-                                   velocity_penalty)
+from erl.algos.kinodynamic import (PENALTY_SCALES, check_acceleration, check_mode, decision_velocity_penalty,
+                                   same_noise_weights, velocity_penalty)
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.nets.value import VALUE_KEY
 
@@ -79,6 +79,8 @@ class EpisodicLoss(LossModule):
             ``hard`` adds nothing here (the episodes execute :class:`~erl.algos.kinodynamic.VelocityBound`
             of the weights, and the likelihoods are those of the weights).
         kinodynamic_coeff: weight of that term.
+        kinodynamic_scale: ``absolute`` (the excess in the limits' units) or ``relative`` (as a
+            fraction of each limit): :func:`~erl.algos.kinodynamic.velocity_penalty`.
         max_vel: velocity limits, one per DoF (or one for all), for the kinodynamic bound.
         max_acc: acceleration limits (units/s²), or None: ``penalty`` then also penalises BMP's
             acceleration control points beyond them (``hard`` bounds them in the executed map).
@@ -91,7 +93,8 @@ class EpisodicLoss(LossModule):
     default_value_estimator = None
 
     def __init__(self, policy: nn.Module, critic: nn.Module, trust_region: nn.Module, shared_cov: bool | None = None,
-                 mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0, max_vel=None, max_acc=None):
+                 mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0, max_vel=None, max_acc=None,
+                 kinodynamic_scale: str = "absolute"):
         super().__init__()
         self.policy = policy
         self.critic = critic
@@ -105,6 +108,9 @@ class EpisodicLoss(LossModule):
         self._replanned = None
         limit = check_mode(kinodynamic, mp, max_vel)
         self.kinodynamic, self.kinodynamic_coeff = kinodynamic, float(kinodynamic_coeff)
+        if kinodynamic_scale not in PENALTY_SCALES:
+            raise ValueError(f"algo.kinodynamic_scale must be one of {list(PENALTY_SCALES)}, got {kinodynamic_scale!r}")
+        self.kinodynamic_scale = kinodynamic_scale
         if limit is not None:
             self.register_buffer("max_vel", limit)
         else:
@@ -125,8 +131,9 @@ class EpisodicLoss(LossModule):
         if self._replanned is not None:  # each decision's control points are those of its own MP
             return self.kinodynamic_coeff * decision_velocity_penalty(self._replanned, w, init_pos, init_vel,
                                                                       tensordict.get(k.decision), self.max_vel,
-                                                                      self.max_acc)
-        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, init_pos, init_vel, self.max_vel, self.max_acc)
+                                                                      self.max_acc, self.kinodynamic_scale)
+        return self.kinodynamic_coeff * velocity_penalty(self.mp, w, init_pos, init_vel, self.max_vel, self.max_acc,
+                                                         self.kinodynamic_scale)
 
     # TorchRL's keys of the loss (what forward reads and writes)
     @property

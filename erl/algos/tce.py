@@ -110,7 +110,7 @@ class TCELoss(EpisodicLoss):
     :mod:`erl.algos.loss`.
 
     Args:
-        policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel, max_acc: see
+        policy, critic, trust_region, shared_cov, kinodynamic, kinodynamic_coeff, max_vel, max_acc, kinodynamic_scale: see
             :class:`erl.algos.loss.EpisodicLoss`; the critic reads the step observations
             (``critic_in_key``), with the phase appended.
         mp: the :class:`mp.base.MovementPrimitive` whose segment marginals give the ratios.
@@ -183,8 +183,10 @@ class TCELoss(EpisodicLoss):
         max_vel=None,
         replan_every: int | None = None,
         max_acc=None,
+        kinodynamic_scale: str = "absolute",
     ):
-        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc)
+        super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc,
+                         kinodynamic_scale)
         self.register_buffer("times", torch.as_tensor(times))
         steps = self.times.shape[0]
         if replan_every is not None:

@@ -149,6 +149,7 @@ ADDED_KEYS: dict[str, Any] = {
     "algo.condition_on": "measured",
     "algo.max_acc": None,
     "algo.bound_acc": False,
+    "algo.kinodynamic_scale": "absolute",
 }
 
 

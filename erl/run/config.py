@@ -90,7 +90,7 @@ TRAINER_GIVEN = {
     "policy": ("context_dim", "num_params"),
     "critic": ("in_dim", "in_key"),
     "loss": ("policy", "critic", "trust_region", "mp", "times", "shared_cov", "kinodynamic", "kinodynamic_coeff",
-             "max_vel", "max_acc", "replan_every"),
+             "max_vel", "max_acc", "replan_every", "kinodynamic_scale"),
 }
 
 
@@ -158,6 +158,9 @@ class AlgoConfig:
     #: execute the weights with those control points squashed into max_vel: erl.algos.kinodynamic)
     kinodynamic: str = "none"
     kinodynamic_coeff: float = 1.0
+    #: penalty: the limits' excess in their units (absolute) or as a fraction of each limit (relative,
+    #: so that velocity and acceleration excesses weigh alike)
+    kinodynamic_scale: str = "absolute"
     #: velocity limits per DoF (rad/s); null: the task's joint_vel_limits (the Panda's for box pushing)
     max_vel: Optional[list[float]] = None
     #: acceleration limits per DoF (rad/s²) bounded with the velocities (penalty: a loss on BMP's
@@ -361,6 +364,7 @@ RANGES: dict[str, tuple[str, Any]] = {
     "algo.clip_eps": ("a finite number > 0", lambda v: _finite(v) and v > 0),
     "algo.kinodynamic": ("none, penalty or hard", lambda v: v in ("none", "penalty", "hard")),
     "algo.kinodynamic_coeff": ("a finite number >= 0", lambda v: _finite(v) and v >= 0),
+    "algo.kinodynamic_scale": ("absolute or relative", lambda v: v in ("absolute", "relative")),
     "algo.max_vel": ("null or a list of finite numbers > 0 (rad/s, one per DoF or one for all)",
                      lambda v: v is None or (len(v) > 0 and all(_finite(x) and x > 0 for x in v))),
     "algo.max_acc": ("null or a list of finite numbers > 0 (rad/s², one per DoF or one for all)",

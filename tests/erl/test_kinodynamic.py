@@ -44,6 +44,11 @@ def test_penalty_equals_the_brute_force_sum():
     assert ref > 0
     torch.testing.assert_close(velocity_penalty(mp, w, init_pos, init_vel, limit), ref)
     assert velocity_penalty(mp, w, init_pos, init_vel, torch.tensor([1e6, 1e6], dtype=F64)) == 0
+    # relative: each excess as a fraction of its limit
+    rel = torch.relu(vcp.abs() / limit - 1.0).square().sum((-1, -2)).mean()
+    torch.testing.assert_close(velocity_penalty(mp, w, init_pos, init_vel, limit, scale="relative"), rel)
+    with pytest.raises(ValueError, match=r"kinodynamic_scale must be one of \['absolute', 'relative'\], got 'percent'"):
+        velocity_penalty(mp, w, init_pos, init_vel, limit, scale="percent")
 
 
 def test_same_noise_weights_are_the_executed_ones_under_the_behaviour_policy():
@@ -134,3 +139,10 @@ def test_training_with_the_penalty_logs_the_term_and_the_violation_rate(tmp_path
     rows = read_metrics(tmp_path / "metrics.csv")
     assert all(r["loss/kinodynamic"] >= 0 for r in rows) and all(0 <= r["train/vel_violation_rate"] <= 1 for r in rows)
     assert velocity_limits(box, BoxPushingEnv) == [2.175] * 4 + [2.61] * 3  # the Panda's, by default
+    with initialize_config_dir(version_base="1.3", config_dir=str(root / "conf")):
+        relative = compose("config", overrides=[*overrides, "algo.kinodynamic_scale=relative"])
+        bad = compose("config", overrides=[*overrides, "algo.kinodynamic_scale=percent"])
+    rows_rel = read_metrics(train(relative, tmp_path / "relative") and tmp_path / "relative" / "metrics.csv")
+    assert all(r["loss/kinodynamic"] >= 0 for r in rows_rel) and rows_rel[0]["loss/kinodynamic"] != rows[0]["loss/kinodynamic"]
+    with pytest.raises(ValueError, match="algo.kinodynamic_scale.*absolute or relative"):
+        train(bad, tmp_path / "bad")

@@ -135,6 +135,16 @@ def test_penalty_adds_the_acceleration_control_points_excess():
             coefs = spline.c[:mp.num_basis - 2] * s
             ref += (np.maximum(np.abs(coefs) - amax[d].item(), 0.0) ** 2).sum()
     assert extra.item() == pytest.approx(ref / 5, rel=1e-9)
+    # relative: the acceleration excess as a fraction of a_max, which the velocity one then matches in weight
+    extra = (velocity_penalty(mp, w, pos, vel, vmax, amax, scale="relative")
+             - velocity_penalty(mp, w, pos, vel, vmax, scale="relative"))
+    ref = 0.0
+    for i in range(5):
+        for d in range(2):
+            spline, s = _scipy_acc_spline(mp, w[i:i + 1], pos[i:i + 1], vel[i:i + 1], d)
+            coefs = spline.c[:mp.num_basis - 2] * s
+            ref += (np.maximum(np.abs(coefs) / amax[d].item() - 1.0, 0.0) ** 2).sum()
+    assert extra.item() == pytest.approx(ref / 5, rel=1e-9)
 
 
 def _train(tmp_path, *overrides):

@@ -147,6 +147,14 @@ def test_replanned_penalty_takes_each_decisions_control_points():
         ref = 2.0 * decision_velocity_penalty(mps, batch["weights"].to(F64), batch["init_pos"], batch["init_vel"],
                                               batch["decision"], limits)
         torch.testing.assert_close(loss(batch)["loss_kinodynamic"].to(F64), ref, rtol=1e-4, atol=0)
+        # algo.kinodynamic_scale=relative: each excess as a fraction of its limit (limits of 0.5, where
+        # the fraction differs from the excess in rad/s)
+        loss.kinodynamic_scale, loss.max_vel = "relative", loss.max_vel * 0.5
+        args = (mps, batch["weights"].to(F64), batch["init_pos"], batch["init_vel"], batch["decision"], limits * 0.5)
+        rel = 2.0 * decision_velocity_penalty(*args, scale="relative")
+        torch.testing.assert_close(loss(batch)["loss_kinodynamic"].to(F64), rel, rtol=1e-4, atol=0)
+        absolute = 2.0 * decision_velocity_penalty(*args)
+        assert abs(rel.item() - absolute.item()) > 1e-3 * absolute.item()
 
 
 def test_violation_check_of_replanned_prodmps_covers_each_decisions_interval():

@@ -116,7 +116,8 @@ def test_checkpoints_of_earlier_versions_still_resume():
                "progress=false"]
     with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
         for extra, changed in (([], None), (["algo.bound_acc=true"], "algo.bound_acc"),
-                               (["algo.max_acc=[1.0]"], "algo.max_acc"), (["algo.kinodynamic=hard"], "algo.kinodynamic")):
+                               (["algo.max_acc=[1.0]"], "algo.max_acc"), (["algo.kinodynamic=hard"], "algo.kinodynamic"),
+                               (["algo.kinodynamic_scale=relative"], "algo.kinodynamic_scale")):
             new = OmegaConf.to_container(compose("config", overrides=command + extra), resolve=True, enum_to_str=True)
             diff = config_diff(old, new)
             assert diff == [] if changed is None else [d.split(":")[0] for d in diff] == [changed], diff
