@@ -20,6 +20,9 @@ device: cpu
 num_eval: 32
 
 hydra:
+  callbacks:
+    preflight:              # a multirun checks every job's config before the first starts (erl.run.preflight)
+      _target_: erl.run.preflight.SweepPreflight
   run:
     dir: logs/${name}/${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}/seed_${seed}
   sweep:

@@ -1,0 +1,103 @@
+"""A whole ``erl.train -m`` sweep checked before its first job starts.
+
+Hydra's launchers run a sweep's jobs one after another (or a few at a time) and stop at the first
+that fails, so ``-m mp=bmp,promp,prodmp algo.replan_every=25`` would train BMP for an hour before
+the ProMP job fails on what its config asks for (ProMP cannot re-plan). :class:`SweepPreflight`, a
+Hydra callback (``hydra.callbacks.preflight`` in ``conf/config.yaml``), composes every job's config
+at the start of the multirun and runs the checks ``erl.train`` runs before any work (schema and
+ranges, replanning and kinodynamic settings against the MP, the task, MP, networks and loss built
+as :func:`erl.train.build` builds them, the episodes' env); if any job would fail, none starts and
+one error lists each failing job's overrides with its reason.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig
+
+__all__ = ["SweepPreflight", "job_overrides", "check_job", "check_sweep"]
+
+
+def job_overrides(overrides: list[str]) -> list[list[str]]:
+    """The override lists of a sweep's jobs, in the order Hydra's basic sweeper launches them: the
+    cartesian product of the comma-separated (and ``choice``/``range``) sweeps, the other overrides
+    in every job. Written out because Hydra's own (``BasicSweeper.split_arguments``) is internal."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    per_key: dict[str, list[str]] = {}
+    for o in OverridesParser.create().parse_overrides(overrides):
+        key = o.get_key_element()
+        if o.is_sweep_override():
+            if not o.is_discrete_sweep():
+                raise ValueError(f"the sweep override {o.input_line!r} is not a list of values (erl's sweeps launch "
+                                 "discrete sweeps: a,b,c, choice(...) or range(...))")
+            per_key[key] = [f"{key}={v}" for v in o.sweep_string_iterator()]
+        else:
+            per_key[key] = [f"{key}={o.get_value_element_as_str()}"]
+    return [list(job) for job in itertools.product(*per_key.values())]
+
+
+def check_job(cfg: DictConfig) -> None:
+    """What ``erl.train.train`` checks of ``cfg`` before its first iteration, without its run
+    directory, loggers or collectors; raises what it would raise."""
+    import erl.run.config
+    from erl.collect.replanning_env import DecisionMPs
+    from erl.train import (_check_replanning, acceleration_limits, build, episodic_env, executed_weight_map,
+                           velocity_limits)
+
+    erl.run.config.validate(cfg)
+    if cfg.algo.get("replan_every") is not None:
+        _check_replanning(cfg)
+    parts = build(cfg)
+    env, mp = parts["env"], parts["mp"]
+    replan_every = cfg.algo.get("replan_every")
+    decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.double(), replan_every)
+    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, env), acceleration_limits(cfg, env), decision_mps)
+    episodic_env(cfg, env, mp, weight_map)
+
+
+def check_sweep(overrides: list[str], config_name: str = "config") -> None:
+    """Compose and :func:`check_job` every job of the sweep ``overrides``; raise one ``ValueError``
+    naming each failing job (its overrides and the reason) if any fails."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+
+    import erl.run.config  # noqa: F401  (registers the structured-config schemas the groups extend)
+    from erl.run.paths import conf_dir
+
+    jobs = job_overrides(overrides)
+    failures = []
+    backup = get_gh_backup()  # inside a running Hydra app: set its global state aside, put it back after
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+            for job in jobs:
+                try:
+                    check_job(compose(config_name, overrides=job))
+                except Exception as err:  # noqa: BLE001 - every failure is reported, with its job
+                    reason = " ".join(str(err).split())  # Hydra's wrapped errors span lines
+                    failures.append(f"  {' '.join(job)}\n    {type(err).__name__}: {reason}")
+    finally:
+        GlobalHydra.instance().clear()
+        restore_gh_from_backup(backup)
+    if failures:
+        raise ValueError(f"{len(failures)} of the sweep's {len(jobs)} jobs would fail before training, so none was "
+                         "started:\n" + "\n".join(failures))
+
+
+class SweepPreflight(Callback):
+    """Hydra callback: :func:`check_sweep` of the multirun's overrides before any job starts."""
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        try:
+            check_sweep(list(config.hydra.overrides.task))
+        except ValueError as err:
+            # Hydra turns a callback's exceptions into warnings and launches the jobs anyway;
+            # SystemExit is not an Exception, so it stops the multirun here
+            print(f"erl.train: {err}", file=sys.stderr)
+            raise SystemExit(2) from err
