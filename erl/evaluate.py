@@ -1,7 +1,8 @@
 """Evaluate a trained run's checkpoint: its mean policy on held-out contexts, optionally on a changed task.
 
 ``python -m erl.evaluate RUN_DIR [--episodes 256] [--set task.change=mass ...] [--rrd FILE] [--json FILE]``
-(``RUN_DIR`` may be a sweep's directory: every run below it, one line and one table row each)
+(``RUN_DIR`` may be a sweep's directory: every run below it, one line and one table row each, and
+per group of seeds (the runs' parent directories) the mean success with a bootstrap CI over them)
 
 The run's checkpoint holds its resolved config and the policy (with its input normaliser). The
 evaluation rebuilds the task, MP and policy from that config as :func:`erl.train.build` does, with
@@ -32,7 +33,7 @@ from typing import Any, Sequence
 
 import torch
 
-__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "wilson_interval", "main"]
+__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "seed_groups", "wilson_interval", "main"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -223,7 +224,41 @@ def main(argv: Sequence[str] | None = None) -> int:
                 writer.writerow({**{k: r[k] for k in columns if k in r}, "success_ci95_low": lo,
                                  "success_ci95_high": hi})
         print(f"wrote {table}")
+        groups = seed_groups(reports)
+        if any(len(g["runs"]) > 1 for g in groups):
+            for g in groups:
+                print(f"{g['group']}: success {g['success_rate']:.3f} [{g['success_ci95_low']:.3f}, "
+                      f"{g['success_ci95_high']:.3f}] over {len(g['runs'])} runs (mean, bootstrap CI over runs)")
+            grouped = path.with_name(path.stem + "_groups.csv")
+            with open(grouped, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=["group", "runs", "success_rate", "success_ci95_low",
+                                                       "success_ci95_high", "return"])
+                writer.writeheader()
+                for g in groups:
+                    writer.writerow({**g, "runs": len(g["runs"])})
+            print(f"wrote {grouped}")
     return 0
+
+
+def seed_groups(reports: Sequence[dict]) -> list[dict]:
+    """The reports grouped by their run directory's parent (a sweep's ``<algo>_<mp>_<task>`` of its
+    ``seed_<k>`` runs): per group the mean success with a 95 % bootstrap CI over its runs and the
+    mean return, in the reports' order."""
+    import numpy as np
+
+    from erl.run.curves import bootstrap_ci
+
+    groups: dict[str, list[dict]] = {}
+    for r in reports:
+        groups.setdefault(Path(r["run_dir"]).parent.name or str(Path(r["run_dir"]).parent), []).append(r)
+    out = []
+    for name, members in groups.items():
+        success = np.array([[r["eval/success_rate"] for r in members]]).T
+        lo, hi = bootstrap_ci(success)
+        out.append({"group": name, "runs": [r["run_dir"] for r in members], "success_rate": float(success.mean()),
+                    "success_ci95_low": float(lo[0]), "success_ci95_high": float(hi[0]),
+                    "return": float(np.mean([r["eval/return"] for r in members]))})
+    return out
 
 
 if __name__ == "__main__":

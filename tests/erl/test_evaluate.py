@@ -122,6 +122,10 @@ def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
     with open(tmp_path / "sweep" / "eval" / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 and float(rows[0]["eval/success_rate"]) == reports[0]["eval/success_rate"]
+    with open(tmp_path / "sweep" / "eval" / "eval_groups.csv") as f:
+        (group,) = list(csv.DictReader(f))  # both seeds are runs of one configuration
+    assert group["group"] == "bbrl" and group["runs"] == "2"
+    assert float(group["success_rate"]) == pytest.approx(sum(r["eval/success_rate"] for r in reports) / 2)
     assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     assert "one run's episodes" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep" / "notes")]) == 2
