@@ -5,7 +5,7 @@ that fails, so ``-m mp=bmp,promp,prodmp algo.replan_every=25`` would train BMP f
 the ProMP job fails on what its config asks for (ProMP cannot re-plan). :class:`SweepPreflight`, a
 Hydra callback (``hydra.callbacks.preflight`` in ``conf/config.yaml``), composes every job's config
 at the start of the multirun and runs the checks ``erl.train`` runs before any work (schema and
-ranges, replanning and kinodynamic settings against the MP, the task, MP, networks and loss built
+ranges, the device, replanning and kinodynamic settings against the MP, the task, MP, networks and loss built
 as :func:`erl.train.build` builds them, the episodes' env); if any job would fail, none starts and
 one error lists each failing job's overrides with its reason.
 """
@@ -46,10 +46,12 @@ def check_job(cfg: DictConfig) -> None:
     directory, loggers or collectors; raises what it would raise."""
     import erl.run.config
     from erl.collect.replanning_env import DecisionMPs
+    from erl.run.devices import resolve_device
     from erl.train import (_check_replanning, acceleration_limits, build, episodic_env, executed_weight_map,
                            velocity_limits)
 
     erl.run.config.validate(cfg)
+    resolve_device(cfg.device)  # a device this machine lacks (device=cuda on a CPU-only PyTorch)
     if cfg.algo.get("replan_every") is not None:
         _check_replanning(cfg)
     parts = build(cfg)

@@ -38,6 +38,15 @@ def test_every_failing_job_is_named_with_its_reason():
     check_sweep([*VIA_POINT, "mp=bmp,prodmp", "algo.replan_every=null,25"])  # all four would run
 
 
+def test_a_device_this_machine_lacks_fails_the_sweep():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    with pytest.raises(ValueError, match=r"(?s)2 of the sweep's 2 jobs.*device='cuda'"):
+        check_sweep([*VIA_POINT, "seed=0,1", "device=cuda"])
+
+
 def test_a_multirun_with_a_bad_job_starts_none(tmp_path):
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "erl.train", "-m", *VIA_POINT, "mp=bmp,promp", "algo.replan_every=25",
