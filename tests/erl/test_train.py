@@ -123,6 +123,34 @@ def test_checkpoints_of_earlier_versions_still_resume():
             assert diff == [] if changed is None else [d.split(":")[0] for d in diff] == [changed], diff
 
 
+def test_the_committed_replanning_runs_resume_with_their_command():
+    """The replanning sweep runs across sessions: a key added to the schema since a run started
+    must not make its checkpoint "of a different config" (ADDED_KEYS, constructor defaults)."""
+    from omegaconf import OmegaConf
+
+    from erl.experiments.common import load_config
+    from erl.experiments.replanning import sweep_command
+    from erl.run.checkpoint import config_diff
+    from erl.run.preflight import job_overrides
+
+    runs = ROOT / "docs/results/replanning_medium/runs"
+    cmd = sweep_command(load_config("replanning", "medium"), runs)
+    jobs = job_overrides([c for c in cmd[cmd.index("erl.train") + 2:] if not c.startswith(("hydra.", "hydra/"))])
+    checked = 0
+    with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
+        for job in jobs:
+            values = dict(o.split("=", 1) for o in job)
+            run = runs / f"replan_{'None' if values['algo.replan_every'] == 'null' else values['algo.replan_every']}" \
+                / f"seed_{values['seed']}"
+            ckpt = load_checkpoint(run) if (run / "checkpoint.pt").exists() else None
+            if ckpt is None:
+                continue
+            new = OmegaConf.to_container(compose("config", overrides=job), resolve=True, enum_to_str=True)
+            assert config_diff(ckpt["config"], new) == [], run
+            checked += 1
+    assert checked >= 2
+
+
 def test_nan_stops_the_run_naming_the_tensor(tmp_path, monkeypatch):
     from tasks.via_point import ViaPointEnv
 
