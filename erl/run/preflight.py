@@ -96,8 +96,10 @@ class SweepPreflight(Callback):
     """Hydra callback: :func:`check_sweep` of the multirun's overrides before any job starts."""
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        # the basic sweeper's jobs: its configured params (hydra.sweeper.params), then the command line's
+        params = config.hydra.sweeper.get("params") or {}
         try:
-            check_sweep(list(config.hydra.overrides.task))
+            check_sweep([f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task))
         except ValueError as err:
             # Hydra turns a callback's exceptions into warnings and launches the jobs anyway;
             # SystemExit is not an Exception, so it stops the multirun here

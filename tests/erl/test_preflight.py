@@ -55,3 +55,19 @@ def test_a_multirun_with_a_bad_job_starts_none(tmp_path):
     assert res.returncode == 2, res.stderr[-3000:]
     assert "1 of the sweep's 2 jobs would fail" in res.stderr and "mp=promp" in res.stderr
     assert not sweep.exists()  # not even the BMP job ran
+
+
+def test_the_sweepers_configured_params_are_checked_too(capsys):
+    """A sweep set in a config file (``hydra.sweeper.params``) goes before the command line's, as in
+    Hydra's basic sweeper."""
+    from omegaconf import OmegaConf
+
+    from erl.run.preflight import SweepPreflight
+
+    config = OmegaConf.create({"hydra": {"sweeper": {"params": {"mp": "bmp,promp"}},
+                                         "overrides": {"task": [*VIA_POINT, "algo.replan_every=25"]}}})
+    with pytest.raises(SystemExit) as stop:
+        SweepPreflight().on_multirun_start(config)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "1 of the sweep's 2 jobs would fail" in err and "  mp=promp task=via_point" in err
