@@ -25,10 +25,18 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
     from erl.run.checkpoint import CHECKPOINT_NAME
     from erl.run.curves import bootstrap_ci
 
-    episodes = int(s.get("final_eval_episodes") or 0)
-    if episodes < 1:
+    from collections.abc import Mapping, Sequence
+
+    episodes = s.get("final_eval_episodes") or 0
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 0:
+        raise ValueError(f"final_eval_episodes must be an integer >= 0 (0: no final evaluation), got {episodes!r}")
+    if episodes == 0:
         return [], []
-    variants = dict(s.get("final_eval_variants") or {})
+    variants = s.get("final_eval_variants") or {}
+    if not isinstance(variants, Mapping) or not all(
+            isinstance(v, Sequence) and not isinstance(v, str) for v in variants.values()):
+        raise ValueError("final_eval_variants must map a name to a list of key=value overrides, e.g. "
+                         f"{{without_change: [task.change=none]}}, got {variants!r}")
     per_seed, per_mode = [], []
     for mode, seeds in sorted(runs.items()):
         rows = []

@@ -303,3 +303,7 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     # the variant: every episode succeeds within 10 m and 100 m/s
     assert all(r["success_rate_loose"] == 1.0 for r in per_seed) and modes["replan_25"]["success_rate_loose"] == 1.0
     assert modes["replan_None"]["success_loose_ci95_low"] == 1.0
+    for bad, match in (({"final_eval_episodes": -1}, "integer >= 0"),
+                       ({"final_eval_variants": {"loose": "task.via_tol=10"}}, "list of key=value")):
+        with pytest.raises(ValueError, match=match):
+            final_evaluation({}, {**s, **bad})
