@@ -273,11 +273,10 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     limits, acc = velocity_limits(cfg, env), acceleration_limits(cfg, env)
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
     acc_limits = None if acc is None else torch.tensor(acc, dtype=torch.float64, device=device)
-    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
-    # every decision's, by the bound of its own MP)
-    hard = cfg.algo.get("kinodynamic", "none") == "hard"
     replan_every = cfg.algo.get("replan_every")
     decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.to(torch.float64), replan_every)
+    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
+    # every decision's, by the bound of its own MP)
     weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps, device)
     eval_episodic = None if eval_env is None else episodic_env(cfg, eval_env, mp, weight_map)
     eval_actor = WeightSampler(policy, deterministic=True)
