@@ -437,7 +437,8 @@ def main(cfg) -> None:
     for row in out.get("final_evaluation", []):
         print(f"[{NAME}] {row['mode']}: checkpoints evaluated on {row['episodes_per_seed']} contexts each: success "
               f"{row['success_rate']:.3f} [{row['success_ci95_low']:.3f}, {row['success_ci95_high']:.3f}] over "
-              f"{row['seeds']} seeds")
+              f"{row['seeds']} seeds" + "".join(f"; {k.removeprefix('success_rate_')}: {v:.3f}" for k, v in row.items()
+                                                if k.startswith("success_rate_")))
     for name, p in out["profiles"].items():
         print(f"[{NAME}] {name} joint {cfg.joint} velocity: start {p['start_vel']:.3g}, end {p['end_vel']:.3g} rad/s "
               f"[{p['source']}]")
