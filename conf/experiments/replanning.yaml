@@ -20,6 +20,7 @@ success_column: train/success_rate
 continuity_mps: [bmp, prodmp]
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
+final_eval_baselines: {}  # {name: {runs: dir of seed_<k> runs, overrides: [key=value, ...]}}: evaluated beside the modes
 sizes:
   short:
     iterations: 4
@@ -33,6 +34,9 @@ sizes:
     success_column: eval/success_rate
     final_eval_episodes: 256
     final_eval_variants: {without_change: [task.change=none]}   # do the policies rely on the change?
+    final_eval_baselines:   # trained on dense box pushing without the change, one plan per episode
+      trained_without_change: {runs: docs/results/box_pushing_medium/runs/tce_bmp_box_pushing_dense,
+                               overrides: [task.change=friction]}
     overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
 hydra:
   run:

@@ -10,7 +10,7 @@ FINAL_KEYS = ("success_rate", "return", "final_pos_error", "final_rot_error", "e
               "acc_violation_rate")
 
 
-def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
+def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tuple[list[dict], list[dict]]:
     """The finished runs' checkpoints evaluated again (:func:`erl.evaluate.evaluate_run`) on
     ``final_eval_episodes`` held-out contexts each, far more than the training's ``num_eval``:
     ``(per-seed rows, per-mode rows)``, the latter the mean over seeds with a 95 % bootstrap CI of
@@ -18,7 +18,9 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
     beyond the joint limits. ``final_eval_variants`` (``{name: [key=value, ...]}``) evaluates each
     checkpoint also on a changed task (the same contexts; e.g. ``task.change=none``: the friction
     change removed) and adds ``success_rate_<name>`` (per mode with its bootstrap CI). Runs whose
-    checkpoint is short of ``iterations`` are left out (still training)."""
+    checkpoint is short of ``iterations`` are left out (still training). ``overrides`` (``{mode:
+    [key=value, ...]}``) evaluates a mode's runs on a changed task throughout (a baseline trained
+    elsewhere, e.g. on the task without the change)."""
     import numpy as np
 
     from erl.evaluate import evaluate_run
@@ -43,15 +45,16 @@ def final_evaluation(runs: dict, s: dict) -> tuple[list[dict], list[dict]]:
         for seed, run_dir in sorted(seeds.items()):
             if not (run_dir / CHECKPOINT_NAME).exists():
                 continue
-            report = evaluate_run(run_dir, episodes=episodes, num_threads=1)
+            base = list((overrides or {}).get(mode, ()))
+            report = evaluate_run(run_dir, episodes=episodes, overrides=base, num_threads=1)
             if report["iteration"] < int(s["iterations"]):
                 continue
             lo, hi = report["eval/success_rate_ci95"]
             rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
                          **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
                          "success_ci95_low": lo, "success_ci95_high": hi})
-            for name, overrides in variants.items():
-                changed = evaluate_run(run_dir, episodes=episodes, overrides=list(overrides), num_threads=1)
+            for name, variant in variants.items():
+                changed = evaluate_run(run_dir, episodes=episodes, overrides=base + list(variant), num_threads=1)
                 rows[-1][f"success_rate_{name}"] = changed["eval/success_rate"]
         if not rows:
             continue

@@ -13,7 +13,9 @@
    With ``final_eval_episodes`` (``size=medium``: 256), every finished run's checkpoint is evaluated
    again on that many held-out contexts (:mod:`erl.evaluate`; the training evaluated 32):
    ``replanning_final_eval.csv`` per mode (success with a bootstrap CI over seeds, return, final
-   errors, energy, jerk) and ``replanning_final_eval_seeds.csv`` per run.
+   errors, energy, jerk) and ``replanning_final_eval_seeds.csv`` per run; ``final_eval_baselines``
+   adds runs trained elsewhere, evaluated on this task (``size=medium``: the box-pushing sweep's
+   TCE+BMP runs, trained without the change, under ``task.change=friction``).
 3. Measures the continuity at replanning points on the task itself: episodes of
    :class:`erl.collect.replanning_env.ReplanningEnv` with random weights, for each MP of
    ``continuity_mps``, and the largest ``|plan(t_k) - state(t_k)|`` over positions and velocities of
@@ -42,6 +44,8 @@ def _mode(replan_every) -> str:
 
 
 def _label(mode: str) -> str:
+    if not mode.startswith("replan_"):
+        return mode.replace("_", " ")  # a baseline of final_eval_baselines
     every = mode.split("_", 1)[1]
     return "one plan per episode" if every == "None" else f"re-plan every {every} steps (measured state)"
 
@@ -171,6 +175,15 @@ def run(cfg, out_dir) -> dict:
     table = summary_table(curves, s["success_column"])
     paths.append(save_table(out_dir / "replanning_table.csv", table))
     per_seed, final = final_evaluation(runs, s)
+    baselines, overrides = {}, {}
+    for name, b in (s.get("final_eval_baselines") or {}).items():  # runs trained elsewhere, on this task
+        seeds = {int(c.parent.name.split("_")[-1]): c.parent for c in sorted(Path(b["runs"]).glob("seed_*/checkpoint.pt"))}
+        if not seeds:
+            raise FileNotFoundError(f"final_eval_baselines.{name}: no seed_<k>/checkpoint.pt under {b['runs']}")
+        baselines[name], overrides[name] = seeds, list(b.get("overrides") or [])
+    if baselines:
+        rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)
+        per_seed, final = per_seed + rows, final + modes
     if final:
         paths.append(save_table(out_dir / "replanning_final_eval_seeds.csv", per_seed))
         paths.append(save_table(out_dir / "replanning_final_eval.csv", final))

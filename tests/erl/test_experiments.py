@@ -303,6 +303,11 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     # the variant: every episode succeeds within 10 m and 100 m/s
     assert all(r["success_rate_loose"] == 1.0 for r in per_seed) and modes["replan_25"]["success_rate_loose"] == 1.0
     assert modes["replan_None"]["success_loose_ci95_low"] == 1.0
+    # a baseline evaluated on a changed task throughout (final_eval_baselines' overrides)
+    rows, (base,) = final_evaluation({"baseline": {0: sweep / "replan_None" / "seed_0"}},
+                                     {**s, "final_eval_variants": {}}, {"baseline": ["task.via_tol=10.0",
+                                                                                     "task.stop_tol=100"]})
+    assert base["mode"] == "baseline" and base["success_rate"] == 1.0 and "success_rate_loose" not in base
     for bad, match in (({"final_eval_episodes": -1}, "integer >= 0"),
                        ({"final_eval_variants": {"loose": "task.via_tol=10"}}, "list of key=value")):
         with pytest.raises(ValueError, match=match):
