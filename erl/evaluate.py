@@ -14,7 +14,8 @@ training's own evaluation contexts, so the first ``num_eval`` episodes are those
 It reports the success rate with a 95 % Wilson interval, the mean return and the task's per-episode
 values (final errors, energy, jerk, ...) and, where the task has joint limits (or ``algo.max_vel``),
 the share of episodes whose executed desired trajectory exceeds them (checked as the trainer does), as JSON (``--json``, default ``RUN_DIR/eval/eval.json``),
-and with ``--rrd`` writes the first ``--log-episodes`` episodes for the rerun viewer.
+and with ``--rrd`` / ``--mcap`` writes the first ``--log-episodes`` episodes for the rerun viewer /
+Foxglove (``erl.replay`` reads both).
 
 A one-shot run's checkpoint gives the run's last logged evaluation exactly. With ``algo.replan_every``
 the trainer logs its evaluation before it merges the iteration's decision inputs into the policy's
@@ -96,7 +97,8 @@ def _allowed_keys(node: dict) -> list[str]:
 
 
 def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[str] = (), seed_offset: int = 0,
-                 num_threads: int | None = None, rrd: str | Path | None = None, log_episodes: int = 4) -> dict[str, Any]:
+                 num_threads: int | None = None, rrd: str | Path | None = None, log_episodes: int = 4,
+                 mcap: str | Path | None = None) -> dict[str, Any]:
     """Evaluate ``run_dir``'s checkpoint (see the module docstring); returns the report as a dict."""
     from omegaconf import OmegaConf
 
@@ -140,16 +142,17 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
               "episodes": episodes, "seed": seed, "overrides": list(overrides), "successes": successes,
               **episode_metrics(out), "eval/success_rate_ci95": [lo, hi],
               **{f"eval/{name}_violation_rate": rate for name, rate in rates.items()}}
-    if rrd is not None:
-        from erl.logging import RerunLogger
-        from erl.train import _log_episodes
+    from erl.logging import McapLogger, RerunLogger
+    from erl.train import _log_episodes
 
-        rrd = Path(rrd)
-        logger = RerunLogger(rrd.parent, filename=rrd.name, log_every=1, num_episodes=min(log_episodes, episodes),
-                             dt=task.dt)
+    for key, path, cls in (("rrd", rrd, RerunLogger), ("mcap", mcap, McapLogger)):
+        if path is None:
+            continue
+        path = Path(path)
+        logger = cls(path.parent, filename=path.name, log_every=1, num_episodes=min(log_episodes, episodes), dt=task.dt)
         _log_episodes(logger, int(ckpt["iteration"]), out, task, mp, task.control_times, band=False)
         logger.close()
-        report["rrd"] = str(rrd)
+        report[key] = str(path)
     return report
 
 
@@ -193,16 +196,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "table eval.csv beside it)")
     parser.add_argument("--rrd", default=None, help="also write the first --log-episodes episodes to this .rrd "
                                                     "(one run only)")
+    parser.add_argument("--mcap", default=None, help="also write them to this .mcap (Foxglove; one run only)")
     parser.add_argument("--log-episodes", type=int, default=4)
     args = parser.parse_args(argv)
     try:
         dirs = run_dirs(args.run_dir)
-        if args.rrd and len(dirs) > 1:
-            raise ValueError(f"--rrd writes one run's episodes; {args.run_dir} holds {len(dirs)} runs")
+        if (args.rrd or args.mcap) and len(dirs) > 1:
+            raise ValueError(f"--rrd and --mcap write one run's episodes; {args.run_dir} holds {len(dirs)} runs")
         reports = []
         for run_dir in dirs:
             reports.append(evaluate_run(run_dir, args.episodes, args.overrides, args.seed_offset, args.threads,
-                                        args.rrd, args.log_episodes))
+                                        args.rrd, args.log_episodes, args.mcap))
             _print_report(reports[-1])
     except (ValueError, FileNotFoundError, KeyError) as err:
         print(f"erl-evaluate: {err}", file=sys.stderr)

@@ -9,7 +9,7 @@ import torch
 from scipy.stats import binomtest
 
 from erl.evaluate import apply_overrides, evaluate_run, main, wilson_interval
-from erl.logging import read_rrd
+from erl.logging import read_mcap, read_rrd
 from erl.logging.rerun_logger import rollout_path
 from short_runs import train_via_point
 
@@ -54,8 +54,11 @@ def test_overrides_change_the_task(run):
 
 def test_cli_writes_the_report_and_the_episodes(run, tmp_path, capsys):
     run_dir, _ = run
-    out, rrd = tmp_path / "report.json", tmp_path / "eval.rrd"
-    assert main([str(run_dir), "-n", "8", "--json", str(out), "--rrd", str(rrd), "--log-episodes", "2"]) == 0
+    out, rrd, mcap = tmp_path / "report.json", tmp_path / "eval.rrd", tmp_path / "eval.mcap"
+    assert main([str(run_dir), "-n", "8", "--json", str(out), "--rrd", str(rrd), "--mcap", str(mcap),
+                 "--log-episodes", "2"]) == 0
+    logged = read_mcap(mcap).episodes
+    assert [(e.iteration, e.episode) for e in logged] == [(3, 0), (3, 1)] and logged[0].data["pos"].shape == (101, 2)
     report = json.loads(out.read_text())
     assert report["episodes"] == 8 and 0.0 <= report["eval/success_rate_ci95"][0] <= report["eval/success_rate_ci95"][1]
     assert "success" in capsys.readouterr().out
@@ -127,5 +130,5 @@ def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
     assert group["group"] == "bbrl" and group["runs"] == "2"
     assert float(group["success_rate"]) == pytest.approx(sum(r["eval/success_rate"] for r in reports) / 2)
     assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
-    assert "one run's episodes" in capsys.readouterr().err
+    assert "write one run's episodes" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep" / "notes")]) == 2
