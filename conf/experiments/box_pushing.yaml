@@ -42,7 +42,9 @@ sizes:
     results_dir: docs/results/box_pushing_medium
     success_column: eval/success_rate
     final_eval_episodes: 256
-    final_eval_variants: {friction_change: [task.change=friction]}   # the box-table friction drops mid-episode
+    final_eval_variants:    # the box-table friction, or the box's mass, drops to 0.2-0.5x mid-episode
+      friction_change: [task.change=friction]
+      mass_change: [task.change=mass]
     overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false]
   full:
     iterations: 2000      # the reference budget (38 envs x 4 episodes per iteration)
