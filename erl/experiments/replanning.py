@@ -114,8 +114,10 @@ COLUMN_LABELS = {"eval/success_rate": "evaluation success rate (mean policy)",
                  "train/success_rate": "training success rate (sampled plans)"}
 
 
-def plot(curves: dict, path: Path, s: dict) -> Path:
-    """One panel per column of ``curves`` (``{column: {mode: Curve}}``), success against interactions."""
+def plot(curves: dict, path: Path, s: dict, final: list[dict] | None = None) -> Path:
+    """One panel per column of ``curves`` (``{column: {mode: Curve}}``), success against interactions;
+    on the first panel the final evaluation's rows (:func:`final_evaluation`) as a point with its CI
+    at the mode's last interactions, a baseline's as a dashed line with its CI band."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,9 +127,21 @@ def plot(curves: dict, path: Path, s: dict) -> Path:
 
     fig, axes = plt.subplots(1, len(curves), figsize=(6.2 * len(curves), 4.4), squeeze=False)
     for ax, (column, success) in zip(axes[0], curves.items()):
-        for k, (mode, c) in enumerate(sorted(success.items())):
-            ax.plot(c.x, c.mean, color=f"C{k}", label=f"{_label(mode)} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)})")
-            ax.fill_between(c.x, c.lo, c.hi, color=f"C{k}", alpha=0.18, lw=0)
+        colors = {mode: f"C{k}" for k, mode in enumerate(sorted(success))}
+        for mode, c in sorted(success.items()):
+            ax.plot(c.x, c.mean, color=colors[mode], label=f"{_label(mode)} ({c.num_seeds} seed{'s' * (c.num_seeds != 1)})")
+            ax.fill_between(c.x, c.lo, c.hi, color=colors[mode], alpha=0.18, lw=0)
+        if final and ax is axes[0][0]:
+            end = max(float(c.x[-1]) for c in success.values())
+            for row in final:
+                err = [[row["success_rate"] - row["success_ci95_low"]], [row["success_ci95_high"] - row["success_rate"]]]
+                label = f"{_label(row['mode'])}: checkpoints on {row['episodes_per_seed']} contexts ({row['seeds']} seeds)"
+                if row["mode"] in colors:
+                    ax.errorbar([end], [row["success_rate"]], yerr=err, fmt="D", color=colors[row["mode"]], ms=5,
+                                capsize=3, label=label)
+                else:  # a baseline trained elsewhere
+                    ax.axhline(row["success_rate"], color="0.3", ls="--", lw=1, label=label)
+                    ax.axhspan(row["success_ci95_low"], row["success_ci95_high"], color="0.5", alpha=0.12, lw=0)
         ax.set_ylim(-0.02, 1.02)
         ax.set_ylabel(COLUMN_LABELS.get(column, column), fontsize=9)
         ax.set_xlabel("environment interactions")
@@ -169,9 +183,8 @@ def run(cfg, out_dir) -> dict:
     out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, [_mode(r) for r in s["replan_every"]])
     columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))
     curves = {column: mode_curves(runs, column) for column in columns}
-    paths = [plot(curves, out_dir / "replanning.png", s)]
     rows = [r for column in columns for r in curve_rows(column, curves[column])]
-    paths.append(save_table(out_dir / "replanning_curves.csv", rows))
+    paths = [save_table(out_dir / "replanning_curves.csv", rows)]
     table = summary_table(curves, s["success_column"])
     paths.append(save_table(out_dir / "replanning_table.csv", table))
     per_seed, final = final_evaluation(runs, s)
@@ -184,6 +197,7 @@ def run(cfg, out_dir) -> dict:
     if baselines:
         rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)
         per_seed, final = per_seed + rows, final + modes
+    paths.insert(0, plot(curves, out_dir / "replanning.png", s, final))
     if final:
         paths.append(save_table(out_dir / "replanning_final_eval_seeds.csv", per_seed))
         paths.append(save_table(out_dir / "replanning_final_eval.csv", final))
