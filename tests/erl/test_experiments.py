@@ -312,3 +312,18 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
                        ({"final_eval_variants": {"loose": "task.via_tol=10"}}, "list of key=value")):
         with pytest.raises(ValueError, match=match):
             final_evaluation({}, {**s, **bad})
+
+
+def test_replanning_figure_draws_the_final_evaluation_and_a_baseline(tmp_path):
+    from erl.experiments import replanning
+    from erl.run.curves import summarize
+
+    x = np.array([1000.0, 2000.0])
+    curves = {"eval/success_rate": {m: summarize({0: (x, np.array([0.1, v])), 1: (x, np.array([0.2, v]))})
+                                    for m, v in (("replan_25", 0.6), ("replan_None", 0.5))}}
+    final = [{"mode": m, "seeds": 2, "episodes_per_seed": 8, "success_rate": v, "success_ci95_low": v - 0.05,
+              "success_ci95_high": v + 0.05} for m, v in (("replan_25", 0.62), ("replan_None", 0.5),
+                                                         ("trained_without_change", 0.55))]
+    s = load_config("replanning", "short")
+    path = replanning.plot(curves, tmp_path / "r.png", s, final)
+    assert path.exists() and path.stat().st_size > 1000
