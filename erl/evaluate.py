@@ -106,8 +106,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     from erl.nets.policy import WeightSampler
     from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
     from erl.train import (EVAL_SEED_OFFSET, acceleration_limits, build, episode_metrics, episodic_env,
-                           evaluation_batch, executed_weight_map, velocity_limits, violation_rates)
-    from erl.collect.replanning_env import DecisionMPs
+                           evaluation_batch, executed_weight_map, make_decision_mps, velocity_limits,
+                           violation_rates)
 
     run_dir = Path(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -127,14 +127,13 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     policy.load_state_dict(ckpt["policy"])
     policy.eval()
     replan_every = cfg.algo.get("replan_every")
-    decision_mps = None if replan_every is None else DecisionMPs(mp, task.control_times.to(torch.float64), replan_every)
+    mps = make_decision_mps(cfg, mp, task.control_times)
     limits, acc = velocity_limits(cfg, task), acceleration_limits(cfg, task)
-    weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps)
+    weight_map = executed_weight_map(cfg, mp, limits, acc, mps)
     env = episodic_env(cfg, task, mp, weight_map)
     seed = int(cfg.seed) + EVAL_SEED_OFFSET + int(seed_offset)
     rows, out = evaluation_batch(env, WeightSampler(policy, deterministic=True), seed)
-    as_tensor = lambda x: None if x is None else torch.tensor(x, dtype=torch.float64)  # noqa: E731
-    rates = violation_rates(mp, rows, episodes, as_tensor(limits), as_tensor(acc), weight_map, decision_mps,
+    rates = violation_rates(mp, rows, episodes, limits, acc, weight_map, mps,
                             None if replan_every is None else replan_every * task.dt)
     successes = int(out["success"].sum())
     lo, hi = wilson_interval(successes, episodes)
@@ -250,17 +249,16 @@ def seed_groups(reports: Sequence[dict]) -> list[dict]:
     mean return, in the reports' order."""
     import numpy as np
 
-    from erl.run.curves import bootstrap_ci
+    from erl.run.curves import mean_ci
 
     groups: dict[str, list[dict]] = {}
     for r in reports:
         groups.setdefault(Path(r["run_dir"]).parent.name or str(Path(r["run_dir"]).parent), []).append(r)
     out = []
     for name, members in groups.items():
-        success = np.array([[r["eval/success_rate"] for r in members]]).T
-        lo, hi = bootstrap_ci(success)
-        out.append({"group": name, "runs": [r["run_dir"] for r in members], "success_rate": float(success.mean()),
-                    "success_ci95_low": float(lo[0]), "success_ci95_high": float(hi[0]),
+        mean, lo, hi = mean_ci([r["eval/success_rate"] for r in members])
+        out.append({"group": name, "runs": [r["run_dir"] for r in members], "success_rate": mean,
+                    "success_ci95_low": lo, "success_ci95_high": hi,
                     "return": float(np.mean([r["eval/return"] for r in members]))})
     return out
 

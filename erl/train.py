@@ -59,7 +59,7 @@ for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.pr
     importlib.import_module(_module)
 
 __all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits", "episodic_env",
-           "executed_weight_map", "evaluate", "evaluation_batch", "evaluation_episodes", "episode_metrics",
+           "executed_weight_map", "make_decision_mps", "evaluate", "evaluation_batch", "evaluation_episodes", "episode_metrics",
            "violation_rates", "EVAL_SEED_OFFSET"]
 
 log = logging.getLogger(__name__)
@@ -173,6 +173,13 @@ def _gradient_step(name: str, loss, optimizer, module, net, max_grad_norm: float
     optimizer.step()
 
 
+def make_decision_mps(cfg: DictConfig, mp, times: torch.Tensor) -> DecisionMPs | None:
+    """With ``algo.replan_every``: the MPs of the decisions (``mp`` re-planned at each replanning
+    point of the control ``times``); None for one plan per episode."""
+    replan_every = cfg.algo.get("replan_every")
+    return None if replan_every is None else DecisionMPs(mp, times.to(torch.float64), replan_every)
+
+
 def executed_weight_map(cfg: DictConfig, mp, limits, acc, decision_mps=None, device: str | torch.device = "cpu"):
     """``algo.kinodynamic=hard``: the bound every executed weight vector passes through (one per
     decision's MP with ``algo.replan_every``); None for the other modes."""
@@ -193,8 +200,8 @@ def episodic_env(cfg: DictConfig, task, mp, weight_map=None, reset_seed=None) ->
     return EpisodicEnv(task, mp, reset_seed=reset_seed, weight_map=weight_map)
 
 
-def violation_rates(mp, rows: TensorDict, num_episodes: int, vel_limits: torch.Tensor | None,
-                    acc_limits: torch.Tensor | None = None, weight_map=None, decision_mps=None,
+def violation_rates(mp, rows: TensorDict, num_episodes: int, vel_limits: torch.Tensor | list[float] | None,
+                    acc_limits: torch.Tensor | list[float] | None = None, weight_map=None, decision_mps=None,
                     interval: float | None = None, decision_key: str = "decision") -> dict[str, float]:
     """``{"vel" | "acc": share}``: the share of the ``num_episodes`` episodes whose executed desired
     trajectory exceeds the limits somewhere (dense check, :func:`erl.algos.kinodynamic.velocity_violations`),
@@ -204,6 +211,7 @@ def violation_rates(mp, rows: TensorDict, num_episodes: int, vel_limits: torch.T
     for name, check, limit in (("vel", velocity_violations, vel_limits), ("acc", acceleration_violations, acc_limits)):
         if limit is None:
             continue
+        limit = torch.as_tensor(limit, dtype=torch.float64, device=rows.device)
         if decision_mps is not None:  # each decision's plan over its interval
             bad = decision_violations(check, decision_mps, rows[WEIGHTS_KEY], rows["init_pos"], rows["init_vel"],
                                       rows[decision_key], limit, interval, weight_map)
@@ -274,7 +282,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
     acc_limits = None if acc is None else torch.tensor(acc, dtype=torch.float64, device=device)
     replan_every = cfg.algo.get("replan_every")
-    decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.to(torch.float64), replan_every)
+    decision_mps = make_decision_mps(cfg, mp, env.control_times)
     # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
     # every decision's, by the bound of its own MP)
     weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps, device)

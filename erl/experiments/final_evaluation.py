@@ -21,13 +21,13 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
     checkpoint is short of ``iterations`` are left out (still training). ``overrides`` (``{mode:
     [key=value, ...]}``) evaluates a mode's runs on a changed task throughout (a baseline trained
     elsewhere, e.g. on the task without the change)."""
+    from collections.abc import Mapping, Sequence
+
     import numpy as np
 
     from erl.evaluate import evaluate_run
-    from erl.run.checkpoint import CHECKPOINT_NAME
-    from erl.run.curves import bootstrap_ci
-
-    from collections.abc import Mapping, Sequence
+    from erl.run.checkpoint import load_checkpoint
+    from erl.run.curves import mean_ci
 
     episodes = s.get("final_eval_episodes") or 0
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 0:
@@ -43,12 +43,11 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
     for mode, seeds in sorted(runs.items()):
         rows = []
         for seed, run_dir in sorted(seeds.items()):
-            if not (run_dir / CHECKPOINT_NAME).exists():
-                continue
+            ckpt = load_checkpoint(run_dir)
+            if ckpt is None or ckpt["iteration"] < int(s["iterations"]):
+                continue  # not started, or still training
             base = list((overrides or {}).get(mode, ()))
             report = evaluate_run(run_dir, episodes=episodes, overrides=base, num_threads=1)
-            if report["iteration"] < int(s["iterations"]):
-                continue
             lo, hi = report["eval/success_rate_ci95"]
             rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
                          **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
@@ -59,16 +58,12 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
         if not rows:
             continue
         per_seed += rows
-        success = np.array([[r["success_rate"] for r in rows]]).T  # [seeds, 1]
-        lo, hi = bootstrap_ci(success)
+        mean, lo, hi = mean_ci([r["success_rate"] for r in rows])
         row = {"mode": mode, "seeds": len(rows), "episodes_per_seed": episodes,
-               "success_rate": float(success.mean()), "success_ci95_low": float(lo[0]),
-               "success_ci95_high": float(hi[0]),
+               "success_rate": mean, "success_ci95_low": lo, "success_ci95_high": hi,
                **{k: float(np.mean([r[k] for r in rows])) for k in FINAL_KEYS[1:] if k in rows[0]}}
         for name in variants:
-            values = np.array([[r[f"success_rate_{name}"] for r in rows]]).T
-            vlo, vhi = bootstrap_ci(values)
-            row.update({f"success_rate_{name}": float(values.mean()), f"success_{name}_ci95_low": float(vlo[0]),
-                        f"success_{name}_ci95_high": float(vhi[0])})
+            mean, lo, hi = mean_ci([r[f"success_rate_{name}"] for r in rows])
+            row.update({f"success_rate_{name}": mean, f"success_{name}_ci95_low": lo, f"success_{name}_ci95_high": hi})
         per_mode.append(row)
     return per_seed, per_mode

@@ -32,7 +32,7 @@ import torch
 
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
 from erl.experiments.final_evaluation import final_evaluation
-from erl.experiments.kinodynamic import curve_rows, mode_curves, sweep_modes
+from erl.experiments.kinodynamic import curve_rows, find_runs, mode_curves, sweep_modes
 
 __all__ = ["run", "sweep_command", "continuity", "summary_table", "main"]
 
@@ -190,9 +190,9 @@ def run(cfg, out_dir) -> dict:
     per_seed, final = final_evaluation(runs, s)
     baselines, overrides = {}, {}
     for name, b in (s.get("final_eval_baselines") or {}).items():  # runs trained elsewhere, on this task
-        seeds = {int(c.parent.name.split("_")[-1]): c.parent for c in sorted(Path(b["runs"]).glob("seed_*/checkpoint.pt"))}
+        seeds = find_runs(Path(b["runs"]).parent, [Path(b["runs"]).name]).get(Path(b["runs"]).name)
         if not seeds:
-            raise FileNotFoundError(f"final_eval_baselines.{name}: no seed_<k>/checkpoint.pt under {b['runs']}")
+            raise FileNotFoundError(f"final_eval_baselines.{name}: no seed_<k> runs under {b['runs']}")
         baselines[name], overrides[name] = seeds, list(b.get("overrides") or [])
     if baselines:
         rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)

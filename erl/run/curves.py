@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Curve", "bootstrap_ci", "summarize", "format_interactions", "MP_NAMES", "ALGO_NAMES"]
+__all__ = ["Curve", "bootstrap_ci", "mean_ci", "summarize", "format_interactions", "MP_NAMES", "ALGO_NAMES"]
 
 #: MP and algorithm names as the project writes them
 MP_NAMES = {"bmp": "BMP", "promp": "ProMP", "prodmp": "ProDMP", "BMP": "BMP", "ProMP": "ProMP", "ProDMP": "ProDMP"}
@@ -52,6 +52,13 @@ def bootstrap_ci(values: np.ndarray, level: float = 0.95, resamples: int = 10_00
     res = stats.bootstrap((values,), np.mean, axis=0, vectorized=True, confidence_level=level,
                           n_resamples=resamples, method="percentile", rng=np.random.default_rng(seed))
     return res.confidence_interval.low, res.confidence_interval.high
+
+
+def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
+    """``(mean, lo, hi)`` of one value per seed: :func:`bootstrap_ci` of their mean."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1, 1)  # [seeds, 1]
+    lo, hi = bootstrap_ci(values, level)
+    return float(values.mean()), float(lo[0]), float(hi[0])
 
 
 @dataclass

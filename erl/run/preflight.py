@@ -45,10 +45,9 @@ def check_job(cfg: DictConfig) -> None:
     """What ``erl.train.train`` checks of ``cfg`` before its first iteration, without its run
     directory, loggers or collectors; raises what it would raise."""
     import erl.run.config
-    from erl.collect.replanning_env import DecisionMPs
     from erl.run.devices import resolve_device
-    from erl.train import (_check_replanning, acceleration_limits, build, episodic_env, executed_weight_map,
-                           velocity_limits)
+    from erl.train import (_check_replanning, acceleration_limits, build, episodic_env,
+                           executed_weight_map, make_decision_mps, velocity_limits)
 
     erl.run.config.validate(cfg)
     resolve_device(cfg.device)  # a device this machine lacks (device=cuda on a CPU-only PyTorch)
@@ -56,9 +55,8 @@ def check_job(cfg: DictConfig) -> None:
         _check_replanning(cfg)
     parts = build(cfg)
     env, mp = parts["env"], parts["mp"]
-    replan_every = cfg.algo.get("replan_every")
-    decision_mps = None if replan_every is None else DecisionMPs(mp, env.control_times.double(), replan_every)
-    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, env), acceleration_limits(cfg, env), decision_mps)
+    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, env), acceleration_limits(cfg, env),
+                                     make_decision_mps(cfg, mp, env.control_times))
     episodic_env(cfg, env, mp, weight_map)
 
 
