@@ -472,6 +472,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             metrics["diag/entropy_bound"] = bound
         metrics["opt/policy_lr"] = policy_opt.param_groups[0]["lr"]
         metrics["opt/critic_lr"] = critic_opt.param_groups[0]["lr"]
+        if replan_every is not None:
+            # re-planned decisions were sampled, and the policy updated, with the normaliser as of the
+            # iteration's start (a shard's decision inputs depend on physics the others do not see);
+            # every decision's inputs join it now: for the evaluation below, the checkpoint and the
+            # next iteration, so that the checkpoint evaluated again gives the logged evaluation
+            sampler.merge_inputs(batch["context"])
         if eval_episodic is not None and ((it + 1) % cfg.eval_every == 0 or it + 1 == cfg.iterations):
             metrics.update(evaluate(eval_episodic, eval_actor, cfg.seed + EVAL_SEED_OFFSET))
             log.info("iteration %d, %d interactions: train success %.3f return %.3g | eval success %.3f return %.3g",
@@ -484,12 +490,6 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
             "perf/collect_s": t_collect, "perf/update_s": t_update, "perf/iteration_s": t_total,
             "perf/wall_time": wall_offset + time.perf_counter() - t_start,
         })
-
-        if replan_every is not None:
-            # re-planned decisions were sampled, and the policy updated, with the normaliser as of the
-            # iteration's start (a shard's decision inputs depend on physics the others do not see);
-            # every decision's inputs join it now, for the next iteration
-            sampler.merge_inputs(batch["context"])
 
         # 6. log
         for lg in loggers:

@@ -82,11 +82,17 @@ def test_bad_input_names_what_is_allowed(run, tmp_path, capsys):
 
 
 def test_a_replanning_run_is_evaluated_as_it_trained(tmp_path):
-    """Its episodes re-plan (four decisions of 25 steps) and report the task's per-episode values."""
+    """Its episodes re-plan (four decisions of 25 steps), report the task's per-episode values, and
+    give the run's last logged evaluation back: the checkpoint's normaliser, which holds the last
+    iteration's decision inputs, is the one the logged evaluation used."""
     run_dir = tmp_path / "replan"
-    train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=2", "eval_every=2", "num_eval=8", "algo.replan_every=25")
+    rows = train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=2", "eval_every=2", "num_eval=8",
+                           "algo.replan_every=25")
     report = evaluate_run(run_dir, episodes=8, rrd=tmp_path / "replan.rrd", log_episodes=1)
     assert 0.0 <= report["eval/success_rate"] <= 1.0 and report["eval/via_error"] > 0
+    assert report["eval/success_rate"] == rows[-1]["eval/success_rate"]
+    assert report["eval/return"] == pytest.approx(rows[-1]["eval/return"], rel=1e-6)
+    assert report["eval/via_error"] == pytest.approx(rows[-1]["eval/via_error"], rel=1e-6)
     rec = read_rrd(tmp_path / "replan.rrd")
     assert f"{rollout_path(2, 0)}/joints/vel/q0/replan" in rec.entity_paths  # the replanning points are marked
 
