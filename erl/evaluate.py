@@ -105,9 +105,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     import erl.run.config  # noqa: F401  (registers the schemas)
     from erl.nets.policy import WeightSampler
     from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
-    from erl.train import (EVAL_SEED_OFFSET, acceleration_limits, build, episode_metrics, episodic_env,
-                           evaluation_batch, executed_weight_map, make_decision_mps, velocity_limits,
-                           violation_rates)
+    from erl.train import EVAL_SEED_OFFSET, build, episode_metrics, episodic_env, evaluation_batch, violation_rates
 
     run_dir = Path(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -127,9 +125,8 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     policy.load_state_dict(ckpt["policy"])
     policy.eval()
     replan_every = cfg.algo.get("replan_every")
-    mps = make_decision_mps(cfg, mp, task.control_times)
-    limits, acc = velocity_limits(cfg, task), acceleration_limits(cfg, task)
-    weight_map = executed_weight_map(cfg, mp, limits, acc, mps)
+    # the evaluation task is the training task's class and timing: its limits and decisions' MPs
+    mps, limits, acc, weight_map = parts["decision_mps"], parts["max_vel"], parts["max_acc"], parts["weight_map"]
     env = episodic_env(cfg, task, mp, weight_map)
     seed = int(cfg.seed) + EVAL_SEED_OFFSET + int(seed_offset)
     rows, out = evaluation_batch(env, WeightSampler(policy, deterministic=True), seed)

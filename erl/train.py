@@ -58,7 +58,7 @@ from erl.algos.trust_region import TrustRegion
 for _module in ("erl.algos.bbrl", "erl.algos.tce", "mp.bmp", "mp.prodmp", "mp.promp"):
     importlib.import_module(_module)
 
-__all__ = ["train", "main", "build", "iteration_seed", "velocity_limits", "acceleration_limits", "episodic_env",
+__all__ = ["train", "main", "check_config", "build", "iteration_seed", "velocity_limits", "acceleration_limits", "episodic_env",
            "executed_weight_map", "make_decision_mps", "evaluate", "evaluation_batch", "evaluation_episodes", "episode_metrics",
            "violation_rates", "EVAL_SEED_OFFSET"]
 
@@ -90,8 +90,21 @@ def acceleration_limits(cfg: DictConfig, env) -> list[float] | None:
     return list(limits)
 
 
-def build(cfg: DictConfig) -> dict:
-    """Task, evaluation task, MP, policy, critic, loss and trust region from a composed config."""
+def check_config(cfg: DictConfig) -> torch.device:
+    """What :func:`train` checks of ``cfg`` before any work (and ``erl.run.preflight`` of each job of
+    a sweep): its keys and values against the schema (also ``+key=value`` appends), the replanning
+    settings against the MP, and that this machine has ``cfg.device``, which it returns."""
+    erl.run.config.validate(cfg)
+    if cfg.algo.get("replan_every") is not None:
+        _check_replanning(cfg)
+    return resolve_device(cfg.device)
+
+
+def build(cfg: DictConfig, device: str | torch.device = "cpu") -> dict:
+    """Task, evaluation task, MP, policy, critic, loss and trust region from a composed config, and
+    what the episodes execute: the joint limits (``max_vel``, ``max_acc``; None without), the
+    decisions' MPs (``decision_mps``, with ``algo.replan_every``) and ``algo.kinodynamic=hard``'s
+    bound (``weight_map``, on ``device``; None in the other modes)."""
     num_episodes = cfg.algo.num_envs * cfg.algo.episodes_per_env
     env = instantiate(cfg.task, batch_size=[num_episodes], seed=cfg.seed)
     eval_env = None
@@ -125,13 +138,19 @@ def build(cfg: DictConfig) -> dict:
         task_parts["replan_every"] = replan_every
     # .get: a config from a checkpoint of an earlier version has no kinodynamic keys
     kinodynamic = cfg.algo.get("kinodynamic", "none")
+    max_vel, max_acc = velocity_limits(cfg, env), acceleration_limits(cfg, env)
     loss_fn = instantiate(cfg.algo.loss, policy=policy, critic=critic, trust_region=trust_region, **task_parts,
                           kinodynamic=kinodynamic, kinodynamic_coeff=cfg.algo.get("kinodynamic_coeff", 1.0),
                           kinodynamic_scale=cfg.algo.get("kinodynamic_scale", "absolute"),
-                          max_vel=None if kinodynamic == "none" else velocity_limits(cfg, env),
-                          max_acc=None if kinodynamic == "none" else acceleration_limits(cfg, env))
+                          max_vel=None if kinodynamic == "none" else max_vel,
+                          max_acc=None if kinodynamic == "none" else max_acc)
+    decision_mps = make_decision_mps(cfg, mp, env.control_times)
+    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
+    # every decision's, by the bound of its own MP)
+    weight_map = executed_weight_map(cfg, mp, max_vel, max_acc, decision_mps, device)
     return dict(env=env, eval_env=eval_env, mp=mp, loss_fn=loss_fn, policy=policy, critic=critic,
-                trust_region=trust_region, num_episodes=num_episodes)
+                trust_region=trust_region, num_episodes=num_episodes, max_vel=max_vel, max_acc=max_acc,
+                decision_mps=decision_mps, weight_map=weight_map)
 
 
 def _make_loggers(cfg: DictConfig, run_dir: Path, dt: float) -> list:
@@ -258,10 +277,7 @@ def evaluate(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> dict[st
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     """Run (or resume) one training run into ``run_dir``; returns the last iteration's metrics."""
-    erl.run.config.validate(cfg)  # unknown keys (also +key=value appends) fail before any work
-    if cfg.algo.get("replan_every") is not None:
-        _check_replanning(cfg)
-    device = resolve_device(cfg.device)  # and so does a device this machine does not have
+    device = check_config(cfg)  # unknown keys, bad combinations, a device this machine lacks: before any work
     run_dir = Path(run_dir)
     log.info("run directory: %s", run_dir.resolve())
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -270,7 +286,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     torch.manual_seed(cfg.seed)
 
     # ---------------------------------------------------------------- task, MP, networks
-    parts = build(cfg)
+    parts = build(cfg, device)
     env, eval_env, mp = parts["env"], parts["eval_env"], parts["mp"]
     loss_fn, policy, critic, trust_region = parts["loss_fn"], parts["policy"], parts["critic"], parts["trust_region"]
     num_episodes = parts["num_episodes"]
@@ -278,14 +294,11 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     policy_net, critic_net = policy.module, critic.module
     shared_cov = loss_fn.shared_cov
     times = env.control_times.to(device)
-    limits, acc = velocity_limits(cfg, env), acceleration_limits(cfg, env)
+    limits, acc = parts["max_vel"], parts["max_acc"]
     vel_limits = None if limits is None else torch.tensor(limits, dtype=torch.float64, device=device)
     acc_limits = None if acc is None else torch.tensor(acc, dtype=torch.float64, device=device)
     replan_every = cfg.algo.get("replan_every")
-    decision_mps = make_decision_mps(cfg, mp, env.control_times)
-    # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
-    # every decision's, by the bound of its own MP)
-    weight_map = executed_weight_map(cfg, mp, limits, acc, decision_mps, device)
+    decision_mps, weight_map = parts["decision_mps"], parts["weight_map"]
     eval_episodic = None if eval_env is None else episodic_env(cfg, eval_env, mp, weight_map)
     eval_actor = WeightSampler(policy, deterministic=True)
 

@@ -44,20 +44,11 @@ def job_overrides(overrides: list[str]) -> list[list[str]]:
 def check_job(cfg: DictConfig) -> None:
     """What ``erl.train.train`` checks of ``cfg`` before its first iteration, without its run
     directory, loggers or collectors; raises what it would raise."""
-    import erl.run.config
-    from erl.run.devices import resolve_device
-    from erl.train import (_check_replanning, acceleration_limits, build, episodic_env,
-                           executed_weight_map, make_decision_mps, velocity_limits)
+    from erl.train import build, check_config, episodic_env
 
-    erl.run.config.validate(cfg)
-    resolve_device(cfg.device)  # a device this machine lacks (device=cuda on a CPU-only PyTorch)
-    if cfg.algo.get("replan_every") is not None:
-        _check_replanning(cfg)
-    parts = build(cfg)
-    env, mp = parts["env"], parts["mp"]
-    weight_map = executed_weight_map(cfg, mp, velocity_limits(cfg, env), acceleration_limits(cfg, env),
-                                     make_decision_mps(cfg, mp, env.control_times))
-    episodic_env(cfg, env, mp, weight_map)
+    check_config(cfg)  # schema, replanning settings, device
+    parts = build(cfg)  # task, MP, networks, loss, the joint limits, the hard bound
+    episodic_env(cfg, parts["env"], parts["mp"], parts["weight_map"])  # the training episodes' env
 
 
 def check_sweep(overrides: list[str], config_name: str = "config") -> None:
