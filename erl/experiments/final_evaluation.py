@@ -3,7 +3,7 @@ than the training's periodic evaluation (:mod:`erl.evaluate`), summarised per mo
 
 from __future__ import annotations
 
-__all__ = ["final_evaluation", "FINAL_KEYS"]
+__all__ = ["final_evaluation", "differences", "FINAL_KEYS"]
 
 #: what a mode's row holds beside the success rate, where the evaluation reports it
 FINAL_KEYS = ("success_rate", "return", "final_pos_error", "final_rot_error", "energy", "jerk", "vel_violation_rate",
@@ -67,3 +67,20 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
             row.update({f"success_rate_{name}": mean, f"success_{name}_ci95_low": lo, f"success_{name}_ci95_high": hi})
         per_mode.append(row)
     return per_seed, per_mode
+
+
+def differences(per_seed: list[dict], modes: list[str], key: str = "success_rate") -> list[dict]:
+    """Each pair of ``modes`` (an earlier one minus a later one) from :func:`final_evaluation`'s
+    per-seed rows: the difference of their seeds' mean ``key`` with its 95 % two-sample bootstrap
+    interval (:func:`erl.run.curves.difference_ci`; the modes' seeds trained independently)."""
+    from erl.run.curves import difference_ci
+
+    values = {m: [r[key] for r in per_seed if r["mode"] == m and key in r] for m in modes}
+    rows = []
+    for i, mode in enumerate(modes):
+        for other in modes[i + 1:]:
+            if values[mode] and values[other]:
+                diff, lo, hi = difference_ci(values[mode], values[other])
+                rows.append({"mode": mode, "minus": other, "key": key, "difference": diff, "ci95_low": lo,
+                             "ci95_high": hi, "seeds": len(values[mode]), "seeds_minus": len(values[other])})
+    return rows

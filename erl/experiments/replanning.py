@@ -31,7 +31,7 @@ import hydra
 import torch
 
 from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
-from erl.experiments.final_evaluation import final_evaluation
+from erl.experiments.final_evaluation import differences, final_evaluation
 from erl.experiments.kinodynamic import curve_rows, find_runs, mode_curves, sweep_modes
 
 __all__ = ["run", "sweep_command", "continuity", "summary_table", "main"]
@@ -201,6 +201,10 @@ def run(cfg, out_dir) -> dict:
     if final:
         paths.append(save_table(out_dir / "replanning_final_eval_seeds.csv", per_seed))
         paths.append(save_table(out_dir / "replanning_final_eval.csv", final))
+        diffs = differences(per_seed, [row["mode"] for row in final])
+        if diffs:
+            paths.append(save_table(out_dir / "replanning_final_eval_differences.csv", diffs))
+        results["final_differences"] = diffs
     gaps = continuity(s["task"], s["continuity_mps"])
     paths.append(save_table(out_dir / "replanning_continuity.csv", gaps))
     results.update(table=table, continuity=gaps, final_evaluation=final)
@@ -225,6 +229,10 @@ def main(cfg) -> None:
                                               if "energy" in row else "")
               + "".join(f"; {k.removeprefix('success_rate_')}: success {v:.3f}" for k, v in row.items()
                         if k.startswith("success_rate_")))
+    for row in out.get("final_differences", []):
+        print(f"[{NAME}] {_label(row['mode'])} minus {_label(row['minus'])}: success {row['difference']:+.3f} "
+              f"[{row['ci95_low']:+.3f}, {row['ci95_high']:+.3f}] (bootstrap over {row['seeds']} and "
+              f"{row['seeds_minus']} seeds)")
     for row in out["continuity"]:
         print(f"[{NAME}] continuity {row['mp']} from the {row['condition_on']} state: max gap position "
               f"{row['max_pos_gap']:.2e}, velocity {row['max_vel_gap']:.2e} ({row['dtype']})")

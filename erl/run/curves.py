@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Curve", "bootstrap_ci", "mean_ci", "summarize", "format_interactions", "MP_NAMES", "ALGO_NAMES"]
+__all__ = ["Curve", "bootstrap_ci", "mean_ci", "difference_ci", "summarize", "format_interactions", "MP_NAMES", "ALGO_NAMES"]
 
 #: MP and algorithm names as the project writes them
 MP_NAMES = {"bmp": "BMP", "promp": "ProMP", "prodmp": "ProDMP", "BMP": "BMP", "ProMP": "ProMP", "ProDMP": "ProDMP"}
@@ -59,6 +59,37 @@ def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
     values = np.asarray(values, dtype=np.float64).reshape(-1, 1)  # [seeds, 1]
     lo, hi = bootstrap_ci(values, level)
     return float(values.mean()), float(lo[0]), float(hi[0])
+
+
+def difference_ci(a, b, level: float = 0.95, resamples: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """``(mean(a) - mean(b), lo, hi)`` for two independent groups of seeds (one value per seed):
+    the percentile-bootstrap interval of the difference of their means, each group resampled with
+    replacement on its own (Efron and Tibshirani 1993, sec. 8.3, the two-sample bootstrap). With at
+    most 6 seeds per group all ``S_a^S_a · S_b^S_b`` resample pairs are enumerated (exact, as
+    :func:`bootstrap_ci`); beyond that ``scipy.stats.bootstrap`` draws ``resamples`` from ``seed``.
+    An interval that excludes 0 says the difference is not seed noise at that level."""
+    groups = [np.asarray(v, dtype=np.float64).reshape(-1) for v in (a, b)]
+    for name, g in zip("ab", groups):
+        if g.size == 0:
+            raise ValueError(f"{name} holds no seeds; the difference needs at least one per group")
+        if not np.isfinite(g).all():
+            raise ValueError(f"{name} holds {int((~np.isfinite(g)).sum())} NaN/inf values; drop them before the bootstrap")
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    diff = float(groups[0].mean() - groups[1].mean())
+    alpha = (1 - level) / 2
+    if max(g.size for g in groups) <= _EXACT_MAX_SEEDS:
+        # each group's resample means with their multiplicities, then every pair of them
+        means = [g[np.array(list(itertools.product(range(g.size), repeat=g.size)))].mean(axis=1) for g in groups]
+        diffs = (means[0][:, None] - means[1][None, :]).reshape(-1)
+        lo, hi = np.quantile(diffs, [alpha, 1 - alpha], method="inverted_cdf")
+        return diff, float(lo), float(hi)
+    from scipy import stats
+
+    res = stats.bootstrap(tuple(groups), lambda x, y, axis=-1: x.mean(axis=axis) - y.mean(axis=axis),
+                          vectorized=True, confidence_level=level, n_resamples=resamples, method="percentile",
+                          rng=np.random.default_rng(seed))
+    return diff, float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 @dataclass

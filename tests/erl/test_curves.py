@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from erl.run.curves import bootstrap_ci, format_interactions, summarize
+from erl.run.curves import bootstrap_ci, difference_ci, format_interactions, summarize
 
 
 def test_two_seeds_closed_form():
@@ -33,6 +33,38 @@ def test_many_seeds_monte_carlo_agrees_with_enumeration():
     lo, hi = bootstrap_ci(values)
     assert lo[0] == pytest.approx(np.quantile(means, 0.025, method="inverted_cdf"), abs=0.01)
     assert hi[0] == pytest.approx(np.quantile(means, 0.975, method="inverted_cdf"), abs=0.01)
+
+
+def test_difference_of_two_groups_closed_form():
+    # each group's resample means: 0 w.p. 1/4, 0.5 w.p. 1/2, 1 w.p. 1/4 (a = (0, 1)) or 0 surely (b = (0, 0)),
+    # so a - b spans [0, 1]; with b = (0, 1) too, -1 and 1 each have probability 1/16 > 2.5 %
+    assert difference_ci([0.0, 1.0], [0.0, 0.0]) == pytest.approx((0.5, 0.0, 1.0))
+    assert difference_ci([0.0, 1.0], [0.0, 1.0]) == pytest.approx((0.0, -1.0, 1.0))
+    # one seed per group: no spread, the interval is the difference itself
+    assert difference_ci([0.7], [0.2]) == pytest.approx((0.5, 0.5, 0.5))
+
+
+@pytest.mark.parametrize("sizes", [(4, 4), (3, 5), (8, 7)])
+def test_difference_interval_agrees_with_an_independent_monte_carlo(sizes):
+    """Exact enumeration (up to 6 seeds) or scipy's draws, against 200,000 two-sample resamples drawn here."""
+    rng = np.random.default_rng(sum(sizes))
+    a, b = rng.normal(0.6, 0.1, size=sizes[0]), rng.normal(0.5, 0.1, size=sizes[1])
+    diff, lo, hi = difference_ci(a, b)
+    draws = np.random.default_rng(2)
+    ref = (a[draws.integers(0, a.size, size=(200_000, a.size))].mean(1)
+           - b[draws.integers(0, b.size, size=(200_000, b.size))].mean(1))
+    assert diff == pytest.approx(a.mean() - b.mean(), abs=1e-12)
+    assert lo == pytest.approx(np.quantile(ref, 0.025), abs=0.005)
+    assert hi == pytest.approx(np.quantile(ref, 0.975), abs=0.005)
+
+
+def test_difference_bad_values_are_named():
+    with pytest.raises(ValueError, match="b holds no seeds"):
+        difference_ci([0.5], [])
+    with pytest.raises(ValueError, match="a holds 1 NaN/inf"):
+        difference_ci([0.5, np.nan], [0.1])
+    with pytest.raises(ValueError, match="level must lie in"):
+        difference_ci([0.5], [0.1], level=0)
 
 
 def test_bad_values_are_named():

@@ -327,3 +327,19 @@ def test_replanning_figure_draws_the_final_evaluation_and_a_baseline(tmp_path):
     s = load_config("replanning", "short")
     path = replanning.plot(curves, tmp_path / "r.png", s, final)
     assert path.exists() and path.stat().st_size > 1000
+
+
+def test_final_evaluation_differences_between_modes():
+    """Each earlier mode minus each later one, over their seeds' success rates, with the two-sample
+    bootstrap interval (here the closed form: (0, 1) vs (0, 0) spans [0, 1]); a mode without seeds is left out."""
+    from erl.experiments.final_evaluation import differences
+
+    per_seed = [{"mode": "replan_25", "seed": 0, "success_rate": 0.0}, {"mode": "replan_25", "seed": 1, "success_rate": 1.0},
+                {"mode": "replan_None", "seed": 0, "success_rate": 0.0}, {"mode": "replan_None", "seed": 1, "success_rate": 0.0},
+                {"mode": "baseline", "seed": 0, "success_rate": 0.25}]
+    rows = differences(per_seed, ["replan_25", "replan_None", "baseline", "not_run"])
+    assert [(r["mode"], r["minus"]) for r in rows] == [("replan_25", "replan_None"), ("replan_25", "baseline"),
+                                                       ("replan_None", "baseline")]
+    assert (rows[0]["difference"], rows[0]["ci95_low"], rows[0]["ci95_high"]) == pytest.approx((0.5, 0.0, 1.0))
+    assert rows[2]["difference"] == pytest.approx(-0.25) and rows[2]["ci95_low"] == rows[2]["ci95_high"] == pytest.approx(-0.25)
+    assert rows[1]["seeds"] == 2 and rows[1]["seeds_minus"] == 1
