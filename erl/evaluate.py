@@ -17,10 +17,9 @@ the share of episodes whose executed desired trajectory exceeds them (checked as
 and with ``--rrd`` / ``--mcap`` writes the first ``--log-episodes`` episodes for the rerun viewer /
 Foxglove (``erl.replay`` reads both).
 
-A one-shot run's checkpoint gives the run's last logged evaluation exactly. With ``algo.replan_every``
-the trainer logs its evaluation before it merges the iteration's decision inputs into the policy's
-input normaliser, and the checkpoint holds the merged one: the two evaluations can differ by an
-episode or two near a decision boundary.
+A run's checkpoint gives the run's last logged evaluation exactly, re-planned or not (runs trained
+before the trainer merged an iteration's decision inputs into the normaliser ahead of its evaluation,
+``docs/results/replanning_medium``, can differ from theirs by an episode or two).
 """
 
 from __future__ import annotations
