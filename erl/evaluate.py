@@ -2,7 +2,8 @@
 
 ``python -m erl.evaluate RUN_DIR [--episodes 256] [--set task.change=mass ...] [--rrd FILE] [--json FILE]``
 (``RUN_DIR`` may be a sweep's directory: every run below it, one line and one table row each, and
-per group of seeds (the runs' parent directories) the mean success with a bootstrap CI over them)
+per group of seeds (the runs' parent directories) the mean success with a bootstrap CI over them,
+and for each pair of groups the difference of their success with a two-sample bootstrap CI)
 
 The run's checkpoint holds its resolved config and the policy (with its input normaliser). The
 evaluation rebuilds the task, MP and policy from that config as :func:`erl.train.build` does, with
@@ -33,7 +34,7 @@ from typing import Any, Sequence
 
 import torch
 
-__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "seed_groups", "wilson_interval", "main"]
+__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "seed_groups", "group_differences", "wilson_interval", "main"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -176,6 +177,9 @@ def _print_report(report: dict) -> None:
             print(f"  {key.removeprefix('eval/')}: {value:.4g}")
 
 
+_PRINTED_PAIRS = 10  # a sweep of many groups: the rest of the pairs only in the table
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="erl-evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dir", help="a run directory of erl.train (holding checkpoint.pt), or a sweep directory: "
@@ -236,6 +240,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for g in groups:
                     writer.writerow({**g, "runs": len(g["runs"])})
             print(f"wrote {grouped}")
+        pairs = group_differences(reports)
+        if pairs:
+            for p in pairs[:_PRINTED_PAIRS]:
+                print(f"{p['group']} minus {p['minus']}: success {p['success_difference']:+.3f} "
+                      f"[{p['ci95_low']:+.3f}, {p['ci95_high']:+.3f}] (two-sample bootstrap over runs)")
+            table = path.with_name(path.stem + "_differences.csv")
+            with open(table, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(pairs[0]))
+                writer.writeheader()
+                writer.writerows(pairs)
+            more = len(pairs) - _PRINTED_PAIRS
+            print(f"wrote {table}" + (f" ({more} more pairs there)" if more > 0 else ""))
     return 0
 
 
@@ -247,16 +263,39 @@ def seed_groups(reports: Sequence[dict]) -> list[dict]:
 
     from erl.run.curves import mean_ci
 
-    groups: dict[str, list[dict]] = {}
-    for r in reports:
-        groups.setdefault(Path(r["run_dir"]).parent.name or str(Path(r["run_dir"]).parent), []).append(r)
     out = []
-    for name, members in groups.items():
+    for name, members in _groups(reports).items():
         mean, lo, hi = mean_ci([r["eval/success_rate"] for r in members])
         out.append({"group": name, "runs": [r["run_dir"] for r in members], "success_rate": mean,
                     "success_ci95_low": lo, "success_ci95_high": hi,
                     "return": float(np.mean([r["eval/return"] for r in members]))})
     return out
+
+
+def group_differences(reports: Sequence[dict]) -> list[dict]:
+    """Each pair of :func:`seed_groups`' groups (an earlier one minus a later one, in the reports'
+    order): the difference of their mean success with the 95 % two-sample bootstrap interval over
+    their runs (:func:`erl.run.curves.difference_ci`); an interval without 0 is a difference the
+    seeds' spread does not explain."""
+    from erl.run.curves import difference_ci
+
+    groups = list(_groups(reports).items())
+    rows = []
+    for i, (name, members) in enumerate(groups):
+        for other, others in groups[i + 1:]:
+            diff, lo, hi = difference_ci([r["eval/success_rate"] for r in members],
+                                         [r["eval/success_rate"] for r in others])
+            rows.append({"group": name, "minus": other, "success_difference": diff, "ci95_low": lo, "ci95_high": hi,
+                         "runs": len(members), "runs_minus": len(others)})
+    return rows
+
+
+def _groups(reports: Sequence[dict]) -> dict[str, list[dict]]:
+    """The reports by their run directory's parent, in the reports' order."""
+    groups: dict[str, list[dict]] = {}
+    for r in reports:
+        groups.setdefault(Path(r["run_dir"]).parent.name or str(Path(r["run_dir"]).parent), []).append(r)
+    return groups
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.stats import binomtest
 
-from erl.evaluate import apply_overrides, evaluate_run, main, wilson_interval
+from erl.evaluate import apply_overrides, evaluate_run, group_differences, main, wilson_interval
 from erl.logging import read_mcap, read_rrd
 from erl.logging.rerun_logger import rollout_path
 from short_runs import train_via_point
@@ -109,6 +109,16 @@ def test_the_mean_policys_share_beyond_the_limits(tmp_path):
             assert report["eval/vel_violation_rate"] == 0.0
 
 
+def test_group_differences_closed_form():
+    """Two seeds (0, 1) against two (0, 0): resample means 0, 0.5, 1 with probabilities 1/4, 1/2, 1/4 minus 0."""
+    reports = [{"run_dir": f"sweep/{g}/seed_{k}", "eval/success_rate": v}
+               for g, k, v in (("a", 0, 0.0), ("a", 1, 1.0), ("b", 0, 0.0), ("b", 1, 0.0), ("c", 0, 0.25))]
+    rows = group_differences(reports)
+    assert [(r["group"], r["minus"]) for r in rows] == [("a", "b"), ("a", "c"), ("b", "c")]
+    assert (rows[0]["success_difference"], rows[0]["ci95_low"], rows[0]["ci95_high"]) == pytest.approx((0.5, 0.0, 1.0))
+    assert rows[1]["runs"] == 2 and rows[1]["runs_minus"] == 1 and rows[2]["success_difference"] == pytest.approx(-0.25)
+
+
 def test_overrides_may_set_a_constructor_argument_the_run_did_not_write():
     """A run made before a task gained an option is evaluated with it (box pushing's `change`)."""
     old = {"task": {"_target_": "tasks.box_pushing.BoxPushingEnv", "reward": "dense"}}
@@ -122,19 +132,26 @@ def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
     import shutil
 
     run_dir, _ = run
-    for seed in (0, 1):
-        shutil.copytree(run_dir, tmp_path / "sweep" / "bbrl" / f"seed_{seed}", ignore=shutil.ignore_patterns("eval"))
+    for group in ("bbrl", "copy"):
+        for seed in (0, 1):
+            shutil.copytree(run_dir, tmp_path / "sweep" / group / f"seed_{seed}", ignore=shutil.ignore_patterns("eval"))
     (tmp_path / "sweep" / "notes").mkdir()  # no checkpoint: not a run
     assert main([str(tmp_path / "sweep"), "-n", "8"]) == 0
     reports = json.loads((tmp_path / "sweep" / "eval" / "eval.json").read_text())
-    assert [r["run_dir"].split("sweep/")[1] for r in reports] == ["bbrl/seed_0", "bbrl/seed_1"]
+    assert [r["run_dir"].split("sweep/")[1] for r in reports] == ["bbrl/seed_0", "bbrl/seed_1", "copy/seed_0",
+                                                                 "copy/seed_1"]
     with open(tmp_path / "sweep" / "eval" / "eval.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and float(rows[0]["eval/success_rate"]) == reports[0]["eval/success_rate"]
+    assert len(rows) == 4 and float(rows[0]["eval/success_rate"]) == reports[0]["eval/success_rate"]
     with open(tmp_path / "sweep" / "eval" / "eval_groups.csv") as f:
-        (group,) = list(csv.DictReader(f))  # both seeds are runs of one configuration
+        group, _ = list(csv.DictReader(f))  # the seeds of a directory are runs of one configuration
     assert group["group"] == "bbrl" and group["runs"] == "2"
-    assert float(group["success_rate"]) == pytest.approx(sum(r["eval/success_rate"] for r in reports) / 2)
+    assert float(group["success_rate"]) == pytest.approx(sum(r["eval/success_rate"] for r in reports[:2]) / 2)
+    with open(tmp_path / "sweep" / "eval" / "eval_differences.csv") as f:
+        (pair,) = list(csv.DictReader(f))  # the same checkpoints: no difference, and no spread of it
+    assert (pair["group"], pair["minus"]) == ("bbrl", "copy")
+    assert float(pair["success_difference"]) == float(pair["ci95_low"]) == float(pair["ci95_high"]) == 0.0
+    assert "bbrl minus copy: success +0.000" in capsys.readouterr().out
     assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     assert "write one run's episodes" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep" / "notes")]) == 2
