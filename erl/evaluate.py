@@ -215,43 +215,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     path.write_text(json.dumps(reports[0] if len(reports) == 1 else reports, indent=2) + "\n")
     print(f"wrote {path}")
     if len(reports) > 1:
-        import csv
+        from erl.run.tables import save_table
 
-        table = path.with_suffix(".csv")
-        columns = list(dict.fromkeys(k for r in reports for k in r if k not in ("overrides", "eval/success_rate_ci95")))
-        with open(table, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns + ["success_ci95_low", "success_ci95_high"], restval="")
-            writer.writeheader()
-            for r in reports:
-                lo, hi = r["eval/success_rate_ci95"]
-                writer.writerow({**{k: r[k] for k in columns if k in r}, "success_ci95_low": lo,
-                                 "success_ci95_high": hi})
-        print(f"wrote {table}")
+        # the per-run table: the report's values, its CI as two columns (the JSON keeps every digit too)
+        rows = [{**{k: v for k, v in r.items() if k not in ("overrides", "eval/success_rate_ci95")},
+                 "success_ci95_low": r["eval/success_rate_ci95"][0], "success_ci95_high": r["eval/success_rate_ci95"][1]}
+                for r in reports]
+        print(f"wrote {save_table(path.with_suffix('.csv'), rows, digits=None)}")
         groups = seed_groups(reports)
         if any(len(g["runs"]) > 1 for g in groups):
             for g in groups:
                 print(f"{g['group']}: success {g['success_rate']:.3f} [{g['success_ci95_low']:.3f}, "
                       f"{g['success_ci95_high']:.3f}] over {len(g['runs'])} runs (mean, bootstrap CI over runs)")
-            grouped = path.with_name(path.stem + "_groups.csv")
-            with open(grouped, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=["group", "runs", "success_rate", "success_ci95_low",
-                                                       "success_ci95_high", "return"])
-                writer.writeheader()
-                for g in groups:
-                    writer.writerow({**g, "runs": len(g["runs"])})
+            grouped = save_table(path.with_name(path.stem + "_groups.csv"),
+                                 [{**g, "runs": len(g["runs"])} for g in groups], digits=None)
             print(f"wrote {grouped}")
-        pairs = group_differences(reports)
-        if pairs:
+            pairs = group_differences(reports)
             for p in pairs[:_PRINTED_PAIRS]:
                 print(f"{p['group']} minus {p['minus']}: success {p['success_difference']:+.3f} "
                       f"[{p['ci95_low']:+.3f}, {p['ci95_high']:+.3f}] (two-sample bootstrap over runs)")
-            table = path.with_name(path.stem + "_differences.csv")
-            with open(table, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(pairs[0]))
-                writer.writeheader()
-                writer.writerows(pairs)
-            more = len(pairs) - _PRINTED_PAIRS
-            print(f"wrote {table}" + (f" ({more} more pairs there)" if more > 0 else ""))
+            if pairs:
+                more = len(pairs) - _PRINTED_PAIRS
+                table = save_table(path.with_name(path.stem + "_differences.csv"), pairs, digits=None)
+                print(f"wrote {table}" + (f" ({more} more pairs there)" if more > 0 else ""))
     return 0
 
 

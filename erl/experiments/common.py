@@ -7,7 +7,6 @@ settings that differ between the two. :func:`settings` flattens that into one di
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from erl.run.paths import conf_dir
+from erl.run.tables import save_table
 
 __all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "save_json", "save_figure", "report"]
 
@@ -116,29 +116,6 @@ def save_json(path: str | Path, data: Mapping) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_clean(dict(data)), indent=2) + "\n")
     return path
-
-
-def save_table(path: str | Path, rows: list[Mapping[str, Any]]) -> Path:
-    """Write a list of row dicts as CSV (columns in first-seen order)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    columns: list[str] = []
-    for row in rows:
-        for key in row:
-            if key not in columns:
-                columns.append(key)
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _fmt(v) for k, v in row.items()})
-    return path
-
-
-def _fmt(value: Any) -> Any:
-    if isinstance(value, float):
-        return f"{value:.6g}"
-    return value
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
