@@ -21,6 +21,7 @@ finished_only: false      # plot only runs that reached `iterations` (an interim
 success_column: train/success_rate   # or eval/success_rate (every eval_every iterations)
 return_column: train/return
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval_jobs: 1        # evaluations at once (processes of one thread each; the same numbers)
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 # velocity profile
 joint: 3                  # joint3 (1-based MJCF name), index 2

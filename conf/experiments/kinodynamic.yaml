@@ -18,6 +18,7 @@ results_dir: null
 success_column: train/success_rate
 violation_column: train/vel_violation_rate
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval_jobs: 1        # evaluations at once (processes of one thread each; the same numbers)
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 sizes:
   short:

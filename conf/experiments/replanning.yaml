@@ -19,6 +19,7 @@ results_dir: null
 success_column: train/success_rate
 continuity_mps: [bmp, prodmp]
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval_jobs: 1        # evaluations at once (processes of one thread each; the same numbers)
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 final_eval_baselines: {}  # {name: {runs: dir of seed_<k> runs, overrides: [key=value, ...]}}: evaluated beside the modes
 sizes:

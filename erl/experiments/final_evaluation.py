@@ -20,7 +20,8 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
     change removed) and adds ``success_rate_<name>`` (per mode with its bootstrap CI). Runs whose
     checkpoint is short of ``iterations`` are left out (still training). ``overrides`` (``{mode:
     [key=value, ...]}``) evaluates a mode's runs on a changed task throughout (a baseline trained
-    elsewhere, e.g. on the task without the change)."""
+    elsewhere, e.g. on the task without the change). ``final_eval_jobs`` > 1 runs that many
+    evaluations at once, in processes of one thread each (the same reports as one at a time)."""
     from collections.abc import Mapping, Sequence
 
     import numpy as np
@@ -39,22 +40,39 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
             isinstance(v, Sequence) and not isinstance(v, str) for v in variants.values()):
         raise ValueError("final_eval_variants must map a name to a list of key=value overrides, e.g. "
                          f"{{without_change: [task.change=none]}}, got {variants!r}")
-    per_seed, per_mode = [], []
+    jobs = s.get("final_eval_jobs", 1)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"final_eval_jobs must be an integer >= 1 (evaluations at once), got {jobs!r}")
+    # every evaluation first (the finished runs' checkpoints, each on the task and on every variant),
+    # then the rows: the evaluations are independent and seeded, so jobs > 1 runs them in processes
+    # of one thread each and gives the same reports
+    finished = []
     for mode, seeds in sorted(runs.items()):
-        rows = []
         for seed, run_dir in sorted(seeds.items()):
             ckpt = load_checkpoint(run_dir)
-            if ckpt is None or ckpt["iteration"] < int(s["iterations"]):
-                continue  # not started, or still training
-            base = list((overrides or {}).get(mode, ()))
-            report = evaluate_run(run_dir, episodes=episodes, overrides=base, num_threads=1)
+            if ckpt is not None and ckpt["iteration"] >= int(s["iterations"]):  # else not started, or still training
+                finished.append((mode, seed, run_dir, list((overrides or {}).get(mode, ()))))
+    calls = [(run_dir, base + list(variant)) for _, _, run_dir, base in finished
+             for variant in [[], *variants.values()]]
+    if jobs == 1:
+        reports = [evaluate_run(d, episodes=episodes, overrides=o, num_threads=1) for d, o in calls]
+    else:
+        from joblib import Parallel, delayed
+
+        reports = Parallel(n_jobs=jobs)(delayed(evaluate_run)(d, episodes=episodes, overrides=o, num_threads=1)
+                                        for d, o in calls)
+    reports = iter(reports)
+    per_seed, per_mode = [], []
+    for mode in sorted(runs):
+        rows = []
+        for _, seed, _, _ in (f for f in finished if f[0] == mode):
+            report = next(reports)
             lo, hi = report["eval/success_rate_ci95"]
             rows.append({"mode": mode, "seed": seed, "episodes": episodes, "interactions": report["interactions"],
                          **{k: report[f"eval/{k}"] for k in FINAL_KEYS if f"eval/{k}" in report},
                          "success_ci95_low": lo, "success_ci95_high": hi})
-            for name, variant in variants.items():
-                changed = evaluate_run(run_dir, episodes=episodes, overrides=base + list(variant), num_threads=1)
-                rows[-1][f"success_rate_{name}"] = changed["eval/success_rate"]
+            for name in variants:
+                rows[-1][f"success_rate_{name}"] = next(reports)["eval/success_rate"]
         if not rows:
             continue
         per_seed += rows

@@ -303,13 +303,17 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     # the variant: every episode succeeds within 10 m and 100 m/s
     assert all(r["success_rate_loose"] == 1.0 for r in per_seed) and modes["replan_25"]["success_rate_loose"] == 1.0
     assert modes["replan_None"]["success_loose_ci95_low"] == 1.0
+    # two evaluations at once, in processes: the same rows
+    assert final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), {**s, "final_eval_jobs": 2}) == (per_seed,
+                                                                                                        per_mode)
     # a baseline evaluated on a changed task throughout (final_eval_baselines' overrides)
     rows, (base,) = final_evaluation({"baseline": {0: sweep / "replan_None" / "seed_0"}},
                                      {**s, "final_eval_variants": {}}, {"baseline": ["task.via_tol=10.0",
                                                                                      "task.stop_tol=100"]})
     assert base["mode"] == "baseline" and base["success_rate"] == 1.0 and "success_rate_loose" not in base
     for bad, match in (({"final_eval_episodes": -1}, "integer >= 0"),
-                       ({"final_eval_variants": {"loose": "task.via_tol=10"}}, "list of key=value")):
+                       ({"final_eval_variants": {"loose": "task.via_tol=10"}}, "list of key=value"),
+                       ({"final_eval_jobs": 0}, "final_eval_jobs must be an integer >= 1")):
         with pytest.raises(ValueError, match=match):
             final_evaluation({}, {**s, **bad})
 
