@@ -32,6 +32,7 @@ algo:
   target_entropy: 0.0
   kinodynamic: none
   kinodynamic_coeff: 1.0
+  kinodynamic_scale: absolute
   max_vel: null
   max_acc: null
   bound_acc: false
