@@ -56,6 +56,7 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
     naming each failing job (its overrides and the reason) if any fails."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.utils import JobRuntime
     from hydra.initialize import get_gh_backup, restore_gh_from_backup
 
     import erl.run.config  # noqa: F401  (registers the structured-config schemas the groups extend)
@@ -64,9 +65,13 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
     jobs = job_overrides(overrides)
     failures = []
     backup = get_gh_backup()  # inside a running Hydra app: set its global state aside, put it back after
+    # initialize_config_dir also names the job (JobRuntime, "app" by default), which the launcher's
+    # jobs then take as hydra.job.name (their log file <name>.log): keep the running app's name
+    runtime = JobRuntime.instance().conf
+    job_name = runtime.get("name") or "app"
     GlobalHydra.instance().clear()
     try:
-        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir()), job_name=job_name):
             for job in jobs:
                 try:
                     check_job(compose(config_name, overrides=job))
@@ -76,6 +81,7 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
     finally:
         GlobalHydra.instance().clear()
         restore_gh_from_backup(backup)
+        JobRuntime.instance().set("name", job_name)
     if failures:
         raise ValueError(f"{len(failures)} of the sweep's {len(jobs)} jobs would fail before training, so none was "
                          "started:\n" + "\n".join(failures))

@@ -57,6 +57,20 @@ def test_a_multirun_with_a_bad_job_starts_none(tmp_path):
     assert not sweep.exists()  # not even the BMP job ran
 
 
+def test_the_jobs_of_a_checked_sweep_keep_their_name(tmp_path):
+    """Composing the jobs for the check must not rename them: Hydra's job log is ``<job name>.log``
+    (erl.train's ``train.log``, which erl.train's clean-up of a failed run directory looks for)."""
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "erl.train", "-m", *VIA_POINT, "seed=0,1", f"hydra.sweep.dir={sweep}",
+           "hydra.sweep.subdir=seed_${seed}"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for seed in (0, 1):
+        job = sweep / f"seed_{seed}"
+        assert (job / "train.log").exists() and not (job / "app.log").exists(), sorted(p.name for p in job.iterdir())
+        assert "name: train\n" in (job / ".hydra" / "hydra.yaml").read_text()
+
+
 def test_the_sweepers_configured_params_are_checked_too(capsys):
     """A sweep set in a config file (``hydra.sweeper.params``) goes before the command line's, as in
     Hydra's basic sweeper."""
