@@ -127,7 +127,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     replan_every = cfg.algo.get("replan_every")
     # the evaluation task is the training task's class and timing: its limits and decisions' MPs
     mps, limits, acc, weight_map = parts["decision_mps"], parts["max_vel"], parts["max_acc"], parts["weight_map"]
-    env = episodic_env(cfg, task, mp, weight_map)
+    env = episodic_env(cfg, task, mp, weight_map, decision_mps=mps)
     seed = int(cfg.seed) + EVAL_SEED_OFFSET + int(seed_offset)
     rows, out = evaluation_batch(env, WeightSampler(policy, deterministic=True), seed)
     rates = violation_rates(mp, rows, episodes, limits, acc, weight_map, mps,

@@ -134,8 +134,11 @@ def build(cfg: DictConfig, device: str | torch.device = "cpu") -> dict:
     )
     params = inspect.signature(loss_cls).parameters
     task_parts = {k: v for k, v in (("mp", mp), ("times", env.control_times)) if k in params}
-    if replan_every is not None and "replan_every" in params:
-        task_parts["replan_every"] = replan_every
+    # re-planned episodes: one DecisionMPs for the loss, the episodes' envs and the trainer's checks
+    decision_mps = make_decision_mps(cfg, mp, env.control_times)
+    if replan_every is not None:
+        task_parts.update({k: v for k, v in (("replan_every", replan_every), ("decision_mps", decision_mps))
+                           if k in params})
     # .get: a config from a checkpoint of an earlier version has no kinodynamic keys
     kinodynamic = cfg.algo.get("kinodynamic", "none")
     max_vel, max_acc = velocity_limits(cfg, env), acceleration_limits(cfg, env)
@@ -144,7 +147,6 @@ def build(cfg: DictConfig, device: str | torch.device = "cpu") -> dict:
                           kinodynamic_scale=cfg.algo.get("kinodynamic_scale", "absolute"),
                           max_vel=None if kinodynamic == "none" else max_vel,
                           max_acc=None if kinodynamic == "none" else max_acc)
-    decision_mps = make_decision_mps(cfg, mp, env.control_times)
     # algo.kinodynamic=hard: every episode executes the weights squashed into the bound (re-planned:
     # every decision's, by the bound of its own MP)
     weight_map = executed_weight_map(cfg, mp, max_vel, max_acc, decision_mps, device)
@@ -209,13 +211,15 @@ def executed_weight_map(cfg: DictConfig, mp, limits, acc, decision_mps=None, dev
     return DecisionBounds(decision_mps, limits, device=device, max_acc=acc)
 
 
-def episodic_env(cfg: DictConfig, task, mp, weight_map=None, reset_seed=None) -> EpisodicEnv | ReplanningEnv:
-    """``task`` as the trainer's episodes run it: a :class:`ReplanningEnv` with ``algo.replan_every``,
-    else one plan per episode (:class:`EpisodicEnv`)."""
+def episodic_env(cfg: DictConfig, task, mp, weight_map=None, reset_seed=None,
+                 decision_mps: DecisionMPs | None = None) -> EpisodicEnv | ReplanningEnv:
+    """``task`` as the trainer's episodes run it: a :class:`ReplanningEnv` with ``algo.replan_every``
+    (its decisions' MPs ``decision_mps``, :func:`build`'s, or its own), else one plan per episode
+    (:class:`EpisodicEnv`)."""
     replan_every = cfg.algo.get("replan_every")
     if replan_every is not None:
         return ReplanningEnv(task, mp, replan_every, cfg.algo.condition_on, reset_seed=reset_seed,
-                             weight_maps=weight_map)
+                             weight_maps=weight_map, decision_mps=decision_mps)
     return EpisodicEnv(task, mp, reset_seed=reset_seed, weight_map=weight_map)
 
 
@@ -299,7 +303,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     acc_limits = None if acc is None else torch.tensor(acc, dtype=torch.float64, device=device)
     replan_every = cfg.algo.get("replan_every")
     decision_mps, weight_map = parts["decision_mps"], parts["weight_map"]
-    eval_episodic = None if eval_env is None else episodic_env(cfg, eval_env, mp, weight_map)
+    eval_episodic = None if eval_env is None else episodic_env(cfg, eval_env, mp, weight_map, decision_mps=decision_mps)
     eval_actor = WeightSampler(policy, deterministic=True)
 
     # ---------------------------------------------------------------- optimisers
@@ -382,7 +386,8 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
     # episode, sampled as μ + L·ε; the k-th reset (the collector's first, then its reset after each
     # batch's done) draws the contexts and noise of iteration start_iter + k from that iteration's seed
     sampler = WeightSampler(policy)
-    collector = _make_collector(cfg, env, mp, sampler, device, IterationSeeds(cfg.seed, start_iter), weight_map)
+    collector = _make_collector(cfg, env, mp, sampler, device, IterationSeeds(cfg.seed, start_iter), weight_map,
+                                decision_mps)
     batches = iter(collector)
 
     # ---------------------------------------------------------------- loop
@@ -527,7 +532,7 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
 
 
 def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, reset_seed: IterationSeeds,
-                    weight_map=None):
+                    weight_map=None, decision_mps: DecisionMPs | None = None):
     """``cfg.collector``'s collector: the training task itself in this process, or shards of the
     batch (the task's config with ``shard=``) in worker processes or Ray actors."""
     kind = cfg.collector.kind
@@ -535,7 +540,7 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
     # re-planned episodes are K steps of a ReplanningEnv each (K decisions), one-shot ones one step
     steps = 1 if replan_every is None else env.num_steps // replan_every
     if kind == "local":
-        local = episodic_env(cfg, env, mp, weight_map, reset_seed)
+        local = episodic_env(cfg, env, mp, weight_map, reset_seed, decision_mps)
         return make_collector("local", sampler, env=local, policy_device=device, steps_per_episode=steps)
     total = env.batch_size[0]
     sizes = shard_sizes(total, cfg.collector.workers)

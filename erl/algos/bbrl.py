@@ -28,7 +28,7 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal
 
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
-from erl.collect.replanning_env import DecisionMPs
+from erl.collect.replanning_env import DecisionMPs, decision_mps_for
 from mp.base import unexpand
 
 __all__ = ["BBRLLoss", "normalize"]
@@ -55,6 +55,7 @@ class BBRLLoss(EpisodicLoss):
             :func:`erl.collect.replanning_env.decisions`) with ``kinodynamic="penalty"``: the task's
             control times and the steps of one decision, so that each row's penalty is on the velocity
             control points of its own decision's MP (the ratios need neither).
+        decision_mps: those decisions' MPs, shared with the env (default: built here).
 
     The batch is a collected batch in the layout of :func:`erl.collect.episodic_env.episodes`; :meth:`prepare`
     adds ``advantage`` ``[N]``, ``value_target`` ``[N]`` and ``sample_log_prob`` ``[N]``.
@@ -77,7 +78,7 @@ class BBRLLoss(EpisodicLoss):
     def __init__(self, policy, critic, trust_region, normalize_advantages: bool = True, entropy_coeff: float = 0.0,
                  shared_cov: bool | None = None, mp=None, kinodynamic: str = "none", kinodynamic_coeff: float = 1.0,
                  max_vel=None, times: Tensor | None = None, replan_every: int | None = None, max_acc=None,
-                 kinodynamic_scale: str = "absolute"):
+                 kinodynamic_scale: str = "absolute", decision_mps: DecisionMPs | None = None):
         super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc,
                          kinodynamic_scale)
         self.normalize_advantages = normalize_advantages
@@ -86,7 +87,7 @@ class BBRLLoss(EpisodicLoss):
             if times is None:
                 raise ValueError("BBRLLoss with replan_every and kinodynamic='penalty' needs the task's control times "
                                  "(times=env.control_times)")
-            self._replanned = DecisionMPs(mp, torch.as_tensor(times), replan_every)
+            self._replanned = decision_mps_for(mp, torch.as_tensor(times), replan_every, decision_mps)
 
     def _value(self, context: Tensor) -> Tensor:
         return self.critic(TensorDict({"context": context}, batch_size=context.shape[:-1]))[self.tensor_keys.value][..., 0]

@@ -39,7 +39,7 @@ from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from erl.algos.bbrl import normalize
 from erl.collect.execution import boundary_values
-from erl.collect.replanning_env import DecisionMPs, decision_rows, episode_states
+from erl.collect.replanning_env import DecisionMPs, decision_mps_for, decision_rows, episode_states
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
 from mp.base import shared_factor, unexpand
 
@@ -132,6 +132,8 @@ class TCELoss(EpisodicLoss):
             its segments lie inside its interval (segments aligned with the replanning intervals), their
             likelihoods are the marginals of decision ``k``'s MP (``mp.replanned(t_k)`` from the state
             it started at), and the critic's GAE runs over the whole episode as without replanning.
+        decision_mps: the decisions' MPs to share with the env (:class:`erl.collect.replanning_env.DecisionMPs`
+            of ``mp``, ``times`` and ``replan_every``); default: built here.
 
     With ``kinodynamic="hard"`` the episodes execute ``h(w̃)`` (:class:`erl.algos.kinodynamic.VelocityBound`)
     of the policy's sample ``w̃``; the segment likelihoods are then the Gaussian marginals of the
@@ -184,6 +186,7 @@ class TCELoss(EpisodicLoss):
         replan_every: int | None = None,
         max_acc=None,
         kinodynamic_scale: str = "absolute",
+        decision_mps: DecisionMPs | None = None,
     ):
         super().__init__(policy, critic, trust_region, shared_cov, mp, kinodynamic, kinodynamic_coeff, max_vel, max_acc,
                          kinodynamic_scale)
@@ -196,7 +199,7 @@ class TCELoss(EpisodicLoss):
                 raise ValueError(f"a decision of replan_every={replan_every} steps holds no segment of interval={interval}; "
                                  f"use algo.loss.interval < {replan_every}")
         self.replan_every = replan_every
-        self._replanned = None if replan_every is None else DecisionMPs(mp, self.times, replan_every)
+        self._replanned = None if replan_every is None else decision_mps_for(mp, self.times, replan_every, decision_mps)
         self.append_phase = append_phase
         self.num_points, self.interval = num_points, interval
         self.gamma, self.lmbda = gamma, lmbda

@@ -57,7 +57,7 @@ from torchrl.envs import EnvBase
 from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec, seeded_reset
 from erl.collect.execution import boundary_values
 
-__all__ = ["ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decision_rows", "decisions", "episode_states"]
+__all__ = ["decision_mps_for", "ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decision_rows", "decisions", "episode_states"]
 
 CONDITION_ON = ("measured", "desired")
 F64 = torch.float64
@@ -83,6 +83,20 @@ class DecisionMPs:
         if k not in self._mps:
             self._mps[k] = self.mp.replanned(float(self.times[k * self.replan_every - 1]))
         return self._mps[k]
+
+
+def decision_mps_for(mp, times: torch.Tensor, replan_every: int, given: DecisionMPs | None = None) -> DecisionMPs:
+    """``given`` (one :class:`DecisionMPs` shared by the env, the loss and the trainer, so that all
+    three use the same decisions' MPs) after checking it re-plans ``mp`` every ``replan_every`` steps
+    of ``times``; without one, a new :class:`DecisionMPs`."""
+    if given is None:
+        return DecisionMPs(mp, times, replan_every)
+    if given.mp is not mp or given.replan_every != replan_every or not torch.equal(
+            given.times.to(torch.float64).cpu(), torch.as_tensor(times).to(torch.float64).cpu()):
+        raise ValueError(f"decision_mps re-plans another MP or schedule (replan_every={given.replan_every}, "
+                         f"{given.times.shape[0]} control times) than this one's (replan_every={replan_every}, "
+                         f"{len(times)} control times): pass DecisionMPs(mp, times, replan_every) of the same mp")
+    return given
 
 
 def decision_rows(decision: torch.Tensor) -> Iterator[tuple[int, torch.Tensor]]:
@@ -118,10 +132,13 @@ class ReplanningEnv(EnvBase):
         weight_maps: ``weight_maps[k]`` is ``(weights, init_pos, init_vel) -> executed weights`` for
             decision ``k`` (``algo.kinodynamic=hard``: :class:`erl.algos.kinodynamic.DecisionBounds`,
             one bound per decision's MP); the action stays the policy's sample.
+        decision_mps: the decisions' MPs (:class:`DecisionMPs` of ``mp``) to share with the loss
+            and the trainer; default: built here.
     """
 
     def __init__(self, task, mp, replan_every: int, condition_on: str = "measured",
-                 reset_seed: Callable[[int], int] | None = None, weight_maps=None):
+                 reset_seed: Callable[[int], int] | None = None, weight_maps=None,
+                 decision_mps: DecisionMPs | None = None):
         T = int(task.num_steps)
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1 or T % replan_every:
             divisors = [r for r in range(1, T + 1) if T % r == 0]
@@ -143,7 +160,7 @@ class ReplanningEnv(EnvBase):
         self.num_decisions = T // replan_every
         self.reset_seed, self._resets = reset_seed, 0
         self._times = task.control_times.to(F64)
-        self._mps = DecisionMPs(mp, self._times, replan_every)
+        self._mps = decision_mps_for(mp, self._times, replan_every, decision_mps)
         n, D, R, dev = self.batch_size[0], task.num_dof, replan_every, self.device
         obs_dim = task.observation_spec["observation"].shape[-1]
         f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)

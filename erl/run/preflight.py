@@ -48,7 +48,7 @@ def check_job(cfg: DictConfig) -> None:
 
     check_config(cfg)  # schema, replanning settings, device
     parts = build(cfg)  # task, MP, networks, loss, the joint limits, the hard bound
-    episodic_env(cfg, parts["env"], parts["mp"], parts["weight_map"])  # the training episodes' env
+    episodic_env(cfg, parts["env"], parts["mp"], parts["weight_map"], decision_mps=parts["decision_mps"])  # the episodes' env
 
 
 def check_sweep(overrides: list[str], config_name: str = "config") -> None:
