@@ -1,7 +1,7 @@
 """Evaluate a trained run's checkpoint: its mean policy on held-out contexts, optionally on a changed task.
 
 ``python -m erl.evaluate RUN_DIR [--episodes 256] [--set task.change=mass ...] [--rrd FILE] [--json FILE]``
-(``RUN_DIR`` may be a sweep's directory: every run below it, one line and one table row each, and
+(``RUN_DIR`` may be a sweep's directory: every run below it (``--jobs N`` at once), one line and one table row each, and
 per group of seeds (the runs' parent directories) the mean success with a bootstrap CI over them,
 and for each pair of groups the difference of their success with a two-sample bootstrap CI)
 
@@ -197,16 +197,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                     "(one run only)")
     parser.add_argument("--mcap", default=None, help="also write them to this .mcap (Foxglove; one run only)")
     parser.add_argument("--log-episodes", type=int, default=4)
+    parser.add_argument("--jobs", "-j", type=int, default=1,
+                        help="a sweep's runs evaluated this many at once, in processes (the same reports; default 1)")
     args = parser.parse_args(argv)
     try:
         dirs = run_dirs(args.run_dir)
         if (args.rrd or args.mcap) and len(dirs) > 1:
             raise ValueError(f"--rrd and --mcap write one run's episodes; {args.run_dir} holds {len(dirs)} runs")
-        reports = []
-        for run_dir in dirs:
-            reports.append(evaluate_run(run_dir, args.episodes, args.overrides, args.seed_offset, args.threads,
-                                        args.rrd, args.log_episodes, args.mcap))
-            _print_report(reports[-1])
+        if args.jobs < 1:
+            raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+        call = (args.episodes, args.overrides, args.seed_offset, args.threads, args.rrd, args.log_episodes, args.mcap)
+        if args.jobs == 1 or len(dirs) == 1:
+            reports = []
+            for run_dir in dirs:
+                reports.append(evaluate_run(run_dir, *call))
+                _print_report(reports[-1])
+        else:
+            from joblib import Parallel, delayed
+
+            reports = Parallel(n_jobs=args.jobs)(delayed(evaluate_run)(run_dir, *call) for run_dir in dirs)
+            for report in reports:
+                _print_report(report)
     except (ValueError, FileNotFoundError, KeyError) as err:
         print(f"erl-evaluate: {err}", file=sys.stderr)
         return 2

@@ -152,6 +152,10 @@ def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
     assert (pair["group"], pair["minus"]) == ("bbrl", "copy")
     assert float(pair["success_difference"]) == float(pair["ci95_low"]) == float(pair["ci95_high"]) == 0.0
     assert "bbrl minus copy: success +0.000" in capsys.readouterr().out
+    # two runs at once, in processes: the same reports
+    assert main([str(tmp_path / "sweep"), "-n", "8", "--jobs", "2", "--json", str(tmp_path / "par.json")]) == 0
+    assert json.loads((tmp_path / "par.json").read_text()) == reports
+    assert main([str(tmp_path / "sweep"), "--jobs", "0"]) == 2 and "--jobs must be at least 1" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     assert "write one run's episodes" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep" / "notes")]) == 2
