@@ -69,7 +69,7 @@ from erl.collect.execution import boundary_values
 from erl.collect.replanning_env import decision_rows
 
 __all__ = ["KINODYNAMIC_MODES", "VelocityBound", "KinodynamicBound", "make_bound", "DecisionBounds", "check_mode",
-           "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty", "PENALTY_SCALES",
+           "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty", "PENALTY_SCALES", "check_scale",
            "velocity_violations", "acceleration_violations", "decision_violations"]
 
 #: ``none``: no bound; ``penalty``: the loss term above; ``hard``: :class:`VelocityBound`
@@ -118,6 +118,13 @@ def same_noise_weights(weights: Tensor, old_mean: Tensor, old_tril: Tensor, mean
 PENALTY_SCALES = ("absolute", "relative")
 
 
+def check_scale(scale: str) -> str:
+    """``scale`` if it is one of :data:`PENALTY_SCALES`, else a ``ValueError`` naming them."""
+    if scale not in PENALTY_SCALES:
+        raise ValueError(f"algo.kinodynamic_scale must be one of {list(PENALTY_SCALES)}, got {scale!r}")
+    return scale
+
+
 def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, max_vel: Tensor,
                      max_acc: Tensor | None = None, scale: str = "absolute") -> Tensor:
     """Mean over episodes of ``Σ_{i,d} max(|c'_{i,d}| / T − v_max,d, 0)²`` (BMP's velocity control
@@ -127,8 +134,7 @@ def velocity_penalty(mp, weights: Tensor, init_pos: Tensor, init_vel: Tensor, ma
     (and ``max(|c''| / a_max − 1, 0)²``): dimensionless, so the velocity and the acceleration terms
     weigh alike whatever the limits' units (in absolute terms the Panda's acceleration excesses,
     in rad/s², outweigh its velocity excesses about fifty-fold)."""
-    if scale not in PENALTY_SCALES:
-        raise ValueError(f"algo.kinodynamic_scale must be one of {list(PENALTY_SCALES)}, got {scale!r}")
+    check_scale(scale)
     bv = boundary_values(mp, init_pos.to(weights), init_vel.to(weights))
     if scale == "absolute":
         out = mp.velocity_bound_penalty(weights, max_vel.to(weights), **bv)

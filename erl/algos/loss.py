@@ -26,7 +26,7 @@ from torchrl.objectives import LossModule
 
 from erl.collect.execution import WEIGHTS_KEY
 
-from erl.algos.kinodynamic import (PENALTY_SCALES, check_acceleration, check_mode, decision_velocity_penalty,
+from erl.algos.kinodynamic import (check_acceleration, check_mode, check_scale, decision_velocity_penalty,
                                    same_noise_weights, velocity_penalty)
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY
 from erl.nets.value import VALUE_KEY
@@ -108,9 +108,7 @@ class EpisodicLoss(LossModule):
         self._replanned = None
         limit = check_mode(kinodynamic, mp, max_vel)
         self.kinodynamic, self.kinodynamic_coeff = kinodynamic, float(kinodynamic_coeff)
-        if kinodynamic_scale not in PENALTY_SCALES:
-            raise ValueError(f"algo.kinodynamic_scale must be one of {list(PENALTY_SCALES)}, got {kinodynamic_scale!r}")
-        self.kinodynamic_scale = kinodynamic_scale
+        self.kinodynamic_scale = check_scale(kinodynamic_scale)
         if limit is not None:
             self.register_buffer("max_vel", limit)
         else:
