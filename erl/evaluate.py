@@ -30,11 +30,11 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import torch
 
-__all__ = ["evaluate_run", "apply_overrides", "run_dirs", "seed_groups", "group_differences", "wilson_interval", "main"]
+__all__ = ["evaluate_run", "evaluate_runs", "apply_overrides", "run_dirs", "seed_groups", "group_differences", "wilson_interval", "main"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -152,6 +152,15 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     return report
 
 
+def evaluate_runs(calls: Sequence[tuple[str | Path, dict[str, Any]]], jobs: int = 1) -> Iterator[dict[str, Any]]:
+    """:func:`evaluate_run` ``(run_dir, **kwargs)`` of each ``(run_dir, kwargs)`` in ``calls``, yielded
+    in the calls' order as each is ready: ``jobs`` at once in worker processes (joblib; with 1, one
+    after another in this process). The evaluations are seeded, so any ``jobs`` gives the same reports."""
+    from joblib import Parallel, delayed
+
+    yield from Parallel(n_jobs=jobs, return_as="generator")(delayed(evaluate_run)(d, **kw) for d, kw in calls)
+
+
 def run_dirs(path: str | Path) -> list[Path]:
     """``path`` itself if it holds a checkpoint, else every run directory below it that does (a
     Hydra sweep's), in path order; raises ``FileNotFoundError`` if there is none."""
@@ -206,18 +215,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--rrd and --mcap write one run's episodes; {args.run_dir} holds {len(dirs)} runs")
         if args.jobs < 1:
             raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
-        call = (args.episodes, args.overrides, args.seed_offset, args.threads, args.rrd, args.log_episodes, args.mcap)
-        if args.jobs == 1 or len(dirs) == 1:
-            reports = []
-            for run_dir in dirs:
-                reports.append(evaluate_run(run_dir, *call))
-                _print_report(reports[-1])
-        else:
-            from joblib import Parallel, delayed
-
-            reports = Parallel(n_jobs=args.jobs)(delayed(evaluate_run)(run_dir, *call) for run_dir in dirs)
-            for report in reports:
-                _print_report(report)
+        call = dict(episodes=args.episodes, overrides=args.overrides, seed_offset=args.seed_offset,
+                    num_threads=args.threads, rrd=args.rrd, log_episodes=args.log_episodes, mcap=args.mcap)
+        reports = []
+        for report in evaluate_runs([(run_dir, call) for run_dir in dirs], args.jobs):
+            reports.append(report)
+            _print_report(report)
     except (ValueError, FileNotFoundError, KeyError) as err:
         print(f"erl-evaluate: {err}", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
 
     import numpy as np
 
-    from erl.evaluate import evaluate_run
+    from erl.evaluate import evaluate_runs
     from erl.run.checkpoint import load_checkpoint
     from erl.run.curves import mean_ci
 
@@ -54,14 +54,8 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
                 finished.append((mode, seed, run_dir, list((overrides or {}).get(mode, ()))))
     calls = [(run_dir, base + list(variant)) for _, _, run_dir, base in finished
              for variant in [[], *variants.values()]]
-    if jobs == 1:
-        reports = [evaluate_run(d, episodes=episodes, overrides=o, num_threads=1) for d, o in calls]
-    else:
-        from joblib import Parallel, delayed
-
-        reports = Parallel(n_jobs=jobs)(delayed(evaluate_run)(d, episodes=episodes, overrides=o, num_threads=1)
-                                        for d, o in calls)
-    reports = iter(reports)
+    reports = iter(list(evaluate_runs([(d, dict(episodes=episodes, overrides=o, num_threads=1)) for d, o in calls],
+                                      jobs)))
     per_seed, per_mode = [], []
     for mode in sorted(runs):
         rows = []
