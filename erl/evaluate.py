@@ -34,7 +34,7 @@ from typing import Any, Iterator, Sequence
 
 import torch
 
-__all__ = ["evaluate_run", "evaluate_runs", "apply_overrides", "run_dirs", "seed_groups", "group_differences", "wilson_interval", "main"]
+__all__ = ["evaluate_run", "evaluate_runs", "check_run", "apply_overrides", "run_dirs", "seed_groups", "group_differences", "wilson_interval", "main"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -105,20 +105,25 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     import erl.run.config  # noqa: F401  (registers the schemas)
     from erl.nets.policy import WeightSampler
     from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from erl.run.safe_config import recorded_config
     from erl.train import EVAL_SEED_OFFSET, build, episode_metrics, episodic_env, evaluation_batch, violation_rates
 
-    run_dir = Path(run_dir)
+    run_dir = _run_dir(run_dir)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    ckpt = load_checkpoint(run_dir)
+    ckpt = load_checkpoint(run_dir, advice=EVALUATE_ADVICE)
     if ckpt is None:
         raise FileNotFoundError(f"{run_dir / CHECKPOINT_NAME} does not exist: evaluate a run directory erl.train "
                                 "wrote (it checkpoints every checkpoint_every iterations and at the end)")
-    config = apply_overrides(ckpt["config"], overrides)
+    # the recorded config is data: checked against the schemas (targets included) before anything it
+    # names is imported, and again with the overrides applied
+    source = run_dir / CHECKPOINT_NAME
+    recorded = OmegaConf.to_container(recorded_config(ckpt["config"], source), enum_to_str=True)
+    config = apply_overrides(recorded, overrides)
     config.update(num_eval=episodes, eval_every=max(int(config.get("eval_every") or 0), 1))
     if num_threads is not None:
         config["num_threads"] = num_threads
-    cfg = OmegaConf.create(config)
+    cfg = recorded_config(config, f"{source} with --set {' '.join(overrides)}" if overrides else source)
     torch.set_num_threads(int(cfg.num_threads))
     parts = build(cfg)
     task, mp, policy = parts["eval_env"], parts["mp"], parts["policy"]
@@ -152,6 +157,33 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     return report
 
 
+#: what to do about a run whose checkpoint cannot be evaluated (erl.evaluate changes nothing on disk)
+EVALUATE_ADVICE = ("evaluate another run, or restore this run's checkpoint (erl.train rewrites it every "
+                   "checkpoint_every iterations)")
+
+
+def check_run(run_dir: str | Path) -> None:
+    """Raise what :func:`evaluate_run` would about ``run_dir``'s checkpoint and recorded config,
+    without building anything: a missing, corrupt or crafted file, a config its schemas refuse."""
+    from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from erl.run.safe_config import recorded_config
+
+    run_dir = _run_dir(run_dir)
+    ckpt = load_checkpoint(run_dir, advice=EVALUATE_ADVICE)
+    if ckpt is None:
+        raise FileNotFoundError(f"{run_dir / CHECKPOINT_NAME} does not exist: evaluate a run directory erl.train "
+                                "wrote (it checkpoints every checkpoint_every iterations and at the end)")
+    recorded_config(ckpt["config"], run_dir / CHECKPOINT_NAME)
+
+
+def _run_dir(path: str | Path) -> Path:
+    """A run directory, also when given as its ``checkpoint.pt``."""
+    from erl.run.checkpoint import CHECKPOINT_NAME
+
+    path = Path(path)
+    return path.parent if path.name == CHECKPOINT_NAME and not path.is_dir() else path
+
+
 def evaluate_runs(calls: Sequence[tuple[str | Path, dict[str, Any]]], jobs: int = 1) -> Iterator[dict[str, Any]]:
     """:func:`evaluate_run` ``(run_dir, **kwargs)`` of each ``(run_dir, kwargs)`` in ``calls``, yielded
     in the calls' order as each is ready: ``jobs`` at once in worker processes (joblib; with 1, one
@@ -166,7 +198,7 @@ def run_dirs(path: str | Path) -> list[Path]:
     Hydra sweep's), in path order; raises ``FileNotFoundError`` if there is none."""
     from erl.run.checkpoint import CHECKPOINT_NAME
 
-    path = Path(path)
+    path = _run_dir(path)
     if (path / CHECKPOINT_NAME).exists():
         return [path]
     found = sorted(p.parent for p in path.rglob(CHECKPOINT_NAME)) if path.is_dir() else []
@@ -217,6 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
         call = dict(episodes=args.episodes, overrides=args.overrides, seed_offset=args.seed_offset,
                     num_threads=args.threads, rrd=args.rrd, log_episodes=args.log_episodes, mcap=args.mcap)
+        for run_dir in dirs:  # every run's file checked here first: a bad one stops the sweep before any work
+            check_run(run_dir)
         reports = []
         for report in evaluate_runs([(run_dir, call) for run_dir in dirs], args.jobs):
             reports.append(report)

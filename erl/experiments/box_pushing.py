@@ -239,9 +239,8 @@ def _boundary_values(mp, init_pos, init_vel):
 def _profile_from_checkpoint(run_dir: Path, joint: int, times: torch.Tensor):
     """Joint velocity of the checkpoint's mean policy on the first reset context, or None."""
     try:
-        from omegaconf import OmegaConf
-
-        from erl.run.checkpoint import load_checkpoint
+        from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
+        from erl.run.safe_config import recorded_config
         from erl.nets.policy import MEAN_KEY
         from erl.train import build
     except ImportError:
@@ -249,7 +248,7 @@ def _profile_from_checkpoint(run_dir: Path, joint: int, times: torch.Tensor):
     ckpt = load_checkpoint(run_dir)
     if ckpt is None:
         return None
-    cfg = OmegaConf.create(ckpt["config"])
+    cfg = recorded_config(ckpt["config"], Path(run_dir) / CHECKPOINT_NAME)  # data, checked before it is built
     parts = build(cfg)
     env, mp, policy = parts["env"], parts["mp"], parts["policy"]
     policy.load_state_dict(ckpt["policy"])

@@ -26,7 +26,7 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
 
     import numpy as np
 
-    from erl.evaluate import evaluate_runs
+    from erl.evaluate import check_run, evaluate_runs
     from erl.run.checkpoint import load_checkpoint
     from erl.run.curves import mean_ci
 
@@ -51,6 +51,7 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
         for seed, run_dir in sorted(seeds.items()):
             ckpt = load_checkpoint(run_dir)
             if ckpt is not None and ckpt["iteration"] >= int(s["iterations"]):  # else not started, or still training
+                check_run(run_dir)  # a crafted or corrupt run stops the evaluation before any work
                 finished.append((mode, seed, run_dir, list((overrides or {}).get(mode, ()))))
     calls = [(run_dir, base + list(variant)) for _, _, run_dir, base in finished
              for variant in [[], *variants.values()]]

@@ -14,8 +14,9 @@ or foreign one, raises :class:`CheckpointError` naming the file.
 
 from __future__ import annotations
 
+import errno
 import inspect
-
+import io
 import os
 import pickle
 import zipfile
@@ -28,7 +29,7 @@ from erl import moved_name
 from erl.run.signatures import parameters
 
 __all__ = ["save_checkpoint", "load_checkpoint", "clean_stale_files", "config_diff", "CheckpointError",
-           "CHECKPOINT_NAME", "CHECKPOINT_KEYS"]
+           "CHECKPOINT_NAME", "CHECKPOINT_KEYS", "RESUME_ADVICE"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -71,30 +72,57 @@ def _check_plain(value: Any, where: str) -> None:
 def save_checkpoint(run_dir: str | Path, state: dict[str, Any]) -> Path:
     """Write ``state`` (``state_dict``s, counters, the config as a dict) to ``run_dir/checkpoint.pt``.
 
+    The file is serialised in memory and written through Python's file layer, so a full disk is an
+    ``OSError`` with its errno rather than torch's ``unexpected pos`` from its own writer; the
+    previous checkpoint stays in place until the new one is complete (written, synced, renamed).
+
     Raises:
         TypeError: ``state`` holds an object that is not plain data (it could not be loaded safely).
+        CheckpointError: the file could not be written (a full disk says so); the temp file is
+            removed and the previous checkpoint kept.
     """
     _check_plain(state, "state")
     path = Path(run_dir) / CHECKPOINT_NAME
     tmp = path.with_suffix(".pt.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buffer.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        kept = "the previous checkpoint is kept" if path.exists() else "no earlier checkpoint exists"
+        why = "the disk is full" if exc.errno == errno.ENOSPC else f"{type(exc).__name__}: {exc}"
+        raise CheckpointError(f"could not write {path} ({why}; {len(buffer.getbuffer()):,} bytes needed); "
+                              f"{kept}, the partial {tmp.name} was removed") from exc
     return path
 
 
-def load_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
+#: what a train run's resume can do about a bad checkpoint (other readers pass their own advice)
+RESUME_ADVICE = "pass resume=false to start the run over (this deletes it), or move the file away"
+
+
+def load_checkpoint(run_dir: str | Path, advice: str = RESUME_ADVICE) -> dict[str, Any] | None:
     """The checkpoint of ``run_dir``, or None if it has none.
 
+    Before torch reads it, every member's CRC-32 is checked (torch itself does not), so a bit
+    flipped anywhere in a tensor is refused rather than loaded.
+
     Raises:
-        CheckpointError: the file is empty, truncated, not a torch file, holds objects other than plain
-            data (a pickle that would run code is refused, not executed), or lacks erl's entries.
+        CheckpointError: the file is empty, truncated, corrupt (a CRC mismatch), not a torch zip file,
+            holds objects other than plain data (a pickle that would run code is refused, not
+            executed), lacks erl's entries, or holds non-finite network parameters; the message names
+            the file and ends with ``advice``.
     """
     path = Path(run_dir) / CHECKPOINT_NAME
     if not path.exists():
         return None
-    advice = "pass resume=false to start the run over (this deletes it), or move the file away"
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes), not an erl checkpoint; {advice}")
+    _check_archive(path, advice)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -105,7 +133,7 @@ def load_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
             f"{path} was refused: it holds objects other than tensors and plain data, which erl never writes "
             f"({detail.strip()}); it was not executed. If you did not write it, do not trust this run directory; {advice}"
         ) from None
-    except (EOFError, RuntimeError, zipfile.BadZipFile, OSError, ValueError) as exc:
+    except (EOFError, RuntimeError, zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
         raise CheckpointError(f"{path} is corrupt or truncated ({type(exc).__name__}: {exc}); {advice}") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, not an erl checkpoint (a dict); {advice}")
@@ -117,7 +145,31 @@ def load_checkpoint(run_dir: str | Path) -> dict[str, Any] | None:
             f"{path} is not an erl checkpoint: config must be a dict and iteration an int >= 0, got "
             f"{type(state['config']).__name__} and {state['iteration']!r}; {advice}"
         )
+    for net in ("policy", "critic"):
+        for name, value in (state[net] or {}).items() if isinstance(state[net], dict) else ():
+            if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                bad = int((~torch.isfinite(value)).sum())
+                raise CheckpointError(f"{path} holds non-finite {net} parameters ({net}.{name}: {bad} of "
+                                      f"{value.numel()} values NaN or inf); {advice}")
     return state
+
+
+def _check_archive(path: Path, advice: str) -> None:
+    """Refuse a file that is not a zip archive or whose members fail their CRC-32 (torch's readers
+    skip the check); erl writes only torch's zip format."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except zipfile.BadZipFile as exc:
+        raise CheckpointError(f"{path} was refused: it is corrupt, truncated or not a torch zip checkpoint (the only "
+                              f"format erl writes) ({exc}); it was not loaded, so nothing in it was executed; "
+                              f"{advice}") from None
+    except (OSError, EOFError, ValueError, NotImplementedError) as exc:
+        # zlib/struct errors of a damaged header read as these
+        raise CheckpointError(f"{path} is corrupt ({type(exc).__name__}: {exc}); {advice}") from None
+    if bad is not None:
+        raise CheckpointError(f"{path} is corrupt: its member {bad!r} fails its CRC-32 check (the file was changed "
+                              f"after it was written); {advice}")
 
 
 #: temp files of atomic writes (this module's and erl.run.metrics'); a kill between write and rename leaves them

@@ -161,3 +161,106 @@ def test_a_checkpoint_from_before_an_added_key_resumes_when_the_key_has_its_old_
     assert config_diff(old, new) == []
     new["algo"]["kinodynamic"] = "penalty"  # a different behaviour is a different run
     assert config_diff(old, new) == ["algo.kinodynamic: '<missing>' -> 'penalty'"]
+
+
+def _saved(tmp_path):
+    """A small checkpoint of plain data written by erl's writer, and where its tensor bytes lie."""
+    import zipfile
+
+    from erl.run.checkpoint import CHECKPOINT_KEYS, save_checkpoint
+
+    state = {k: 0 for k in CHECKPOINT_KEYS}
+    state.update(config={"seed": 0}, policy={"w": torch.arange(64, dtype=torch.float32)}, critic={}, trust_region={})
+    path = save_checkpoint(tmp_path, state)
+    import struct
+
+    with zipfile.ZipFile(path) as archive:  # the stored (uncompressed) tensor record, located independently
+        info = next(i for i in archive.infolist() if i.filename.endswith("/data/0"))
+    raw = path.read_bytes()
+    # the local header's name and extra lengths (torch pads the extra field to align the data)
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    start = info.header_offset + 30 + name_len + extra_len
+    assert raw[start:start + 256] == torch.arange(64, dtype=torch.float32).numpy().tobytes()
+    return path, range(start, start + info.file_size)
+
+
+@pytest.mark.parametrize("where", [0, 1, 100, 255])
+def test_a_bit_flipped_inside_a_tensor_is_refused(tmp_path, where):
+    path, data = _saved(tmp_path)
+    blob = bytearray(path.read_bytes())
+    blob[data[where]] ^= 0x04
+    path.write_bytes(bytes(blob))
+    # torch alone loads it, with a changed value: the check is erl's
+    changed = torch.load(path, weights_only=True)["policy"]["w"]
+    assert not torch.equal(changed, torch.arange(64, dtype=torch.float32))
+    with pytest.raises(CheckpointError, match=r"CRC-32") as err:
+        load_checkpoint(tmp_path)
+    assert str(path) in str(err.value)
+
+
+def test_an_intact_checkpoint_loads(tmp_path):
+    _saved(tmp_path)
+    assert torch.equal(load_checkpoint(tmp_path)["policy"]["w"], torch.arange(64, dtype=torch.float32))
+
+
+def test_a_full_disk_keeps_the_last_checkpoint_and_no_temp_file(tmp_path, monkeypatch):
+    import errno
+
+    from erl.run.checkpoint import CHECKPOINT_NAME
+
+    path, _ = _saved(tmp_path)
+    before = path.read_bytes()
+    real_open = open
+
+    class _FullDisk:
+        """A file whose writes stop after 100 bytes with ENOSPC, as on a full disk."""
+
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, data):
+            self.f.write(bytes(data)[:100])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    def full_disk_open(file, mode="r", *args, **kwargs):
+        f = real_open(file, mode, *args, **kwargs)
+        return _FullDisk(f) if str(file).endswith(".tmp") and "w" in mode else f
+
+    import builtins
+
+    monkeypatch.setattr(builtins, "open", full_disk_open)
+    from erl.run.checkpoint import save_checkpoint
+
+    state = torch.load(path, weights_only=True)
+    with pytest.raises(CheckpointError, match="disk is full") as err:
+        save_checkpoint(tmp_path, state)
+    monkeypatch.setattr(builtins, "open", real_open)
+    assert str(path) in str(err.value) and "previous checkpoint is kept" in str(err.value)
+    assert path.read_bytes() == before
+    assert not (tmp_path / (CHECKPOINT_NAME + ".tmp")).exists()
+
+
+def test_non_finite_weights_name_the_checkpoint(tmp_path):
+    path, _ = _saved(tmp_path)
+    state = torch.load(path, weights_only=True)
+    state["policy"]["w"][3] = float("nan")
+    torch.save(state, path)
+    with pytest.raises(CheckpointError, match=r"policy\.w: 1 of 64 values NaN or inf") as err:
+        load_checkpoint(tmp_path)
+    assert str(path) in str(err.value)
+
+
+def test_a_text_file_is_named_not_a_key_error(tmp_path):
+    (tmp_path / "checkpoint.pt").write_text("epoch 3, loss 0.1\n" * 20)
+    with pytest.raises(CheckpointError, match="not a torch zip checkpoint") as err:
+        load_checkpoint(tmp_path)
+    assert str(tmp_path / "checkpoint.pt") in str(err.value)
