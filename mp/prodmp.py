@@ -75,11 +75,18 @@ class ProDMP(MovementPrimitive):
     :math:`c_2 = \\tau \\dot y_0 + \\tfrac{\\alpha}{2} y_0`, the basis needs no correction and
     :math:`\\xi_1 = y_1 + \\tfrac{\\alpha}{2} y_2`, :math:`\\xi_2 = y_2`. :math:`\\theta` are the learned
     parameters and :math:`\\kappa` the column scales: ``weights_scale`` for the forcing weights,
-    ``goal_scale`` for the goal, each times :math:`1 / \\max_{s \\in [0, 1]} |\\Phi_k(s)|` when
-    ``auto_scale_basis`` (unit-magnitude columns, so exploration noise acts evenly; ``mp_pytorch``
-    takes this max over a longer pre-computed horizon, so its factors differ). So the DMP
+    ``goal_scale`` for the goal, each times :math:`1 / \\max_{s \\in [0, L]} |\\Phi_k(s)|` when
+    ``auto_scale_basis`` (unit-magnitude columns, so exploration noise acts evenly), with
+    :math:`L` = ``pre_compute_length_factor`` (1: the MP's own interval). So the DMP
     forcing weights are :math:`w = \\kappa_{1:N} \\theta_{1:N}` and the goal is
     :math:`g = \\kappa_g \\theta_g` (plus :math:`y_0` if ``relative_goal``).
+
+    ``mp_pytorch`` 0.1.4 (the reference implementation of [1], what TCE [2] runs) tabulates every
+    function of :math:`s` on a grid of step ``dt`` and interpolates it linearly, and takes the
+    rescaling max over :math:`[0, 5\\tau]` in TCE's ``get_mp``. ``num_grid_steps = τ / dt``,
+    ``pre_compute_length_factor = 5`` and ``interpolate_closed_forms=True`` give its positions and
+    velocities to rounding, for ``num_basis >= 3`` (it leaves a single basis unnormalised and
+    widens the last of two).
 
     The RBF centers are equally spaced in scaled time over [0, 1] (``num_basis_outside`` more on
     each side, as in :class:`mp.promp.ProMP`) and mapped to the phase :math:`x = e^{-\\alpha_x s}`;
@@ -100,9 +107,23 @@ class ProDMP(MovementPrimitive):
         goal_scale: multiplier of the learned goal.
         auto_scale_basis: also scale each basis column to unit max magnitude over the interval.
         num_grid_steps: intervals of the internal integration grid over [0, 1] (linear
-            interpolation error is about ``α² / (32 num_grid_steps²)`` relative).
+            interpolation error is about ``α² / (32 num_grid_steps²)`` relative); ``mp_pytorch``'s
+            grid of step ``dt`` has ``τ / dt``.
         t0: start time in s.
         clamp_times: clamp times outside the interval instead of raising.
+        pre_compute_length_factor: :math:`L \\ge 1`, the horizon of the ``auto_scale_basis`` max in
+            units of :math:`\\tau`: :math:`\\kappa_k = \\text{scale}_k / \\max_{s \\in [0, L]} \\Phi_k(s)`,
+            the max over the grid extended to :math:`[0, L]` (``mp_pytorch``'s
+            ``ProDMPBasisGenerator.auto_compute_basis_scale_factors`` over its pre-computed
+            :math:`[0, L\\tau]`; TCE's ``mprl/util/util_mp.py::get_mp`` passes
+            ``pre_compute_length_factor=5``). ``L · num_grid_steps`` must be a whole number.
+            Valid times stay ``[t0, t0 + duration]``.
+        interpolate_closed_forms: evaluate the goal basis :math:`\\Phi_g` and the homogeneous solutions
+            :math:`y_1, y_2, y_1', y_2'` by linear interpolation in the grid too, and solve the initial
+            conditions at the condition time from those interpolated values by Cramer's rule
+            (``mp_pytorch``'s ``ProDMPBasisGenerator.general_solution_values`` and
+            ``ProDMP.compute_intermediate_terms_single``), instead of in closed form. Accelerations
+            then follow from the ODE of each interpolated part (``mp_pytorch`` has none).
 
     Examples:
         >>> mp = ProDMP(num_dof=2, num_basis=4, duration=2.0, alpha=10.0, relative_goal=True)
@@ -134,6 +155,8 @@ class ProDMP(MovementPrimitive):
         num_grid_steps: int = 10_000,
         t0: float = 0.0,
         clamp_times: bool = False,
+        pre_compute_length_factor: float = 1.0,
+        interpolate_closed_forms: bool = False,
     ):
         super().__init__(num_dof, duration, t0=t0, clamp_times=clamp_times)
         check_rbf_args(num_basis, width_factor, num_basis_outside)
@@ -147,6 +170,19 @@ class ProDMP(MovementPrimitive):
         if isinstance(num_grid_steps, bool) or not isinstance(num_grid_steps, int) or num_grid_steps < 10:
             raise ValueError(f"num_grid_steps must be an int >= 10, got {num_grid_steps!r}")
         self.num_grid_steps = num_grid_steps
+        length = pre_compute_length_factor
+        if isinstance(length, bool) or not (isinstance(length, (int, float)) and math.isfinite(length) and length >= 1):
+            raise ValueError(f"pre_compute_length_factor must be a finite number >= 1 (units of duration), got {length!r}")
+        self._num_scale_steps = round(length * num_grid_steps)  # grid intervals over [0, L]
+        if abs(self._num_scale_steps - length * num_grid_steps) > 1e-9 * self._num_scale_steps:
+            raise ValueError(
+                f"pre_compute_length_factor * num_grid_steps must be a whole number of grid steps, got "
+                f"{length!r} * {num_grid_steps} = {length * num_grid_steps!r}"
+            )
+        self.pre_compute_length_factor = float(length)
+        if not isinstance(interpolate_closed_forms, bool):
+            raise ValueError(f"interpolate_closed_forms must be True or False, got {interpolate_closed_forms!r}")
+        self.interpolate_closed_forms = interpolate_closed_forms
         if isinstance(goal_scale, bool) or not (isinstance(goal_scale, (int, float)) and math.isfinite(goal_scale)):
             raise ValueError(f"goal_scale must be a finite number, got {goal_scale!r}")
         self.goal_scale = float(goal_scale)
@@ -186,10 +222,12 @@ class ProDMP(MovementPrimitive):
         return x.unsqueeze(-1) * normalized_rbf(x, centers, bandwidth, derivatives=False)
 
     def _precompute(self) -> None:
-        """Tabulate Φ_w and Φ_w' over the grid of s in [0, 1] (float64, CPU) in one vectorised pass."""
-        a = self.alpha
-        s = torch.linspace(0.0, 1.0, self.num_grid_steps + 1, dtype=torch.float64)  # [M + 1]
-        r = self._forcing_basis(s, self._centers_x, self._bandwidth_x)  # x φ(x), [M + 1, N]
+        """Tabulate Φ_w and Φ_w' over the grid of s in [0, L] (float64, CPU) in one vectorised pass;
+        keep [0, 1] (valid times), and with ``interpolate_closed_forms`` Φ_g, Φ_g' and y1, y2, y1', y2' too."""
+        a, M = self.alpha, self.num_grid_steps
+        length = self.pre_compute_length_factor
+        s = torch.linspace(0.0, length, self._num_scale_steps + 1, dtype=torch.float64)  # [M_L + 1]
+        r = self._forcing_basis(s, self._centers_x, self._bandwidth_x)  # x φ(x), [M_L + 1, N]
         grow = torch.exp(0.5 * a * s).unsqueeze(-1)  # e^{α s / 2} = 1 / y1
         zero = torch.zeros(1, self.num_basis, dtype=torch.float64)
         # basis integrals of [1]: p_2 = ∫ e^{ασ/2} xφ dσ, p_1 = ∫ σ e^{ασ/2} xφ dσ (cumulative trapezoid)
@@ -197,16 +235,24 @@ class ProDMP(MovementPrimitive):
         p1 = torch.cat([zero, torch.cumulative_trapezoid(s.unsqueeze(-1) * grow * r, s, dim=0)])
         y1 = torch.exp(-0.5 * a * s).unsqueeze(-1)  # homogeneous solutions y1, y2 of [1]
         y2, dy1, dy2 = s.unsqueeze(-1) * y1, -0.5 * a * y1, (1.0 - 0.5 * a * s).unsqueeze(-1) * y1
-        pos = y2 * p2 - y1 * p1  # Φ_w(s), variation of parameters, [M + 1, N]
+        pos = y2 * p2 - y1 * p1  # Φ_w(s), variation of parameters, [M_L + 1, N]
         vel = dy2 * p2 - dy1 * p1  # Φ_w'(s): the p' terms cancel
         if not (torch.isfinite(pos).all() and torch.isfinite(vel).all()):
             raise ValueError(f"alpha={self.alpha} is too large for the basis integrals in float64; use alpha < 1000")
-        self._table = torch.stack([pos, vel])  # [2, M + 1, N]
+        pos_g = 1.0 - (1.0 + 0.5 * a * s) * y1[:, 0]  # Φ_g and Φ_g' in closed form, [M_L + 1]
+        vel_g = 0.25 * a * a * s * y1[:, 0]
+        if self.interpolate_closed_forms:  # the goal column joins the table; y1, y2, y1', y2' their own
+            self._table = torch.stack([torch.cat([pos, pos_g.unsqueeze(-1)], -1),
+                                       torch.cat([vel, vel_g.unsqueeze(-1)], -1)])[:, : M + 1]  # [2, M + 1, N + 1]
+            self._general = torch.cat([y1, y2, dy1, dy2], -1)[: M + 1]  # [M + 1, 4]
+        else:
+            self._table = torch.stack([pos, vel])[:, : M + 1]  # [2, M + 1, N]
+            self._general = torch.zeros(0, 4, dtype=torch.float64)
         scale_w = self.weights_scale.clone()
         scale_g = torch.tensor([self.goal_scale], dtype=torch.float64)
         if self.auto_scale_basis:
-            scale_w = scale_w / pos.abs().amax(0)  # max |Φ_i| over [0, 1]
-            scale_g = scale_g / (1.0 - (1.0 + 0.5 * a) * math.exp(-0.5 * a))  # Φ_g is increasing: max at s = 1
+            scale_w = scale_w / pos.abs().amax(0)  # max |Φ_i| over [0, L]
+            scale_g = scale_g / pos_g[-1]  # Φ_g is increasing: max at s = L
         self._col_scale = torch.cat([scale_w, scale_g])  # κ, [N + 1]
 
     def _tensors(self, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, ...]:
@@ -214,9 +260,17 @@ class ProDMP(MovementPrimitive):
         if key not in self._cache:
             self._cache[key] = tuple(
                 t.to(dtype=dtype, device=device)
-                for t in (self._table, self._col_scale, self._centers_x, self._bandwidth_x)
+                for t in (self._table, self._col_scale, self._centers_x, self._bandwidth_x, self._general)
             )
         return self._cache[key]
+
+    def _lerp(self, table: Tensor, s: Tensor) -> Tensor:
+        """Linear interpolation of ``table`` ``[..., M + 1, C]`` (rows on the uniform grid of [0, 1]) at
+        scaled times ``s`` ``[*B, T]`` → ``[..., *B, T, C]``."""
+        grid = s * self.num_grid_steps
+        i0 = grid.detach().floor().long().clamp(0, self.num_grid_steps - 1)
+        frac = (grid - i0.to(s.dtype)).unsqueeze(-1)
+        return torch.lerp(table[..., i0, :], table[..., i0 + 1, :], frac)
 
     # ------------------------------------------------------------------ contract
     @property
@@ -281,7 +335,7 @@ class ProDMP(MovementPrimitive):
         sc = torch.full((1,), self._condition_s, dtype=s.dtype, device=s.device)
         psi_c, dpsi_c, _ = self._global_basis(sc)  # [1, W]
         tau = self.duration
-        (e1, de1, dde1), (e2, de2, dde2) = self._homogeneous(s - self._condition_s)
+        (e1, de1, dde1), (e2, de2, dde2) = self._unit_solutions(s)
         at_c = torch.stack([psi_c[0], tau * dpsi_c[0]])  # [2, W]
         return tuple(b - torch.stack([f1, f2], dim=-1) @ at_c / tau**k
                      for k, (b, f1, f2) in enumerate(((psi, e1, e2), (dpsi, de1, de2), (ddpsi, dde1, dde2))))
@@ -297,23 +351,50 @@ class ProDMP(MovementPrimitive):
         y2 = (sigma * decay, (1.0 - 0.5 * a * sigma) * decay, (0.25 * a * a * sigma - a) * decay)
         return xi1, y2
 
+    def _unit_solutions(self, s: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+        """:math:`\\eta_1, \\eta_2` at scaled times ``s`` with their first two derivatives in s: the homogeneous
+        solutions with (position, velocity in s) = (1, 0), resp. (0, 1), at the condition time :math:`s_c`.
+
+        In closed form :math:`\\eta_1(s) = \\xi_1(s - s_c)`, :math:`\\eta_2(s) = y_2(s - s_c)`. With
+        ``interpolate_closed_forms``, from the interpolated :math:`y_1, y_2, y_1', y_2'` at ``s`` and
+        :math:`s_c` by Cramer's rule (``mp_pytorch``'s ``compute_intermediate_terms_single``), with
+        :math:`\\Delta = y_1(s_c) y_2'(s_c) - y_2(s_c) y_1'(s_c)`,
+
+        .. math::
+            \\eta_1 = \\frac{y_2'(s_c) y_1 - y_1'(s_c) y_2}{\\Delta}, \\qquad
+            \\eta_2 = \\frac{y_1(s_c) y_2 - y_2(s_c) y_1}{\\Delta},
+
+        the same with :math:`y_1', y_2'` for :math:`\\eta'`, and :math:`\\eta'' = -\\alpha \\eta' - \\tfrac{\\alpha^2}{4} \\eta`
+        (the homogeneous ODE).
+        """
+        if not self.interpolate_closed_forms:
+            return self._homogeneous(s - self._condition_s if self._condition_s else s)
+        a = self.alpha
+        general = self._tensors(s.dtype, s.device)[4]
+        y1, y2, dy1, dy2 = self._lerp(general, s).unbind(-1)  # [*B, T] each
+        sc = torch.full((1,), self._condition_s, dtype=s.dtype, device=s.device)
+        y1c, y2c, dy1c, dy2c = self._lerp(general, sc)[0]  # at the condition time
+        det = y1c * dy2c - y2c * dy1c
+        e1, de1 = (dy2c * y1 - dy1c * y2) / det, (dy2c * dy1 - dy1c * dy2) / det
+        e2, de2 = (y1c * y2 - y2c * y1) / det, (y1c * dy2 - y2c * dy1) / det
+        return ((e1, de1, -a * de1 - 0.25 * a * a * e1), (e2, de2, -a * de2 - 0.25 * a * a * e2))
+
     def _global_basis(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The basis at scaled times ``s`` with the initial conditions at ``t0``."""
         a, tau = self.alpha, self.duration
-        table, col_scale, centers, bandwidth = self._tensors(s.dtype, s.device)
-        # linear interpolation in the uniform grid
-        grid = s * self.num_grid_steps
-        i0 = grid.detach().floor().long().clamp(0, self.num_grid_steps - 1)
-        frac = (grid - i0.to(s.dtype)).unsqueeze(-1)
-        lo, hi = table[:, i0], table[:, i0 + 1]  # [2, *B, T, N]
-        pos_w, vel_w = torch.lerp(lo, hi, frac).unbind(0)
+        table, col_scale, centers, bandwidth, _ = self._tensors(s.dtype, s.device)
+        pos_w, vel_w = self._lerp(table, s).unbind(0)  # linear interpolation in the uniform grid, [*B, T, N(+1)]
         # Φ_w'' from the ODE: Φ'' = -α Φ' - αβ Φ + x φ(x) (the DMP ODE)
-        acc_w = -a * vel_w - 0.25 * a * a * pos_w + self._forcing_basis(s, centers, bandwidth)
-        # goal column in closed form: Φ_g = 1 - (1 + αs/2) e^{-αs/2}
-        decay = torch.exp(-0.5 * a * s)
-        pos_g = 1.0 - (1.0 + 0.5 * a * s) * decay
-        vel_g = 0.25 * a * a * s * decay
-        acc_g = 0.25 * a * a * (1.0 - 0.5 * a * s) * decay
+        forcing = self._forcing_basis(s, centers, bandwidth)
+        if self.interpolate_closed_forms:  # the goal column was interpolated too; Φ_g'' from its ODE (forcing αβ)
+            pos_w, pos_g, vel_w, vel_g = pos_w[..., :-1], pos_w[..., -1], vel_w[..., :-1], vel_w[..., -1]
+            acc_g = -a * vel_g - 0.25 * a * a * (pos_g - 1.0)
+        else:  # goal column in closed form: Φ_g = 1 - (1 + αs/2) e^{-αs/2}
+            decay = torch.exp(-0.5 * a * s)
+            pos_g = 1.0 - (1.0 + 0.5 * a * s) * decay
+            vel_g = 0.25 * a * a * s * decay
+            acc_g = 0.25 * a * a * (1.0 - 0.5 * a * s) * decay
+        acc_w = -a * vel_w - 0.25 * a * a * pos_w + forcing
         psi = torch.cat([pos_w, pos_g.unsqueeze(-1)], -1) * col_scale
         dpsi = torch.cat([vel_w, vel_g.unsqueeze(-1)], -1) * (col_scale / tau)
         ddpsi = torch.cat([acc_w, acc_g.unsqueeze(-1)], -1) * (col_scale / tau**2)
@@ -340,8 +421,14 @@ class ProDMP(MovementPrimitive):
         tau = self.duration
         # replanned at s_c: the same functions of σ = s - s_c (constant coefficients); with a relative goal
         # the position's coefficient stays 1, since ξ_1(s) = ξ_1(s_c) η_1(s) + ξ_1'(s_c) η_2(s)
-        (xi1, dxi1, ddxi1), (y2, dy2, ddy2) = self._homogeneous(s - self._condition_s if self._condition_s else s)
-        if self.relative_goal:  # ξ_1 + Φ_g = 1
+        (xi1, dxi1, ddxi1), (y2, dy2, ddy2) = self._unit_solutions(s)
+        if self.relative_goal and self.interpolate_closed_forms:
+            # the goal column of the conditioned basis (κ_g divided out) times y0, as mp_pytorch adds it:
+            # interpolated, its sum with ξ_1 is 1 only up to the interpolation error
+            kappa_g = self._tensors(s.dtype, s.device)[1][-1]
+            goal = [b[..., -1] / kappa_g for b in self.basis(times)]
+            xi1, dxi1, ddxi1 = xi1 + goal[0], dxi1 + tau * goal[1], ddxi1 + tau**2 * goal[2]
+        elif self.relative_goal:  # ξ_1 + Φ_g = 1
             xi1, dxi1, ddxi1 = torch.ones_like(s), torch.zeros_like(s), torch.zeros_like(s)
         # [ξ_1, τ y2] per order and time, times [y0; ẏ0]: one GEMM for all three orders
         # (12 elementwise ops over [*B, T, D] cost ~5x more at TCE's sizes)
