@@ -135,6 +135,9 @@ class ProDMP(MovementPrimitive):
     References:
         [1] G. Li, Z. Jin, M. Volpp, F. Otto, R. Lioutikov, G. Neumann. "ProDMPs: A Unified
             Perspective on Dynamic and Probabilistic Movement Primitives." IEEE RA-L 8(4), 2023.
+        [2] G. Li, H. Zhou, D. Roth, S. Thilges, F. Otto, R. Lioutikov, G. Neumann. "Open the Black
+            Box: Step-based Policy Updates for Temporally-Correlated Episodic Reinforcement
+            Learning." ICLR 2024 (code: TCE_RL, ``mprl/util/util_mp.py``).
     """
 
     required_values = ("init_pos", "init_vel")
@@ -408,6 +411,8 @@ class ProDMP(MovementPrimitive):
             \\;[+\\, y_0 \\Phi_g \\text{ if relative\\_goal}],
 
         (:math:`c_1 y_1 + c_2 y_2` of [1] solved at :math:`t_0`). With a relative goal this is :math:`y_0 + \\tau \\dot y_0 y_2`.
+        Replanned, :math:`\\eta_1, \\eta_2` (:meth:`_unit_solutions`) replace :math:`y_1 + \\tfrac{\\alpha}{2} y_2, y_2`;
+        with ``interpolate_closed_forms`` the relative goal's term is the conditioned goal column itself.
 
         Args:
             times: ``[T]`` or ``[*B, T]`` in s.
@@ -455,5 +460,6 @@ class ProDMP(MovementPrimitive):
         return (
             f"{super().extra_repr()}, alpha={self.alpha}, alpha_phase={self.alpha_phase}, "
             f"width_factor={self.width_factor}, relative_goal={self.relative_goal}, "
-            f"auto_scale_basis={self.auto_scale_basis}"
+            f"auto_scale_basis={self.auto_scale_basis}, pre_compute_length_factor={self.pre_compute_length_factor}, "
+            f"interpolate_closed_forms={self.interpolate_closed_forms}"
         )

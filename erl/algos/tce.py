@@ -29,6 +29,7 @@ References:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -43,7 +44,10 @@ from erl.collect.replanning_env import DecisionMPs, decision_mps_for, decision_r
 from erl.algos.loss import EpisodeKeys, EpisodicLoss
 from mp.base import shared_factor, unexpand
 
-__all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob"]
+__all__ = ["TCELoss", "segment_times", "segment_advantages", "alive_mask", "segment_log_prob", "NOISE_RULES"]
+
+#: ``TCELoss(noise_rule=...)``: the segment covariance regularisers
+NOISE_RULES = ("fixed", "relative")
 
 
 def segment_times(
@@ -120,7 +124,16 @@ class TCELoss(EpisodicLoss):
         gamma: discount of the critic's GAE targets (1 in [1]).
         lmbda: GAE λ (0.95 in [1]).
         normalize_advantages: normalise segment advantages over the batch.
-        noise_std: observation noise of the trajectory distribution (keeps marginals PD).
+        noise_std: observation noise σ of the trajectory distribution (keeps marginals PD), added as
+            σ²I to every segment's covariance (``noise_rule="fixed"``).
+        noise_rule: the segment covariance regulariser. ``"fixed"``: σ²I with σ = ``noise_std``.
+            ``"relative"``: :math:`r I` with :math:`r = \\text{relative\\_noise} \\cdot \\max \\operatorname{diag}
+            \\Sigma`, the largest variance of any segment point and DoF over the rows the loss is evaluated on
+            (the whole batch with one minibatch), taken as a constant (no gradient): TCE's reference, whose
+            ``TemporalCorrelatedPolicy.log_prob`` (TCE_RL ``mprl/rl/policy/temporal_correlated_policy.py``)
+            calls MP_PyTorch 0.1.4's ``ProDMP.get_traj_pos_cov`` (``reg=1e-4``:
+            ``torch.max(diag(pos_cov)).item() * reg``, max over the batch, segments, points and DoFs).
+        relative_noise: the factor of ``noise_rule="relative"`` (1e-4 in the reference).
         entropy_coeff: coefficient of an entropy bonus.
         double: evaluate segment likelihoods in float64.
         append_phase: append the phase ``t / T`` to the step observations of the critic
@@ -176,6 +189,8 @@ class TCELoss(EpisodicLoss):
         lmbda: float = 0.95,
         normalize_advantages: bool = True,
         noise_std: float = 1e-4,
+        noise_rule: str = "fixed",
+        relative_noise: float = 1e-4,
         entropy_coeff: float = 0.0,
         double: bool = True,
         append_phase: bool = True,
@@ -205,6 +220,12 @@ class TCELoss(EpisodicLoss):
         self.gamma, self.lmbda = gamma, lmbda
         self.normalize_advantages = normalize_advantages
         self.noise_std, self.entropy_coeff = noise_std, entropy_coeff
+        if noise_rule not in NOISE_RULES:
+            raise ValueError(f"noise_rule must be one of {', '.join(NOISE_RULES)}, got {noise_rule!r}")
+        if isinstance(relative_noise, bool) or not (isinstance(relative_noise, (int, float))
+                                                    and math.isfinite(relative_noise) and relative_noise > 0):
+            raise ValueError(f"relative_noise must be a finite number > 0, got {relative_noise!r}")
+        self.noise_rule, self.relative_noise = noise_rule, float(relative_noise)
         self.dtype = torch.float64 if double else torch.float32
         if kinodynamic == "hard":  # the likelihoods read the latent plan (written by prepare), not pos_des
             self._forward_in_keys = tuple("plan_pos" if key == "pos_des" else key for key in self._forward_in_keys)
@@ -215,13 +236,27 @@ class TCELoss(EpisodicLoss):
         return int(append_phase)
 
     # ------------------------------------------------------------------ helpers
-    def distribution(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase):
-        """Trajectory distribution of ``N(mean, tril)`` with the episodes' start-state boundary values."""
+    def distribution(self, mean: Tensor, tril: Tensor, tensordict: TensorDictBase, noise_std: float | None = None):
+        """Trajectory distribution of ``N(mean, tril)`` with the episodes' start-state boundary values
+        (observation noise ``noise_std``, default the ``noise_std`` option)."""
         k = self.tensor_keys
         bv = boundary_values(self.mp, tensordict.get(k.init_pos).to(self.dtype), tensordict.get(k.init_vel).to(self.dtype))
         # unexpand before the cast: a shared factor is cast, checked and factored once
         return self.mp.distribution(mean.to(self.dtype), unexpand(tril, 2).to(self.dtype), self.times.to(self.dtype),
-                                    noise_std=self.noise_std, **bv)
+                                    noise_std=self.noise_std if noise_std is None else noise_std, **bv)
+
+    @torch.no_grad()
+    def _relative_noise_std(self, parts) -> float:
+        """σ of ``noise_rule="relative"``: :math:`\\sqrt{\\text{relative\\_noise} \\cdot v}`, ``v`` the largest
+        variance at the segment points over ``parts``, pairs of a noise-free trajectory distribution
+        and its control-time indices ``[K, 2]`` of the segments' points."""
+        largest = 0.0
+        for dist, index in parts:
+            points = torch.unique(index)  # each point once: consecutive segments share their boundaries
+            dist_at = dist.mp.distribution(dist.weight_mean, dist.weight_scale_tril, dist.times[..., points],
+                                           noise_std=0.0, validate_args=False, **dict(dist.values.items()))
+            largest = max(largest, dist_at.std.square().max().item())
+        return math.sqrt(self.relative_noise * largest)
 
     def _plan_positions(self, tensordict: TensorDictBase) -> Tensor:
         """The positions the segment likelihoods are evaluated at: the executed desired positions, or
@@ -251,8 +286,13 @@ class TCELoss(EpisodicLoss):
         ``N(mean, tril)``: one trajectory distribution for the batch, or (replanning) one per decision index."""
         k = self.tensor_keys
         index = self._index(tensordict)
+        relative = self.noise_rule == "relative"
         if self.replan_every is None:
-            return segment_log_prob(self.distribution(mean, tril, tensordict), self._plan_positions(tensordict), index)
+            noise_std = None
+            if relative:  # the regulariser of [1]'s reference: relative to the batch's largest variance
+                noise_std = self._relative_noise_std([(self.distribution(mean, tril, tensordict, 0.0), index)])
+            return segment_log_prob(self.distribution(mean, tril, tensordict, noise_std), self._plan_positions(tensordict),
+                                    index)
         decision = tensordict.get(k.decision)
         out = torch.empty(decision.shape[0], index.shape[0], dtype=self.dtype, device=mean.device)
         R, pos_des = self.replan_every, self._plan_positions(tensordict)
@@ -260,12 +300,19 @@ class TCELoss(EpisodicLoss):
         # a shared factor stays one matrix for every decision's rows (indexing the expanded view would
         # copy it into each row, and each row's marginals would then be factored on their own)
         shared = shared_factor(tril)
-        for d, rows in decision_rows(decision):
+
+        def decision_dist(d: int, rows: Tensor, noise_std: float):
             mp = self._replanned[d]
             bv = boundary_values(mp, init_pos[rows].to(self.dtype), init_vel[rows].to(self.dtype))
-            dist = mp.distribution(mean[rows].to(self.dtype), (tril[rows] if shared is None else shared).to(self.dtype),
-                                   self.times[d * R:(d + 1) * R].to(self.dtype), noise_std=self.noise_std, **bv)
-            out[rows] = segment_log_prob(dist, pos_des[rows], index)
+            return mp.distribution(mean[rows].to(self.dtype), (tril[rows] if shared is None else shared).to(self.dtype),
+                                   self.times[d * R:(d + 1) * R].to(self.dtype), noise_std=noise_std, **bv)
+
+        groups = list(decision_rows(decision))
+        noise_std = self.noise_std
+        if relative:  # one regulariser for the whole batch, every decision's segments
+            noise_std = self._relative_noise_std([(decision_dist(d, rows, 0.0), index) for d, rows in groups])
+        for d, rows in groups:
+            out[rows] = segment_log_prob(decision_dist(d, rows, noise_std), pos_des[rows], index)
         return out
 
     def _index(self, tensordict: TensorDictBase) -> Tensor:

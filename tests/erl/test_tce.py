@@ -213,3 +213,113 @@ def test_critic_batch_drops_ended_steps():
     loss = loss_fn.loss_critic(rows)["loss_critic"]
     ref = ((critic.module(rows["observation"])[:, 0] - rows["value_target"]) ** 2).mean()
     assert torch.allclose(loss, ref)
+
+
+# ---------------------------------------------------------------------- the relative segment regulariser
+def _segment_gaussians(mp, mean, tril, times, init_pos, init_vel, idx):
+    """Noise-free Gaussians ``(mu [K, 2D], cov [K, 2D, 2D])`` of one row's segments, the points of
+    segment ``j`` being ``idx[j], idx[j + 1]``, from a design matrix built out of ``mp.trajectory``
+    of unit weights (DoF-major: per DoF both points)."""
+    kw = boundary_values(mp, init_pos.double().unsqueeze(0), init_vel.double().unsqueeze(0))
+    P = mp.num_params
+    flat = lambda p: mp.trajectory(p, times.double(), **kw).pos[0].T  # [D, T]
+    zero = flat(torch.zeros(1, P, dtype=torch.float64))
+    cols = torch.stack([flat(torch.eye(P, dtype=torch.float64)[j:j + 1]) - zero for j in range(P)], -1)  # [D, T, P]
+    sigma = tril.double() @ tril.double().T
+    mus, covs = [], []
+    for j in range(len(idx) - 1):
+        pts = idx[j:j + 2]
+        A = cols[:, pts].reshape(-1, P)
+        mus.append(zero[:, pts].reshape(-1) + A @ mean.double())
+        covs.append(A @ sigma @ A.T)
+    return torch.stack(mus), torch.stack(covs)
+
+
+def _relative_log_probs(gaussians, positions, idx, factor=1e-4):
+    """Segment log-likelihoods with r I added, r = factor × the largest variance over every row's
+    segments (TCE's reference regulariser), by torch's MultivariateNormal on the full covariances."""
+    r = factor * max(cov.diagonal(dim1=-2, dim2=-1).max().item() for _, cov in gaussians)
+    out = []
+    for (mu, cov), pos in zip(gaussians, positions):
+        x = torch.stack([pos[idx[j:j + 2]].T.reshape(-1) for j in range(len(idx) - 1)]).double()
+        eye = torch.eye(cov.shape[-1], dtype=torch.float64)
+        out.append(MultivariateNormal(mu, covariance_matrix=cov + r * eye).log_prob(x))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("mp_kind", ["bmp", "prodmp"])
+def test_relative_noise_rule_matches_brute_force(mp_kind):
+    mp = _mp(mp_kind)
+    policy, critic, batch, times = _batch(mp)
+    loss_fn = TCELoss(policy, critic, TrustRegion("none"), mp, times, num_points=5, interval=4, noise_rule="relative")
+    batch = loss_fn.prepare(batch, torch.Generator().manual_seed(3))
+    idx = batch["segment_times"][0] - 1
+
+    def brute(mean, tril):
+        g = [_segment_gaussians(mp, mean[i], tril[i], times, batch["init_pos"][i], batch["init_vel"][i], idx)
+             for i in range(N)]
+        return _relative_log_probs(g, batch["pos_des"], idx)
+
+    old_lp = brute(batch["weight_mean"].detach(), batch["weight_scale_tril"].detach())
+    torch.testing.assert_close(batch["old_log_prob"], old_lp, rtol=1e-6, atol=1e-6)
+    # the same rule, on the current policy's covariances, in the ratio of the loss (no trust region)
+    mean, tril = policy.module(batch["context"])
+    ratio = torch.exp(brute(mean.detach(), tril.detach()) - old_lp).float()
+    ref = -(ratio * batch["advantage"]).mean()
+    torch.testing.assert_close(loss_total(loss_fn(batch)), ref, rtol=1e-5, atol=1e-6)
+    # and it is not the default fixed σ = 1e-4 (variance 1e-8)
+    fixed = TCELoss(policy, critic, TrustRegion("none"), mp, times, num_points=5, interval=4)
+    fixed_lp = fixed.segment_log_prob(batch["weight_mean"], batch["weight_scale_tril"], batch)
+    assert (fixed_lp - old_lp).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("mp_kind", ["bmp", "prodmp"])
+def test_relative_noise_rule_over_replanned_decisions(mp_kind):
+    """Rows of decisions (R = 15, K = 2): one regulariser for the whole batch, from every decision's
+    replanned MP, against the brute-force Gaussians of each row's own MP."""
+    mp = _mp(mp_kind)
+    policy, critic, batch, times = _batch(mp)
+    R, K = 15, 2
+    g = torch.Generator().manual_seed(5)
+    P = mp.num_params
+    # decisions in episode order: rows 2n, 2n + 1 are decisions 0, 1 of episode n (two of the batch's contexts)
+    rows = TensorDict({
+        "context": batch["context"].repeat_interleave(K, 0)[: N],
+        "weight_mean": batch["weight_mean"].repeat_interleave(K, 0)[: N],
+        "weight_scale_tril": batch["weight_scale_tril"].repeat_interleave(K, 0)[: N],
+        "init_pos": 0.3 * torch.randn(N, D, generator=g), "init_vel": 0.1 * torch.randn(N, D, generator=g),
+        "decision": torch.arange(N) % K, "reward": torch.randn(N, R, generator=g),
+        "done": torch.zeros(N, R, dtype=torch.bool), "observation": torch.randn(N, R + 1, O, generator=g),
+    }, batch_size=[N])
+    rows["done"][1::K, -1] = True
+    mps = [mp, mp.replanned(float(times[R - 1]))]
+    weights = rows["weight_mean"] + 0.1 * torch.randn(N, P, generator=g)
+    rows["weights"] = weights
+    rows["pos_des"] = torch.stack([
+        mps[int(rows["decision"][i])].trajectory(weights[i:i + 1], times[int(rows["decision"][i]) * R:][:R],
+                                                 **boundary_values(mps[0], rows["init_pos"][i:i + 1],
+                                                                   rows["init_vel"][i:i + 1])).pos[0]
+        for i in range(N)])
+    loss_fn = TCELoss(policy, critic, TrustRegion("none"), mp, times, num_points=5, interval=4, replan_every=R,
+                      noise_rule="relative")
+    rows = loss_fn.prepare(rows, torch.Generator().manual_seed(3))
+    idx = rows["segment_times"][0] - 1
+    gaussians = []
+    for i in range(N):
+        k = int(rows["decision"][i])
+        gaussians.append(_segment_gaussians(mps[k], rows["weight_mean"][i], rows["weight_scale_tril"][i],
+                                            times[k * R:(k + 1) * R], rows["init_pos"][i], rows["init_vel"][i], idx))
+    ref = _relative_log_probs(gaussians, rows["pos_des"], idx)
+    torch.testing.assert_close(rows["old_log_prob"], ref, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(noise_rule="max"), "noise_rule must be one of fixed, relative, got 'max'"),
+    (dict(relative_noise=0.0), "relative_noise must be a finite number > 0, got 0.0"),
+    (dict(relative_noise=float("nan")), "relative_noise must be a finite number > 0, got nan"),
+])
+def test_bad_noise_options_are_named(kwargs, match):
+    mp = _mp("bmp")
+    policy, critic, _, times = _batch(mp)
+    with pytest.raises(ValueError, match=match):
+        TCELoss(policy, critic, TrustRegion("none"), mp, times, num_points=5, interval=4, **kwargs)
