@@ -40,8 +40,8 @@ hydra:
       == Configuration groups ==
       Compose your configuration from these groups (group=option):
 
-      mp: bmp, prodmp, promp
-      algo: bbrl, tce
+      mp: bmp, prodmp, prodmp_reference, promp
+      algo: bbrl, bbrl_reference, tce, tce_reference
       task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
       logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small

@@ -168,6 +168,27 @@ def test_values_out_of_range_are_named(override, key, allowed):
         erl.run.config.validate(cfg)
 
 
+@pytest.mark.parametrize("algo,changed", [("bbrl", {"trust_region_coeff": 10.0}),
+                                          ("tce", {"loss": {"noise_rule": "relative"}})])
+def test_reference_algos_change_only_their_reference_values(algo, changed):
+    """conf/algo/<algo>_reference.yaml is <algo>.yaml with only the reference's differing values, also
+    where a sparse task specialises the algo."""
+    from omegaconf import OmegaConf
+
+    for task in ("box_pushing_dense", "box_pushing_temporal_sparse"):
+        base = OmegaConf.to_container(_compose(f"algo={algo}", f"task={task}", "budget=full").algo, enum_to_str=True)
+        ref = OmegaConf.to_container(_compose(f"algo={algo}_reference", f"task={task}", "budget=full").algo,
+                                     enum_to_str=True)
+        for key, value in changed.items():
+            if isinstance(value, dict):
+                assert base[key] != {**base[key], **value}
+                base[key].update(value)
+            else:
+                assert base[key] != value
+                base[key] = value
+        assert ref == base, task
+
+
 def test_every_default_config_is_in_range():
     for algo in ("bbrl", "tce"):
         for task in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse"):
@@ -186,7 +207,7 @@ def _signature_defaults(target: str, group: str) -> dict:
             for name, p in params.items() if name != "self" and name not in erl.run.config.TRAINER_GIVEN[group]}
 
 
-_CONSTRUCTED = [("mp", "mp", g) for g in ("bmp", "prodmp", "promp")] + \
+_CONSTRUCTED = [("mp", "mp", g) for g in ("bmp", "prodmp", "prodmp_reference", "promp")] + \
     [("task", "task", g) for g in ("via_point", "box_pushing_dense", "box_pushing_temporal_sparse",
                                    "box_pushing_temporal_spatial_sparse")]
 

@@ -1,0 +1,6 @@
+# BBRL with the reference's values where they differ from conf/algo/bbrl.yaml: TCE_RL's
+# mprl/config/box_push_random_init/bbrl/entire/shared.yaml (its other values are bbrl.yaml's already)
+defaults:
+  - bbrl
+  - _self_
+trust_region_coeff: 10.0  # shared.yaml params.projection.args.trust_region_coeff
