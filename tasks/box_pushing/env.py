@@ -79,11 +79,33 @@ class BoxPushingEnv(EnvBase):
     [0.3, 0.6] m, y in [-0.45, 0.45] m, yaw in [0, 2 pi).  The goal is uniform in the same region,
     resampled until it is at least 0.3 m from the start box.  The arm is put by inverse kinematics
     (:func:`tasks.box_pushing.ik.solve_ik`) with the rod pointing straight down and its tip 3 cm above
-    the box's base plate, then the scene settles for ``settle_steps`` control steps under the PD
-    controller holding that posture.
+    the box's base plate (the start posture, a function of the box's start position alone), then the
+    scene settles for ``settle_steps`` control steps under the PD controller holding that posture: the
+    box comes to rest on the table, and the arm stays exactly at the posture (at rest with
+    :math:`q_{des} = q` the law's torque is the bias force itself).
 
     Context (``td["context"]``): goal (x, y, sin yaw, cos yaw) (4 values); with ``random_start`` also the
-    start box (x, y, sin yaw, cos yaw) and the settled joint positions (7), 15 values in all.
+    start box (x, y, sin yaw, cos yaw) and the start posture's joint positions (7, rad), 15 values in all.
+
+    The random start is that of [4]'s ``fancy/BoxPushingRandomInit{Dense,TemporalSparse,
+    TemporalSpatialSparse}-v0`` (``fancy_gym/envs/__init__.py``: the box-pushing envs with
+    ``random_init=True``), the task of TCE's box-pushing experiments [2]
+    (``mprl/config/box_push_random_init/{tcp,bbrl}/entire/*.yaml`` of ALRhub's TCE_RL).
+    ``BoxPushingEnvBase.reset_model`` and ``sample_context`` in
+    ``fancy_gym/envs/mujoco/box_pushing/box_pushing_env.py`` draw the box pose first, then the goal,
+    both uniform in ``BOX_POS_BOUND`` (the ranges above) with the same 0.3 m resampling, and put the arm
+    by IK (``calculateOfflineIK``) with its TCP 0.15 m above the box origin, pointing down, and no
+    settling; its context (``context_mask`` in ``mp_wrapper.py``) is the start joint positions (7),
+    the box position (3) and quaternion (4) and the goal position (3) and quaternion (4).  Deliberate
+    differences: the context writes each planar pose as (x, y, sin yaw, cos yaw), the same information
+    in 8 values instead of 14 (the heights are constant, and a yaw's quaternion changes sign across
+    yaw = 0 for the same pose where sin/cos are continuous); the IK fixes only the rod axis (the rod
+    is round) and leaves the hand's yaw to the null space, where [4] also fixes the hand's yaw; the
+    settling above; and a start pose whose IK fails would be redrawn (it converges over the whole
+    region: tests/tasks/test_box_pushing.py), where [4] starts from its IK's last iterate.  [4]'s
+    ``rot_to_quat(theta, z)`` is (sin theta/2, 0, 0, cos theta/2) in MuJoCo's (w, x, y, z), a yaw of
+    pi - theta: uniform as ours.
+
     Observation (31): joint pos (7, rad), joint vel (7, rad/s), box pos (3, m), box quat (4, w x y z),
     goal pos (3), goal quat (4), rod tip pos (3).
 
@@ -100,7 +122,9 @@ class BoxPushingEnv(EnvBase):
     Differences to [4]: the rod tip is 0.30 m below the flange (fancy_gym: 0.195 m) and the arm's base
     stands at x = 0.05 m (fancy_gym: 0.16 m), because with fancy_gym's base the rod-down start is out
     of reach for boxes within ~0.22 m of the base (e.g. at (0.3, 0)); the rod tilt is the angle of the
-    rod axis to the vertical (see :mod:`tasks.box_pushing.rewards`); torque limits are Franka's 87/12 N m
+    rod axis to the vertical (see :mod:`tasks.box_pushing.rewards`); the rod's end starts 3 cm above the
+    box's base plate (fancy_gym: 2 cm, its TCP 0.15 m above the box origin and the rod 0.12 m past
+    it); torque limits are Franka's 87/12 N m
     (fancy_gym clips at 90/12 N m); the instability penalty is -1000 (fancy_gym: -50).
 
     Args:
@@ -117,8 +141,9 @@ class BoxPushingEnv(EnvBase):
         settle_steps (int): control steps of settling after the IK reset.
         device: torch device of the outputs.
         shard (tuple of int, optional): ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of
-            a batch of ``total`` (see :mod:`tasks.sharding`); full resets draw the whole batch's goals.
-            Needs ``random_start=False`` (the random-start context holds every episode's settled posture).
+            a batch of ``total`` (see :mod:`tasks.sharding`); full resets draw the whole batch's start
+            and goal poses and solve the whole batch's start postures (``batch_contexts`` holds them
+            with ``random_start``), and settle only this shard's episodes.
         change (str): ``"none"``, or ``"friction"`` / ``"mass"``: the box's sliding friction or mass changes
             at a random control step of each episode (:mod:`tasks.box_pushing.change`); episodes then also
             return ``change_time`` (s) and ``change_factor``.
@@ -202,9 +227,6 @@ class BoxPushingEnv(EnvBase):
         self._idx = SceneIndex.of(self.model)
         self.num_envs = n = batch_size[0]
         self.episode_offset, self.episodes_total = check_shard(shard, n)
-        if self.random_start and self.episodes_total != n:
-            raise ValueError(f"shard={shard!r} needs random_start=False: a random-start context holds the settled "
-                             "start posture of every episode, which only the shard that holds it simulates")
         self._datas = [mujoco.MjData(self.model) for _ in range(n)]
         #: each env's model: the one shared model here; a variant that changes an env's physics during its
         #: episode (tasks.box_pushing.change) holds copies
@@ -226,6 +248,7 @@ class BoxPushingEnv(EnvBase):
         self._goal_pos = np.zeros((n, 3))
         self._goal_quat = np.zeros((n, 4))
         self._start = np.zeros((n, 3))  # box start x, y, yaw
+        self._start_posture_q = np.zeros((n, NUM_DOF))  # IK start posture (the random-start context's joints)
         self._init_pos = np.zeros((n, NUM_DOF))
         self._init_vel = np.zeros((n, NUM_DOF))
         self._t = np.zeros(n, dtype=np.int64)
@@ -347,15 +370,21 @@ class BoxPushingEnv(EnvBase):
             far = np.linalg.norm(goals[:, :2] - starts[:, :2], axis=1) >= MIN_GOAL_DISTANCE
         goal_pos = np.column_stack([goals[:, :2], np.full(m, BOX_REST_Z)])
         goal_quat = _yaw_quat(goals[:, 2])
-        if sharded:  # random_start is False here (checked at construction)
-            self.batch_contexts = self._tensor(self._context_of(goal_pos, goal_quat, starts, None))
+        if sharded:
+            # A start posture is the IK of its episode's start pose (no simulation): the shard solves
+            # every episode's for batch_contexts and settles only its own.
+            self.batch_contexts = self._tensor(self._context_of(goal_pos, goal_quat, starts,
+                                                                q_ik if self.random_start else None))
             rows = slice(self.episode_offset, self.episode_offset + k)
             starts, goal_pos, goal_quat = starts[rows], goal_pos[rows], goal_quat[rows]
+            if self.random_start:
+                q_ik = q_ik[rows]
         self._start[envs] = starts
         self._goal_pos[envs] = goal_pos
         self._goal_quat[envs] = goal_quat
 
         if self.random_start:
+            self._start_posture_q[envs] = q_ik
             self._parallel(envs, self._settle_chunk, q_ik_all=dict(zip(envs.tolist(), q_ik)))
         else:
             if self._fixed_state is None:  # settle once; the goal (a mocap marker) has no physics
@@ -437,14 +466,14 @@ class BoxPushingEnv(EnvBase):
         )
 
     def _context(self) -> np.ndarray:
-        return self._context_of(self._goal_pos, self._goal_quat, self._start, self._init_pos)
+        return self._context_of(self._goal_pos, self._goal_quat, self._start, self._start_posture_q)
 
-    def _context_of(self, goal_pos, goal_quat, start, init_pos) -> np.ndarray:
+    def _context_of(self, goal_pos, goal_quat, start, posture) -> np.ndarray:
         gyaw = 2.0 * np.arctan2(goal_quat[:, 3], goal_quat[:, 0])
         ctx = [goal_pos[:, :2], np.sin(gyaw)[:, None], np.cos(gyaw)[:, None]]
         if self.random_start:
             syaw = start[:, 2]
-            ctx += [start[:, :2], np.sin(syaw)[:, None], np.cos(syaw)[:, None], init_pos]
+            ctx += [start[:, :2], np.sin(syaw)[:, None], np.cos(syaw)[:, None], posture]
         return np.concatenate(ctx, axis=1)
 
     def _tensor(self, x: np.ndarray, dtype=torch.float32) -> torch.Tensor:
