@@ -42,7 +42,7 @@ hydra:
 
       mp: bmp, prodmp, promp
       algo: bbrl, tce
-      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
+      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_random_init_dense, box_pushing_random_init_temporal_sparse, box_pushing_random_init_temporal_spatial_sparse, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
       logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small
       collector: local, multiprocess, ray

@@ -1,0 +1,5 @@
+# @package _global_
+# BBRL on random-start temporal_sparse box pushing: the fixed-start task's specialisation (TCE_RL's
+# mprl/config/box_push_random_init/*/entire/horeka.yaml pairs the sparse task with the same values)
+defaults:
+  - bbrl_box_pushing_temporal_sparse

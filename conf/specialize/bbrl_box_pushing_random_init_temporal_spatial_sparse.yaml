@@ -1,0 +1,5 @@
+# @package _global_
+# BBRL on random-start temporal_spatial_sparse box pushing: the fixed-start task's specialisation
+# (TCE_RL's mprl/config/box_push_random_init/ has no temporal-spatial-sparse run to take values from)
+defaults:
+  - bbrl_box_pushing_temporal_spatial_sparse
