@@ -62,8 +62,11 @@ def test_shard_errors_name_the_value():
     with pytest.raises(ValueError, match="resets all its 2 episodes"):
         shard.reset(td)
     from tasks.box_pushing import BoxPushingEnv
-    with pytest.raises(ValueError, match="random_start=False"):
-        BoxPushingEnv(batch_size=[2], random_start=True, shard=(0, 4))
+    box = BoxPushingEnv(batch_size=[2], random_start=True, shard=(0, 4), num_threads=1)
+    td = box.reset()
+    td["_reset"] = torch.tensor([[True], [False]])
+    with pytest.raises(ValueError, match="resets all its 2 episodes"):
+        box.reset(td)
     with pytest.raises(ValueError, match=r"workers must be in \[1, 4\].*got 5"):
         shard_sizes(4, 5)
     assert shard_sizes(7, 3) == [3, 2, 2]
