@@ -101,7 +101,7 @@ class BoxPushingEnv(EnvBase):
     in 8 values instead of 14 (the heights are constant, and a yaw's quaternion changes sign across
     yaw = 0 for the same pose where sin/cos are continuous); the IK fixes only the rod axis (the rod
     is round) and leaves the hand's yaw to the null space, where [4] also fixes the hand's yaw; the
-    settling above; and a start pose whose IK fails would be redrawn (it converges over the whole
+    settling above (the box starts in its contact equilibrium with the table); and a start pose whose IK fails would be redrawn (it converges over the whole
     region: tests/tasks/test_box_pushing.py), where [4] starts from its IK's last iterate.  [4]'s
     ``rot_to_quat(theta, z)`` is (sin theta/2, 0, 0, cos theta/2) in MuJoCo's (w, x, y, z), a yaw of
     pi - theta: uniform as ours.
@@ -124,8 +124,8 @@ class BoxPushingEnv(EnvBase):
     of reach for boxes within ~0.22 m of the base (e.g. at (0.3, 0)); the rod tilt is the angle of the
     rod axis to the vertical (see :mod:`tasks.box_pushing.rewards`); the rod's end starts 3 cm above the
     box's base plate (fancy_gym: 2 cm, its TCP 0.15 m above the box origin and the rod 0.12 m past
-    it); torque limits are Franka's 87/12 N m
-    (fancy_gym clips at 90/12 N m); the instability penalty is -1000 (fancy_gym: -50).
+    it); torque limits are Franka's 87/12 N m (fancy_gym clips at 90/12 N m); the instability penalty
+    is -1000 (fancy_gym: -50).
 
     Args:
         batch_size (sequence of int): ``[N]``, number of parallel episodes.
