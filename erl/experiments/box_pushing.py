@@ -199,31 +199,28 @@ def plot_curves(panels: list[tuple[str, dict]], path: Path, task: str) -> Path:
     return save_figure(fig, path)
 
 
-def _schema(name: str):
-    try:
-        import erl.run.config as ec
-
-        return {"bmp": ec.BMPConfig, "prodmp": ec.ProDMPConfig, "promp": ec.ProMPConfig}[name]
-    except (ImportError, AttributeError, KeyError):
-        return None
-
-
 def make_train_mp(name: str, num_dof: int, duration: float):
-    """The MP exactly as ``erl.train`` builds it from ``conf/mp/<name>.yaml`` (without a Hydra app)."""
+    """The MP exactly as ``erl.train`` builds it from ``conf/mp/<name>.yaml``: its group option composed
+    as the trainer composes it (also an option that extends another, e.g. ``prodmp_reference``)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
     from hydra.utils import instantiate
-    from omegaconf import OmegaConf
+
+    import erl.run.config  # noqa: F401  (registers the schemas the options extend)
 
     path = TRAIN_CONF / "mp" / f"{name}.yaml"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist; MP configs: {sorted(p.stem for p in path.parent.glob('*.yaml'))}")
-    raw = OmegaConf.load(path)
-    raw = OmegaConf.create({k: v for k, v in OmegaConf.to_container(raw).items() if k != "defaults"})
-    schema = _schema(name)
-    cfg = OmegaConf.merge(OmegaConf.structured(schema), raw) if schema is not None else raw
-    if "_target_" not in cfg:
-        raise ValueError(f"{path} has no _target_ and erl.run.config has no schema for {name!r}")
-    kwargs = {"num_dof": num_dof, "duration": cfg.get("duration") or duration}
-    return instantiate(cfg, **kwargs)
+    backup = get_gh_backup()  # inside a running Hydra app (the experiment's): set its state aside
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(version_base="1.3", config_dir=str(TRAIN_CONF)):
+            cfg = compose("config", overrides=[f"mp={name}"]).mp
+    finally:
+        GlobalHydra.instance().clear()
+        restore_gh_from_backup(backup)
+    return instantiate(cfg, num_dof=num_dof, duration=cfg.get("duration") or duration)
 
 
 def _boundary_values(mp, init_pos, init_vel):

@@ -64,6 +64,16 @@ def settings(cfg: Any) -> dict:
     out = {k: v for k, v in d.items()}
     given = _command_line_keys()
     out.update({k: v for k, v in (sizes[size] or {}).items() if k not in given})
+    arms = out.pop("arms", None)
+    if arms is not None:  # an experiment of several sweeps: the chosen arm's settings over the size's
+        arm = out.get("arm")
+        if arm not in arms:
+            raise ValueError(f"arm must be one of {sorted(arms)}, got {arm!r}; pass arm=" + " or arm=".join(arms))
+        for key, value in (arms[arm] or {}).items():
+            if key == "overrides":  # the arm's erl.train overrides join the size's
+                out["overrides"] = [*(out.get("overrides") or []), *value]
+            elif key not in given:
+                out[key] = value
     return out
 
 

@@ -1,0 +1,38 @@
+# Box pushing with the reference's settings (issue: baselines the field can cite): the box-pushing
+# experiment (box_pushing.yaml) with TCE_RL's algorithm values (conf/algo/{bbrl,tce}_reference.yaml)
+# and MP_PyTorch's ProDMP as TCE_RL builds it (conf/mp/prodmp_reference.yaml); every value with its
+# source in docs/results/box_pushing_reference/SETTINGS.md. Three arms, each its own sweep:
+#   python -m erl.experiments.box_pushing --config-name box_pushing_reference size=medium arm=fixed_start
+#   ... arm=random_start          # the reference's task: TCE x {BMP, ProDMP} on the random start
+#   ... arm=bmp_weights_scale_1   # TCE + BMP with weights_scale 1.0 (the BMP code's default; the paper is silent)
+# scripts/reference_sweep.sh runs the three in turn (resumable: rerun it).
+defaults:
+  - box_pushing
+  - _self_
+arm: fixed_start
+mps: [bmp, prodmp_reference]
+algos: [bbrl_reference, tce_reference]
+profile_algo: tce_reference
+run_name: experiments_box_pushing_reference
+arms:
+  fixed_start:            # (a) the comparison with erl's own settings (docs/results/box_pushing_medium)
+    task: box_pushing_dense
+  random_start:           # (b) the reference's task, fancy_gym's BoxPushingRandomInitDense
+    task: box_pushing_random_init_dense
+    algos: [tce_reference]
+  bmp_weights_scale_1:    # (c) sensitivity: BMP's residual per unit weight as in the BMP code (ours: 0.5)
+    task: box_pushing_dense
+    algos: [tce_reference]
+    mps: [bmp]
+    overrides: [mp.weights_scale=1.0]
+sizes:
+  medium:
+    sweep_dir: docs/results/box_pushing_reference/${arm}/runs
+    results_dir: docs/results/box_pushing_reference/${arm}
+    # box_pushing.yaml's medium overrides, and the run directories named explicitly (the arms' own
+    # sweep directories keep them apart), so that a change of erl.train's default names resumes them
+    overrides: [budget=full, eval_every=10, checkpoint_every=10, num_threads=1, task.num_threads=1, progress=false,
+                'hydra.sweep.subdir=\${hydra:runtime.choices.algo}_\${hydra:runtime.choices.mp}_\${hydra:runtime.choices.task}/seed_\${seed}']
+hydra:
+  run:
+    dir: logs/experiments/box_pushing_reference/${arm}/${size}
