@@ -447,16 +447,52 @@ class RrdRecording:
 
 # RRD framing (rerun's re_log_encoding, "RRF2" since 0.23): a 12-byte stream header (magic,
 # version, options), then messages of a 16-byte header (kind u64, payload length u64, little
-# endian) and a payload; kind 0 ends the stream (the footer follows). Written out here because
-# rerun's RrdReader rejects a whole file whose last message was cut; checked against RrdReader
-# in tests/erl/test_logging_rerun_recovery.py.
+# endian) and a payload. Kind 0 ends the stream: its payload is the footer (the manifest of
+# every chunk, often a third or more of the file), followed by a stream footer that ends in
+# b"RRF2FOOT" and a u32 count n of (offset u64, size u64, crc u32) entries before it.
+# Written out here because rerun's RrdReader has no tolerant mode: it rejects a whole file
+# whose last message (or footer) was cut, and that is how a killed run or a full disk leaves
+# it. Checked against RrdReader in tests/erl/test_logging_rerun_recovery.py and
+# tests/erl/test_logging_faults.py.
 _RRD_STREAM_HEADER = 12
 _RRD_MESSAGE_HEADER = 16
+_RRD_FOOTER_TAG = b"RRF2FOOT"
+_RRD_FOOTER_ENTRY = 20
+
+
+def _rrd_stream_footer_end(f, start: int, size: int) -> int | None:
+    """End offset of the stream footer that starts at ``start``, or None if it is not all there."""
+    import struct
+
+    f.seek(start)
+    head = f.read(_RRD_FOOTER_ENTRY * 64 + 12)  # the entries come first; the tag tells where they end
+    at = 0
+    while True:
+        at = head.find(_RRD_FOOTER_TAG, at)
+        if at < 0 or at + 12 > len(head):
+            return None
+        (n,) = struct.unpack("<I", head[at + 8 : at + 12])
+        if at == n * _RRD_FOOTER_ENTRY:
+            return start + at + 12
+        at += 1
 
 
 def rrd_complete_prefix(data: bytes | str | Path) -> tuple[int, int | None]:
-    """``(end, cut)`` of RRD bytes (or a file): the bytes up to the end of the last complete
-    message, and the offset of the message the data stops inside (None if none is cut)."""
+    """Where RRD bytes (or a file) stop being complete.
+
+    Returns:
+        ``(end, cut)``: ``end`` is the offset after the last complete chunk-carrying message (the
+        stream's footer excluded); ``cut`` is the offset of the message, footer or stream footer
+        the data stops inside, or None when nothing is cut. A complete file gives
+        ``end < len(data)`` (its footer follows), a file that stops between two messages without
+        a footer ``end == len(data)``.
+    """
+    end, cut, _ = _rrd_scan(data)
+    return end, cut
+
+
+def _rrd_scan(data: bytes | str | Path) -> tuple[int, int | None, str | None]:
+    """``(end, cut, what)`` of :func:`rrd_complete_prefix`; ``what`` names the cut part."""
     import io
     import struct
 
@@ -468,17 +504,28 @@ def rrd_complete_prefix(data: bytes | str | Path) -> tuple[int, int | None]:
             f.seek(off)
             head = f.read(_RRD_MESSAGE_HEADER)
             if head[:4] == RRD_MAGIC:  # a second stream appended to the file
+                if off + _RRD_STREAM_HEADER > size:
+                    return end, off, "stream header"
                 off = end = off + _RRD_STREAM_HEADER
                 continue
             if len(head) < _RRD_MESSAGE_HEADER:
-                return end, off
+                return end, off, "message"
             kind, length = struct.unpack("<QQ", head)
-            if kind == 0:  # end of stream: what follows is the footer
-                return off, None
-            if off + _RRD_MESSAGE_HEADER + length > size:
-                return end, off
-            off = end = off + _RRD_MESSAGE_HEADER + length
-        return end, None
+            payload_end = off + _RRD_MESSAGE_HEADER + length
+            if kind == 0:  # end of stream: its payload is the footer, then the stream footer
+                if payload_end > size:
+                    return end, off, "footer"
+                footer_end = _rrd_stream_footer_end(f, payload_end, size)
+                if footer_end is None:
+                    return end, payload_end, "stream footer"
+                if footer_end >= size:
+                    return end, None, None
+                off = footer_end
+                continue
+            if payload_end > size:
+                return end, off, "message"
+            off = end = payload_end
+        return end, None, None
 
 
 def _read_rrd_chunks(file: Path):
@@ -497,38 +544,67 @@ def _read_rrd_chunks(file: Path):
 def read_rrd(path: str | Path) -> RrdRecording:
     """Read the first recording of an ``.rrd`` file (or of the ``*.rrd`` in a run directory).
 
-    A file cut inside a message (a killed run, a partial copy) yields every complete message
-    before the cut, with a :class:`LogTruncatedWarning` that says where the cut is.
+    A truncated file (a killed run, a full disk, a partial copy) yields every complete chunk
+    before the cut, wherever the cut is (inside a message, the footer rerun writes at close, or
+    between messages of a file that was never closed), with a :class:`LogTruncatedWarning`
+    that names the file and says where it was cut.
 
     Raises:
-        LogFileError: missing, empty or non-RRD file, one without a recording, or one whose
-            complete part cannot be read either.
+        LogFileError: missing, empty or non-RRD file, one without a recording, one cut before
+            its first complete message, or one whose complete part cannot be read either.
     """
-    import tempfile
-
     file = find_log_file(path, ".rrd")[0]
     _check_magic(file, RRD_MAGIC, "RRD")
-    end, cut = rrd_complete_prefix(file)
+    end, cut, what = _rrd_scan(file)
     size = file.stat().st_size
-    try:
-        entry, chunks = _read_rrd_chunks(file)
-    except (LogFileError, RuntimeError, ValueError, OSError) as exc:
-        if cut is None and isinstance(exc, LogFileError):
+    if cut is None:
+        try:
+            entry, chunks = _read_rrd_chunks(file)
+        except LogFileError:
             raise
-        if cut is None or end <= _RRD_STREAM_HEADER:
-            where = f"; cut at byte {cut:,} before any complete message" if cut is not None else ""
-            raise LogFileError(f"{file}: unreadable RRD file, truncated or corrupted ({exc}){where}; "
-                               "replay the run's .mcap instead") from exc
+        except (RuntimeError, ValueError, OSError) as exc:
+            raise LogFileError(f"{file}: unreadable RRD file, corrupted ({exc}); replay the run's .mcap "
+                               "instead") from exc
+        if end == size:  # stops between two messages: never closed
+            warnings.warn(f"{file} is truncated: it ends after {size:,} bytes without the footer rerun writes at "
+                          f"close (a killed run, a full disk, or a recording still being written); read its "
+                          f"{len(chunks)} chunks", LogTruncatedWarning, stacklevel=2)
+        return RrdRecording(file, entry.application_id, entry.recording_id, chunks)
+    if end <= _RRD_STREAM_HEADER:
+        raise LogFileError(f"{file}: truncated or corrupted RRD file: cut at byte {cut:,} of {size:,}, before any "
+                           "complete message; replay the run's .mcap instead")
+    entry, chunks = _read_rrd_prefix(file, end, cut)
+    where = {
+        "footer": f"inside its footer (the end-of-stream message at byte {cut:,}, written at close)",
+        "stream footer": f"inside its stream footer at byte {cut:,}",
+    }.get(what, f"cut inside the message at byte {cut:,}")
+    warnings.warn(f"{file} is truncated ({size:,} bytes), {where}; read the {len(chunks)} complete chunks of the "
+                  f"{end:,} bytes before it", LogTruncatedWarning, stacklevel=2)
+    return RrdRecording(file, entry.application_id, entry.recording_id, chunks)
+
+
+def _read_rrd_prefix(file: Path, end: int, cut: int):
+    """The chunks of the first ``end`` bytes of ``file``, read by rerun from a temporary copy
+    (RrdReader reads only whole files)."""
+    import tempfile
+
+    try:
         with tempfile.TemporaryDirectory(prefix="erl-rrd-") as tmp:
             prefix = Path(tmp) / file.name
-            with open(file, "rb") as src:
-                prefix.write_bytes(src.read(end))
+            with open(file, "rb") as src, open(prefix, "wb") as dst:
+                left = end
+                while left > 0 and (block := src.read(min(left, 1 << 20))):
+                    dst.write(block)
+                    left -= len(block)
             try:
-                entry, chunks = _read_rrd_chunks(prefix)
-            except (LogFileError, RuntimeError, ValueError, OSError) as exc2:
+                return _read_rrd_chunks(prefix)
+            except LogFileError:
+                raise
+            except (RuntimeError, ValueError) as exc:
                 raise LogFileError(f"{file}: unreadable RRD file, truncated or corrupted: even its {end:,} bytes "
-                                   f"before the cut at byte {cut:,} fail ({exc2}); replay the run's .mcap instead") from exc2
-    if cut is not None:
-        warnings.warn(f"{file}: cut inside the message at byte {cut:,} of {size:,}; read the {len(chunks)} "
-                      f"chunks of the {end:,} bytes before it", LogTruncatedWarning, stacklevel=2)
-    return RrdRecording(file, entry.application_id, entry.recording_id, chunks)
+                                   f"before the cut at byte {cut:,} fail ({exc}); replay the run's .mcap instead"
+                                   ) from exc
+    except OSError as exc:
+        raise LogFileError(f"{file}: truncated at byte {cut:,}; copying its {end:,} complete bytes to a temporary "
+                           f"file to read them failed ({exc}); free some space in {tempfile.gettempdir()} or set "
+                           "TMPDIR") from exc

@@ -7,7 +7,7 @@ import torch
 from rerun.chunk import RrdReader
 from torchrl.record.loggers import Logger
 
-from erl.logging import LogFileError, RerunLogger, read_rrd
+from erl.logging import LogFileError, LogTruncatedWarning, RerunLogger, read_rrd
 from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
 from erl.logging.rerun_logger import rollout_path
 
@@ -136,7 +136,10 @@ def test_bad_recording_files(tmp_path):
         logger.log_scalar("train/return", 1.0, step=0)
     data = logger.path.read_bytes()
     cut = tmp_path / "cut.rrd"
-    cut.write_bytes(data[: len(data) // 2])
+    cut.write_bytes(data[: len(data) // 2])  # inside the footer written at close: the chunks before it are kept
+    with pytest.warns(LogTruncatedWarning, match="truncated"):
+        assert read_rrd(cut).chunks
+    cut.write_bytes(data[:20])  # inside the first message
     with pytest.raises(LogFileError, match="truncated or corrupted"):
         read_rrd(cut)
 

@@ -1,0 +1,102 @@
+"""Faults around erl's log files: a .rrd cut anywhere (its footer included), a full disk while
+logging, and erl.replay on a bad selection or a file that is not a log at all."""
+
+from __future__ import annotations
+
+import errno
+import re
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
+from erl.logging import LogFileError, LoggingFailedWarning, LogTruncatedWarning, McapLogger, RerunLogger, read_mcap, read_rrd
+from erl.replay import main as replay_main
+
+N, T, D, B = 2, 12, 3, 4
+DT = 0.02
+ITERATIONS = (0, 1, 2)
+
+
+def _log(logger) -> None:
+    episodes, body_names, geoms = synthetic_episodes(N, T, D, B, seed=7)
+    for it in ITERATIONS:
+        td = episodes.clone()
+        td["pos"] = td["pos"] + it
+        assert logger.log_episodes(it, td, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
+        assert logger.log_scalar("train/success_rate", 0.25 * it, step=it)
+
+
+@pytest.fixture(scope="module")
+def rrd_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("rrd_run")
+    logger = RerunLogger(run_dir, log_every=1, num_episodes=N, dt=DT, follow_latest=False)
+    _log(logger)
+    logger.close()
+    return logger.path
+
+
+def _rerun_chunks(path: Path) -> list | None:
+    """The recording's chunks as rerun reads them (None: no recording in the file yet)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # rerun's "no footer" note on a footer-less prefix
+        reader = RrdReader(str(path))
+        recordings = reader.recordings()
+        return list(reader.stream(store=recordings[0]).to_chunks()) if recordings else None
+
+
+def _messages(data: bytes) -> tuple[list[int], int]:
+    """(ends of the messages before the end-of-stream message, offset of that message), walking the
+    16-byte message headers (kind u64, length u64) after the 12-byte stream header."""
+    ends, off = [], 12
+    while True:
+        kind, length = struct.unpack_from("<QQ", data, off)
+        if kind == 0:
+            return ends, off
+        off += 16 + length
+        ends.append(off)
+
+
+def test_a_cut_anywhere_keeps_every_complete_chunk(rrd_run, tmp_path):
+    data = rrd_run.read_bytes()
+    ends, eos = _messages(data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        manifest = len(RrdReader(str(rrd_run)).store())  # the chunk count rerun's own footer records
+    full = _rerun_chunks(rrd_run)
+    assert len(full) == manifest > 50
+    assert len(data) - eos > 0.2 * len(data)  # the footer rerun writes at close is a large part of the file
+
+    # the number of complete chunks in each message prefix, counted by rerun on exactly those bytes
+    reference = {}
+    for b in sorted({ends[i] for i in np.linspace(0, len(ends) - 1, 9).astype(int)}):
+        part = tmp_path / "part.rrd"
+        part.write_bytes(data[:b])
+        chunks = _rerun_chunks(part)
+        if chunks:  # the first messages describe the stores and carry no chunk
+            reference[b] = [c.id for c in chunks]
+    picks = sorted(reference)
+    footer_len = len(data) - eos
+    cuts = {b + d: b for b in picks[:-1] for d in (1, 9, 17)}  # inside the next message
+    cuts.update({eos + d: eos for d in (0, 5, 16, 17, footer_len // 3, footer_len // 2, footer_len - 40,
+                                        footer_len - 32, footer_len - 20, footer_len - 1)})  # inside the footer
+    reference[eos] = [c.id for c in full]
+    for cut, before in sorted(cuts.items()):
+        path = tmp_path / f"cut_{cut}.rrd"
+        path.write_bytes(data[:cut])
+        with pytest.warns(LogTruncatedWarning) as record:
+            got = read_rrd(path)
+        message = " ".join(str(w.message) for w in record)
+        assert str(path) in message and "truncated" in message, message
+        assert [c.id for c in got.chunks] == reference[before], cut
+    assert len(reference[eos]) == manifest
+
+
+def test_a_complete_file_reads_without_warning(rrd_run):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LogTruncatedWarning)
+        assert len(read_rrd(rrd_run).chunks) == len(_rerun_chunks(rrd_run))
