@@ -100,6 +100,19 @@ def _spawn_viewer(path: Path, bind: str = DEFAULT_BIND, port: int = 9876) -> sub
     return subprocess.Popen([*cmd, "--bind", bind, "--port", str(port), str(path)], start_new_session=True)
 
 
+def _iteration_logged(iteration: int | None, logged: list[int], path: Path) -> bool:
+    """Whether ``--iteration`` names a logged iteration (negative: counted from the last); if not,
+    say so with the iterations the file holds."""
+    if iteration is None or (iteration in logged if iteration >= 0 else -len(logged) <= iteration):
+        return True
+    if not logged:
+        print(f"erl-replay: --iteration {iteration}: {path} holds no logged episodes", file=sys.stderr)
+    else:
+        print(f"erl-replay: --iteration {iteration} is not logged in {path}; logged iterations: {logged} "
+              f"(or -1 to -{len(logged)}, counted from the last)", file=sys.stderr)
+    return False
+
+
 def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Path | None,
                  list_only: bool) -> int:
     import rerun as rr
@@ -115,6 +128,8 @@ def _replay_mcap(path: Path, iteration: int | None, episode: int | None, out: Pa
             print(f"iteration {it.iteration}: episodes {it.episodes} (batch indices {it.batch_indices})")
         print(f"scalars: {', '.join(sorted(run.scalars)) or '-'}")
         return 0
+    if not _iteration_logged(iteration, run.iteration_indices, path):
+        return 1
     selected = run.select(iteration, episode)
     if not selected:
         print(f"erl-replay: no logged episode matches --iteration {iteration} --episode {episode} in {path}; "
@@ -165,10 +180,11 @@ def _replay_rrd(path: Path, iteration: int | None, episode: int | None, out: Pat
             print(f"iteration {it}: episodes {sorted(found[it])}")
         return 0
     iterations = sorted(found)
+    if not _iteration_logged(iteration, iterations, path):
+        return 1
     if iteration is not None:
-        if iteration < 0 and iterations:
-            iteration = iterations[iteration] if -len(iterations) <= iteration else None
-        iterations = [i for i in iterations if i == iteration]
+        wanted = iterations[iteration] if iteration < 0 else iteration
+        iterations = [i for i in iterations if i == wanted]
     if episode is not None:
         iterations = [i for i in iterations if episode in found[i]]
     if not iterations:

@@ -139,9 +139,10 @@ class McapRun:
         eps = self.episodes
         if iteration is not None:
             if iteration < 0:
-                if not eps:
+                logged = self.iteration_indices
+                if iteration < -len(logged):
                     return []
-                iteration = self.iteration_indices[iteration]
+                iteration = logged[iteration]
             eps = [e for e in eps if e.iteration == iteration]
         if episode is not None:
             eps = [e for e in eps if e.episode == episode]

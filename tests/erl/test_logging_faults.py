@@ -100,3 +100,50 @@ def test_a_complete_file_reads_without_warning(rrd_run):
     with warnings.catch_warnings():
         warnings.simplefilter("error", LogTruncatedWarning)
         assert len(read_rrd(rrd_run).chunks) == len(_rerun_chunks(rrd_run))
+
+
+# ------------------------------------------------------------------------------------------ erl.replay
+@pytest.fixture(scope="module")
+def mcap_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("mcap_run")
+    with McapLogger(run_dir, log_every=1, num_episodes=N, dt=DT) as logger:
+        _log(logger)
+    return logger.path
+
+
+@pytest.mark.parametrize("kind", ["mcap", "rrd"])
+@pytest.mark.parametrize("iteration", [-99, 7, -4])
+def test_replay_of_a_missing_iteration_names_it_and_the_logged_ones(kind, iteration, mcap_run, rrd_run, tmp_path,
+                                                                    capsys):
+    path = mcap_run if kind == "mcap" else rrd_run
+    assert replay_main([str(path), "--iteration", str(iteration), "--out", str(tmp_path / "x.rrd")]) == 1
+    err = capsys.readouterr().err
+    assert f"--iteration {iteration} " in err and str(path) in err, err
+    assert str(list(ITERATIONS)) in err, err  # the iterations the file holds
+    assert not (tmp_path / "x.rrd").exists()
+    assert replay_main([str(path), "--iteration", str(-len(ITERATIONS)), "--out", str(tmp_path / "y.rrd")]) == 0
+
+
+def _corrupt_files(rrd_run: Path, mcap_run: Path) -> dict[str, bytes]:
+    rng = np.random.default_rng(11)
+    rrd_head = rrd_run.read_bytes()[:12]
+    return {
+        "empty.rrd": b"",
+        "empty.mcap": b"",
+        "random.rrd": rng.bytes(4096),
+        "random.mcap": rng.bytes(4096),
+        "text.rrd": b"iteration,return\n0,1.0\n",
+        "magic_then_noise.rrd": rrd_head + rng.bytes(4096),
+        "framed_noise.rrd": rrd_head + struct.pack("<QQ", 2, 256) + rng.bytes(256),  # a frame, garbage inside
+        "magic_then_noise.mcap": mcap_run.read_bytes()[:8] + rng.bytes(4096),
+    }
+
+
+def test_replay_of_a_corrupt_file_names_it(rrd_run, mcap_run, tmp_path, capsys):
+    for file, data in _corrupt_files(rrd_run, mcap_run).items():
+        path = tmp_path / file
+        path.write_bytes(data)
+        assert replay_main([str(path), "--out", str(tmp_path / "x.rrd")]) == 2, file
+        err = capsys.readouterr().err
+        assert err.startswith("erl-replay: error: ") and str(path) in err, (file, err)
+        assert "Traceback" not in err
