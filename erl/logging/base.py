@@ -3,7 +3,9 @@ failure handling (a logger warns and keeps training alive when its file cannot b
 
 from __future__ import annotations
 
+import errno
 import math
+import shutil
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -33,6 +35,20 @@ def _as_float(value: Any) -> float:
             raise ValueError(f"a scalar must have one element, got a tensor of shape {tuple(value.shape)}")
         return float(value.detach().cpu().item())
     return float(value)
+
+
+def _disk_full(exc: BaseException, path: Path) -> str:
+    """``": the disk is full ..."`` when ``exc`` is ENOSPC, or when a writer that reports no errno
+    (rerun's file sink) failed on a disk with (almost) no space left; else ``""``."""
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return ": the disk is full (no space left on device)"
+    if isinstance(exc, OSError):
+        return ""
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return ""
+    return f": the disk looks full ({free:,} bytes free)" if free < 1 << 20 else ""
 
 
 class RolloutLogger(Logger):
@@ -268,11 +284,12 @@ class RolloutLogger(Logger):
                     pass
                 self._warn_once(
                     "fatal",
-                    f"{type(self).__name__}: {what} failed writing {self.path} ({exc!r}); logging to this file "
-                    "stops, training continues, and what was written before is kept",
+                    f"{type(self).__name__}: {what} failed writing {self.path}{_disk_full(exc, self.path)} ({exc!r}); "
+                    "logging to this file stops, training continues, and what was written before is kept",
                 )
             else:
-                self._warn_once(what, f"{type(self).__name__}: {what} failed ({exc!r}); training continues")
+                self._warn_once(what, f"{type(self).__name__}: {what} failed writing {self.path}"
+                                      f"{_disk_full(exc, self.path)} ({exc!r}); training continues")
             return False
 
     def _warn_once(self, key: str, message: str) -> None:

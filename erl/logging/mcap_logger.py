@@ -202,22 +202,55 @@ _BODIES_TEMPLATE = '{"iteration":%d,"episode":%d,"step":%d,"sim_time":%r,"positi
 
 
 class _File:
-    """The output file, behind a thin wrapper (lets tests simulate a full disk)."""
+    """The output file, written unbuffered so that ``good`` is always where the file's last complete
+    record ends: the MCAP writer writes whole records per call. After a failed write (a full disk),
+    :meth:`seal` cuts the partial record off and ends the file with a footer, which mcap's writer
+    cannot do itself once its stream has failed."""
 
     def __init__(self, path: Path):
-        self.raw = open(path, "xb")
+        self.path = path
+        self.raw = open(path, "xb", buffering=0)
+        self.good = 0
 
     def write(self, data) -> int:
-        return self.raw.write(data)
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):  # an unbuffered write may be short: a disk filling up writes part of it
+            done += self.raw.write(view[done:])
+        self.good += done
+        return done
 
     def tell(self) -> int:
-        return self.raw.tell()
+        return self.good
 
     def flush(self) -> None:
-        self.raw.flush()
+        pass  # unbuffered
 
     def close(self) -> None:
         self.raw.close()
+
+    def seal(self) -> bool:
+        """After a failed write: drop the partial record and end the file with an empty summary
+        (``DataEnd`` + ``Footer`` + magic), so every MCAP reader reads the records before it.
+        Returns whether the footer fits; if not, the file ends at its last complete record."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import DataEnd, Footer
+        from mcap.writer import MCAP0_MAGIC
+
+        self.raw.truncate(self.good)  # frees the partial record's blocks
+        self.raw.seek(self.good)
+        builder = RecordBuilder()
+        DataEnd(data_section_crc=0).write(builder)  # 0: not computed
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+        tail = memoryview(builder.end() + MCAP0_MAGIC)
+        try:
+            done = 0
+            while done < len(tail):
+                done += self.raw.write(tail[done:])
+            return True
+        except OSError:
+            self.raw.truncate(self.good)
+            return False
 
 
 class _Sink:
@@ -331,10 +364,13 @@ class McapLogger(RolloutLogger):
         self._sink.flush()
 
     def _on_fatal(self) -> None:
-        # a record may be half written: no footer, keep the complete chunks as they are
+        # a record may be half written: cut it off and end the file with a footer where it fits
         if not self._sink.closed:
             self._sink.closed = True
-            self._sink.file.close()
+            try:
+                self._sink.file.seal()
+            finally:
+                self._sink.file.close()
 
     def _close(self) -> None:
         if self.failed:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from rerun.chunk import RrdReader
 
 from episode_fixtures import SYNTHETIC_RENDER, synthetic_episodes
@@ -147,3 +148,67 @@ def test_replay_of_a_corrupt_file_names_it(rrd_run, mcap_run, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("erl-replay: error: ") and str(path) in err, (file, err)
         assert "Traceback" not in err
+
+
+# ------------------------------------------------------------------------------------------ full disk
+class _FullDisk:
+    """A file that takes ``room`` more bytes, writes what fits of the next write, then fails with
+    ENOSPC, as a filling disk does; truncating gives the cut bytes' room back."""
+
+    def __init__(self, raw, room: int):
+        self.raw, self.room = raw, room
+
+    def write(self, data) -> int:
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        n = min(len(data), self.room)
+        self.raw.write(bytes(memoryview(data)[:n]))
+        self.room -= n
+        return n
+
+    def truncate(self, size: int) -> int:
+        self.room += self.raw.seek(0, 2) - size
+        return self.raw.truncate(size)
+
+    def __getattr__(self, name):
+        return getattr(self.raw, name)
+
+
+@pytest.mark.parametrize("room", [3000, 0])  # the disk fills inside a record / exactly at a record's end
+def test_a_full_disk_names_the_file_and_keeps_it_readable(room, tmp_path):
+    import mcap.reader
+
+    run_dir = tmp_path / "run"
+    logger = McapLogger(run_dir, log_every=1, num_episodes=N, dt=DT, chunk_size=4096)
+    episodes, body_names, geoms = synthetic_episodes(N, T, D, B, seed=7)
+    assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
+    written = logger.path.stat().st_size
+    logger.experiment.file.raw = _FullDisk(logger.experiment.file.raw, room)
+    td = episodes.clone()
+    td["pos"] = td["pos"] + 1
+    with pytest.warns(LoggingFailedWarning) as record:
+        assert logger.log_episodes(1, td) is False
+    message = str(record[0].message)
+    assert str(logger.path) in message and "the disk is full" in message, message
+    assert logger.log_scalar("train/success_rate", 1.0, step=1) is False  # stops writing, never raises
+    logger.close()
+    assert sorted(p.name for p in run_dir.iterdir()) == [logger.path.name]  # no partial or temporary file left
+    size = logger.path.stat().st_size
+    assert size >= written
+
+    if room:  # the partial record is cut off and the file ends with a footer: any MCAP reader reads it
+        with open(logger.path, "rb") as f:
+            n = sum(1 for _ in mcap.reader.make_reader(f).iter_messages())
+        assert n > 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", LogTruncatedWarning)
+            run = read_mcap(logger.path)
+    else:  # no room for a footer: the file ends at its last complete record
+        assert size == written
+        with pytest.warns(LogTruncatedWarning, match="truncated"):
+            run = read_mcap(logger.path)
+    assert run.iteration_indices == [0]  # iteration 1 was never complete
+    got = run.iterations()[0].data
+    assert set(got.keys(True, True)) == set(episodes.keys(True, True))
+    for key in episodes.keys(True, True):
+        torch.testing.assert_close(got[key], episodes[key], rtol=0, atol=0, equal_nan=True)

@@ -186,8 +186,7 @@ def test_disk_failure_warns_keeps_training_and_data(tmp_path, scene_episodes):
         logger.flush()
     logger.close()  # must not raise either
     assert logger.failed
-    with pytest.warns(LogTruncatedWarning):
-        run = read_mcap(logger.path)
+    run = read_mcap(logger.path)  # sealed with a footer after the last complete record
     assert run.iteration_indices == [0]
     _assert_equal_td(episodes, run.iterations()[0].data)
 
