@@ -23,11 +23,13 @@ hydra:
   callbacks:
     preflight:              # a multirun checks every job's config before the first starts (erl.run.preflight)
       _target_: erl.run.preflight.SweepPreflight
+  # one run per directory: <algo>_<mp>_<task>, then every override that changes what is trained
+  # (erl.run.rundir.override_suffix: e.g. ",algo.policy_lr=0.001"), then the seed
   run:
-    dir: logs/${name}/${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}/seed_${seed}
+    dir: logs/${name}/${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}${erl_overrides:${hydra:overrides.task}}/seed_${seed}
   sweep:
     dir: logs/${name}
-    subdir: ${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}/seed_${seed}
+    subdir: ${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_${hydra:runtime.choices.task}${erl_overrides:${hydra:overrides.task}}/seed_${seed}
   job:
     chdir: false
   help:

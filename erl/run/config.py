@@ -409,7 +409,11 @@ def check_ranges(cfg) -> None:
 
 
 def register_configs() -> ConfigStore:
-    """Store every schema in Hydra's ConfigStore (idempotent)."""
+    """Store every schema in Hydra's ConfigStore, and register the resolver the run directories'
+    names use (:func:`erl.run.rundir.register_resolver`); idempotent."""
+    from erl.run.rundir import register_resolver
+
+    register_resolver()
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     # under schema/<group>, not <group>: `--help` and `mp=...` then offer only the YAML configs

@@ -1,0 +1,144 @@
+"""A training run's directory: one run in it at a time, named by what its command changed, and
+cleared of an earlier run's files when a run starts over.
+
+- :class:`RunLock`: an exclusive ``flock`` on ``<run dir>/.lock`` for the run's lifetime; a second
+  process fails at once with the holder's PID and command. The kernel drops the lock when its
+  holder dies, so a killed run never leaves a stale lock behind.
+- :func:`override_suffix`: the overrides of the command that change what is trained, as a
+  directory-name suffix (Hydra's ``override_dirname`` style, ``,key=value`` sorted), so that a
+  sweep over any key gives each job its own directory. Registered as the OmegaConf resolver
+  ``erl_overrides`` that ``conf/config.yaml``'s run and sweep directories use.
+- :func:`clear_previous_run`: what an earlier run wrote there (checkpoint, metrics, rerun and MCAP
+  logs, TensorBoard and W&B files, evaluations), removed before a run starts over, so that no
+  reader mixes two runs.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Iterable
+
+__all__ = ["RunLock", "RunLockedError", "override_suffix", "IGNORED_OVERRIDES", "RUN_OUTPUTS",
+           "IGNORED_NODES", "clear_previous_run", "register_resolver", "LOCK_NAME"]
+
+LOCK_NAME = ".lock"
+
+#: override keys that do not change what is trained, or that the directory already names: the MP,
+#: algorithm and task choices and the seed are in its path, the others are keys a resumed run may
+#: change (erl.run.checkpoint.RESUME_FREE_KEYS) and where runs are written
+IGNORED_OVERRIDES = ("mp", "algo", "task", "seed", "name", "resume", "extend", "iterations", "progress",
+                     "num_threads", "eval_every", "checkpoint_every")
+#: config nodes none of whose keys change what is trained (how it is logged, collected, launched)
+IGNORED_NODES = ("logger", "collector", "hydra")
+
+#: longest suffix written out; a longer one keeps its start and a digest of the whole
+MAX_SUFFIX = 96
+
+#: what erl.train and its loggers write into a run directory (globs), besides Hydra's own files
+RUN_OUTPUTS = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.csv", "metrics.csv.tmp", "config.yaml",
+               "rollouts*.rrd", "rollouts*.mcap", "tensorboard", "wandb", "eval")
+
+
+class RunLockedError(RuntimeError):
+    """Another process holds the run directory; the message names it."""
+
+
+class RunLock:
+    """Exclusive lock on ``run_dir`` while the ``with`` block (the run) lasts.
+
+    The lock file records the holder's PID, command line and start time, which a refused process
+    reports. ``flock`` locks are released by the kernel when the holder exits, however it exits.
+    """
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / LOCK_NAME
+        self._fd: int | None = None
+
+    def __enter__(self) -> "RunLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = _read_holder(fd)
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            raise RunLockedError(
+                f"{self.path.parent} is in use by another run: {holder}. One directory holds one run: wait for "
+                "it to finish, or give this run another directory (another name=..., seed or override)"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid(), "command": " ".join(sys.argv),
+                                 "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}).encode())
+        os.fsync(fd)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)  # the file stays (removing it could race a waiting process)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def _read_holder(fd: int) -> str:
+    try:
+        info = json.loads(os.pread(fd, 65536, 0).decode() or "{}")
+    except (OSError, ValueError):
+        info = {}
+    if not info:
+        return "a process that has not yet written its name"
+    return f"PID {info.get('pid')} ({info.get('command')!r}, started {info.get('started')})"
+
+
+def _ignored(key: str) -> bool:
+    key = key.lstrip("+~")
+    return key in IGNORED_OVERRIDES or key.split(".", 1)[0].split("/", 1)[0] in IGNORED_NODES
+
+
+def override_suffix(overrides: Iterable[str]) -> str:
+    """``,k1=v1,k2=v2`` of the ``overrides`` (``key=value`` strings) that change what is trained
+    (:data:`IGNORED_OVERRIDES` and keys under :data:`IGNORED_NODES` left out), sorted by key; ``""`` when none does. A ``/`` in a value
+    becomes ``_``; a suffix longer than :data:`MAX_SUFFIX` keeps its start and an 8-digit digest of
+    the whole, so that different overrides never share a name."""
+    items = sorted(str(o).lstrip("+") for o in overrides if "=" in str(o) and not _ignored(str(o).split("=", 1)[0]))
+    if not items:
+        return ""
+    text = ",".join(items).replace(os.sep, "_")
+    if len(text) > MAX_SUFFIX:
+        digest = hashlib.sha1(text.encode()).hexdigest()[:8]
+        text = f"{text[:MAX_SUFFIX - 9]}~{digest}"
+    return "," + text
+
+
+def register_resolver() -> None:
+    """``${erl_overrides:${hydra:overrides.task}}`` for conf/config.yaml (idempotent)."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("erl_overrides"):
+        OmegaConf.register_new_resolver("erl_overrides", lambda overrides: override_suffix(list(overrides or ())))
+
+
+def clear_previous_run(run_dir: str | Path) -> list[Path]:
+    """Remove what an earlier run wrote into ``run_dir`` (:data:`RUN_OUTPUTS`; Hydra's ``.hydra/``,
+    the job's log and the lock stay); returns the removed paths."""
+    run_dir = Path(run_dir)
+    removed = []
+    for pattern in RUN_OUTPUTS:
+        for path in sorted(run_dir.glob(pattern)):
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
