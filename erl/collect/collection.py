@@ -13,12 +13,19 @@ steps per episode, and :func:`erl.collect.replanning_env.decisions` puts them ba
 
 What erl adds to TorchRL here, and why: the shard factories (TorchRL splits frames over workers,
 not one env's episodes), :func:`sync_weights` (a sampler's normaliser buffers must travel with
-its parameters), and the error a dead Ray actor raises (:class:`CollectorError`).
+its parameters), and :class:`CollectorError` for a lost worker. ``multiprocess`` watches its
+worker processes: TorchRL 0.15's weight sync waits for each worker's acknowledgment on a queue
+without a timeout, so a dead worker would hang it forever; erl raises :class:`CollectorError`
+naming the worker (index, PID, exit code or signal) instead, within ``worker_timeout`` seconds
+(:data:`WORKER_TIMEOUT_S` by default) for a worker that does not answer at all.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
+import threading
+import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -34,11 +41,19 @@ from erl.run.signatures import parameters
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
            "close_collector",
-           "CollectorError", "KINDS"]
+           "CollectorError", "KINDS", "WORKER_TIMEOUT_S"]
 
 log = logging.getLogger(__name__)
 
 KINDS = ("local", "multiprocess", "ray")
+
+#: seconds a ``multiprocess`` worker gets to acknowledge the policy weights before the sync fails
+#: with :class:`CollectorError`; acknowledging takes milliseconds, so this only has to outlast a
+#: busy machine. A worker that has died is reported at once, whatever this bound.
+WORKER_TIMEOUT_S = 30.0
+
+#: how often, in seconds, a watched weight sync looks at the worker processes
+_POLL_S = 0.1
 
 
 class CollectorError(RuntimeError):
@@ -108,9 +123,100 @@ def _accepts(factory, name: str) -> bool:
         return False
 
 
+def _describe_exit(exitcode: int | None) -> str:
+    """A process's ``exitcode`` in words: ``killed by signal SIGKILL``, ``exited with code 1``."""
+    if exitcode is None:
+        return "still running"
+    if exitcode < 0:
+        try:
+            return f"killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exited with code {exitcode}"
+
+
+def _dead_workers(procs) -> list[str]:
+    """``worker i (PID p, killed by signal SIGKILL)`` for each of ``procs`` that has ended. Processes
+    already closed (``Process.close``: TorchRL closes the survivors when it finds a dead worker)
+    are skipped: their PID and exit code are gone, and they are not the ones that failed."""
+    dead = []
+    for i, proc in enumerate(procs):
+        try:
+            if proc.is_alive():
+                continue
+            dead.append(f"worker {i} (PID {proc.pid}, {_describe_exit(proc.exitcode)})")
+        except ValueError:  # a closed Process object
+            continue
+    return dead
+
+
+class _WatchedMultiSyncCollector(MultiSyncCollector):
+    """TorchRL's ``MultiSyncCollector`` that fails with :class:`CollectorError` when a worker process
+    dies, rather than hanging or raising a message without the worker's PID and signal.
+
+    Why a subclass: TorchRL 0.15's ``MultiProcessWeightSyncScheme.send`` waits for every worker's
+    acknowledgment with ``queue.get()`` and no timeout (the scheme takes no timeout option), so
+    ``update_policy_weights_`` never returns once a worker is gone. Here it runs in a helper thread
+    while this thread watches the workers' processes (``self.procs``). The collection itself
+    (``iterator``) already checks the processes every second; its error is reworded here to name
+    the dead worker."""
+
+    def __init__(self, *args, worker_timeout: float = WORKER_TIMEOUT_S, **kwargs):
+        if not worker_timeout > 0:
+            raise ValueError(f"worker_timeout must be a positive number of seconds, got {worker_timeout!r}")
+        self.worker_timeout = float(worker_timeout)
+        super().__init__(*args, **kwargs)
+
+    def _raise_if_dead(self, doing: str, cause: BaseException | None = None) -> None:
+        dead = _dead_workers(getattr(self, "procs", ()))
+        if dead:
+            raise CollectorError(f"collector=multiprocess lost {', '.join(dead)} while {doing}") from cause
+
+    def update_policy_weights_(self, policy_or_weights=None, *, worker_ids=None, **kwargs) -> None:
+        """TorchRL's update, failing with :class:`CollectorError` once a worker is dead or when the
+        workers have not acknowledged the weights within ``worker_timeout`` seconds."""
+        doing = "sending the policy weights"
+        self._raise_if_dead(doing)
+        outcome: list[BaseException] = []
+        done = threading.Event()
+
+        def send() -> None:
+            try:
+                super(_WatchedMultiSyncCollector, self).update_policy_weights_(
+                    policy_or_weights, worker_ids=worker_ids, **kwargs)
+            except BaseException as err:  # handed to the caller's thread below
+                outcome.append(err)
+            finally:
+                done.set()
+
+        # daemon: after a failure the thread stays blocked on the dead worker's acknowledgment
+        # queue (TorchRL offers no way to cancel that get), and must not keep the process alive
+        threading.Thread(target=send, name="erl-weight-sync", daemon=True).start()
+        deadline = time.monotonic() + self.worker_timeout
+        while not done.wait(_POLL_S):
+            self._raise_if_dead(doing)
+            if time.monotonic() > deadline:
+                pids = ", ".join(f"worker {i} (PID {p.pid})" for i, p in enumerate(self.procs))
+                raise CollectorError(
+                    f"collector=multiprocess: the workers did not all acknowledge the policy weights within "
+                    f"worker_timeout={self.worker_timeout:g} s ({pids} all alive); one of them is stuck")
+        if outcome:
+            self._raise_if_dead(doing, cause=outcome[0])
+            raise outcome[0]
+
+    def iterator(self):
+        """TorchRL's batches; a worker found dead while collecting raises :class:`CollectorError`."""
+        try:
+            yield from super().iterator()
+        except Exception as err:
+            self._raise_if_dead("collecting a batch", cause=err)
+            raise
+
+
 def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards: list[ShardFactory] | None = None,
                    policy_device=None, address: str | None = None, threads_per_worker: int = 1,
-                   frames_per_batch: int | None = None, steps_per_episode: int = 1):
+                   frames_per_batch: int | None = None, steps_per_episode: int = 1,
+                   worker_timeout: float = WORKER_TIMEOUT_S):
     """A TorchRL collector of one batch per iteration (``total_frames=-1``: it runs until shut down).
 
     Args:
@@ -127,6 +233,8 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
             episode).
         steps_per_episode: steps of the env per episode: 1, or the ``K`` decisions of a
             :class:`erl.collect.replanning_env.ReplanningEnv` (shards: their factories' ``replan_every``).
+        worker_timeout: multiprocess only: seconds the workers get to acknowledge the policy weights
+            (:func:`sync_weights`) before :class:`CollectorError`; a dead worker fails at once.
     """
     if kind not in KINDS:
         raise ValueError(f"collector.kind must be one of {KINDS}, got {kind!r}")
@@ -143,10 +251,11 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
     if kind == "multiprocess":
         # copies of the weights through queues (MultiProcessWeightSyncScheme): with TorchRL's default,
         # shared memory, the workers' normaliser updates would add up in the trainer's policy
-        return MultiSyncCollector(shards, sampler, weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
-                                  frames_per_batch=frames, total_frames=-1, cat_results=0,
-                                  policy_device="cpu", env_device="cpu", num_threads=1,
-                                  num_sub_threads=threads_per_worker, auto_register_policy_transforms=False)
+        return _WatchedMultiSyncCollector(shards, sampler, weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
+                                          frames_per_batch=frames, total_frames=-1, cat_results=0,
+                                          policy_device="cpu", env_device="cpu", num_threads=1,
+                                          num_sub_threads=threads_per_worker, auto_register_policy_transforms=False,
+                                          worker_timeout=worker_timeout)
     try:
         from torchrl.collectors.distributed import RayCollector
         import ray  # noqa: F401
@@ -179,7 +288,8 @@ def close_collector(collector) -> None:
 
 
 def sync_weights(collector, sampler) -> None:
-    """Send the sampler's parameters and buffers (the policy's normaliser) to the workers."""
+    """Send the sampler's parameters and buffers (the policy's normaliser) to the workers; a lost
+    ``multiprocess`` worker raises :class:`CollectorError` (see :class:`_WatchedMultiSyncCollector`)."""
     if isinstance(collector, Collector):
         return  # the local collector runs this very sampler
     collector.update_policy_weights_(TensorDict.from_module(sampler).cpu())
