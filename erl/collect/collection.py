@@ -23,6 +23,7 @@ naming the worker (index, PID, exit code or signal) instead, within ``worker_tim
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import threading
 import time
@@ -162,8 +163,10 @@ class _WatchedMultiSyncCollector(MultiSyncCollector):
     the dead worker."""
 
     def __init__(self, *args, worker_timeout: float = WORKER_TIMEOUT_S, **kwargs):
-        if not worker_timeout > 0:
-            raise ValueError(f"worker_timeout must be a positive number of seconds, got {worker_timeout!r}")
+        if isinstance(worker_timeout, bool) or not isinstance(worker_timeout, (int, float)) \
+                or not 0 < worker_timeout < math.inf:
+            raise ValueError(f"worker_timeout must be a positive, finite number of seconds (default "
+                             f"{WORKER_TIMEOUT_S:g}), got {worker_timeout!r}")
         self.worker_timeout = float(worker_timeout)
         super().__init__(*args, **kwargs)
 

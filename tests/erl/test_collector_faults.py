@@ -105,8 +105,10 @@ def test_worker_timeout_is_checked():
     assert 0 < WORKER_TIMEOUT_S <= 60  # the documented default bound
     mp = BMP(num_dof=2, duration=2.0, num_basis=4)
     shards = [ShardFactory(ViaPointEnv, mp, 0, 2, 2, None)]  # refused before any worker starts
-    with pytest.raises(ValueError, match="worker_timeout must be a positive number of seconds, got 0"):
-        make_collector("multiprocess", WeightSampler(make_policy(3, mp.num_params)), shards=shards, worker_timeout=0)
+    sampler = WeightSampler(make_policy(3, mp.num_params))
+    for bad in (0, -1.0, float("inf"), float("nan"), "5"):
+        with pytest.raises(ValueError, match=f"worker_timeout must be a positive, finite number of seconds .*got {bad!r}"):
+            make_collector("multiprocess", sampler, shards=shards, worker_timeout=bad)
 
 
 @pytest.mark.timeout(400)
