@@ -25,6 +25,8 @@ torch.set_num_threads(1)
 
 #: the bound the tests give the collector: short, so that a regression fails fast rather than hangs
 BOUND_S = 5.0
+#: a stopped worker is killed this long after the stop, while the trainer waits on it
+KILL_AFTER_S = 2.0
 #: closing the collector (TorchRL's shutdown: terminate, then kill, the workers) stays well within this
 CLOSE_S = 15.0
 
@@ -70,7 +72,7 @@ def test_dead_worker_raises_collector_error_naming_it(when):
             if when == "during_collection":
                 sync_weights(collector, sampler)
             os.kill(pid, signal.SIGSTOP)
-            killer = threading.Timer(1.0, os.kill, (pid, signal.SIGKILL))
+            killer = threading.Timer(KILL_AFTER_S, os.kill, (pid, signal.SIGKILL))
             killer.start()
             doing = "while sending the policy weights" if when == "during_sync" else "while collecting a batch"
         t0 = time.monotonic()
@@ -79,7 +81,7 @@ def test_dead_worker_raises_collector_error_naming_it(when):
                 next(batches)
             else:
                 sync_weights(collector, sampler)
-        assert time.monotonic() - t0 < BOUND_S  # found dead, not timed out
+        assert time.monotonic() - t0 < KILL_AFTER_S + BOUND_S  # found dead, not timed out
     finally:
         if killer is not None:
             killer.join()
@@ -124,11 +126,11 @@ def test_train_keeps_finished_iterations_when_a_worker_dies(tmp_path, monkeypatc
         if len(calls) == 3:  # iteration 2's sync: iterations 0 and 1 are done
             killed.append(collector.procs[1].pid)
             os.kill(killed[0], signal.SIGKILL)
+            killed.append(time.monotonic())
         return sync_weights(collector, sampler)
 
     monkeypatch.setattr(erl.train, "sync_weights", sync_then_kill)
     run = tmp_path / "run"
-    t0 = time.monotonic()
     with pytest.raises(CollectorError) as info:
         train_via_point(run, "iterations=3", "checkpoint_every=3", "collector=multiprocess", "collector.workers=2")
     message = str(info.value)
@@ -136,4 +138,4 @@ def test_train_keeps_finished_iterations_when_a_worker_dies(tmp_path, monkeypatc
     assert re.search(_names(killed[0], "killed by signal SIGKILL"), message), message
     assert "rerun the same command to resume" in message
     assert load_checkpoint(run)["iteration"] == 2
-    assert time.monotonic() - t0 < 300
+    assert time.monotonic() - killed[1] < BOUND_S + CLOSE_S  # found, checkpointed and closed
