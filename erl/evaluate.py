@@ -105,6 +105,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     import erl.run.config  # noqa: F401  (registers the schemas)
     from erl.nets.policy import WeightSampler
     from erl.run.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from erl.run.devices import torch_threads
     from erl.run.safe_config import recorded_config
     from erl.train import EVAL_SEED_OFFSET, build, episode_metrics, episodic_env, evaluation_batch, violation_rates
 
@@ -124,7 +125,7 @@ def evaluate_run(run_dir: str | Path, episodes: int = 256, overrides: Sequence[s
     if num_threads is not None:
         config["num_threads"] = num_threads
     cfg = recorded_config(config, f"{source} with --set {' '.join(overrides)}" if overrides else source)
-    torch.set_num_threads(int(cfg.num_threads))
+    torch.set_num_threads(torch_threads(cfg)[0])
     parts = build(cfg)
     task, mp, policy = parts["eval_env"], parts["mp"], parts["policy"]
     policy.load_state_dict(ckpt["policy"])

@@ -23,6 +23,7 @@ import inspect
 import logging
 import math
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -39,7 +40,7 @@ import erl.run.config  # noqa: F401  (registers the structured-config schemas)
 from erl.collect.collection import (CollectorError, IterationSeeds, ShardFactory, close_collector, iteration_seed, make_collector,
                             shard_sizes, sync_weights)
 from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
-from erl.run.devices import resolve_device
+from erl.run.devices import resolve_device, torch_threads
 from erl.collect.episodic_env import EpisodicEnv, episodes
 from erl.collect.replanning_env import DecisionMPs, ReplanningEnv, decisions
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
@@ -49,6 +50,7 @@ from erl.algos.loss import loss_total
 from erl.run.metrics import MetricsLogger, read_metrics
 from erl.run.optim import check_finite, check_module_finite, make_lr_schedule, make_optimizer, minibatches
 from erl.run.paths import conf_dir
+from erl.run.rundir import LOCK_NAME, RunLock, RunLockedError, clear_previous_run
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY, WeightSampler
 from erl.algos.trust_region import TrustRegion
 
@@ -280,13 +282,21 @@ def evaluate(eval_env: EpisodicEnv | ReplanningEnv, actor, seed: int) -> dict[st
 
 
 def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
-    """Run (or resume) one training run into ``run_dir``; returns the last iteration's metrics."""
+    """Run (or resume) one training run into ``run_dir``, holding its lock (:class:`erl.run.rundir.RunLock`:
+    a second process on the same directory fails at once, naming this one); returns the last
+    iteration's metrics."""
     device = check_config(cfg)  # unknown keys, bad combinations, a device this machine lacks: before any work
     run_dir = Path(run_dir)
     log.info("run directory: %s", run_dir.resolve())
-    run_dir.mkdir(parents=True, exist_ok=True)
+    with RunLock(run_dir):
+        return _train(cfg, run_dir, device)
+
+
+def _train(cfg: DictConfig, run_dir: Path, device: torch.device) -> dict[str, float]:
     cfg_dict = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
-    torch.set_num_threads(cfg.num_threads)
+    threads, why = torch_threads(cfg)
+    log.info("torch threads: %d (%s)", threads, why)
+    torch.set_num_threads(threads)
     torch.manual_seed(cfg.seed)
 
     # ---------------------------------------------------------------- task, MP, networks
@@ -360,8 +370,12 @@ def train(cfg: DictConfig, run_dir: str | Path) -> dict[str, float]:
                     f"{metrics_csv} holds {done} iterations but {run_dir / CHECKPOINT_NAME} is missing, so the run cannot "
                     "resume; pass resume=false to start it over (replacing those metrics), or restore the checkpoint"
                 )
-        for stale in ("metrics.csv", CHECKPOINT_NAME):
-            (run_dir / stale).unlink(missing_ok=True)
+        # starting over: nothing of an earlier run stays to be mixed with this one (its rerun and MCAP
+        # logs, TensorBoard events, evaluations, checkpoint and metrics)
+        removed = clear_previous_run(run_dir)
+        if removed:
+            log.info("starting over in %s: removed the earlier run's %s", run_dir,
+                     ", ".join(sorted(p.name for p in removed)))
     if start_iter < cfg.iterations or not (run_dir / "config.yaml").exists():
         # a finished run keeps the config it was trained with (a later version's schema has more keys)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
@@ -582,21 +596,52 @@ def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool
 
 
 def _remove_if_only_hydra_files(run_dir: Path) -> None:
-    """Remove a run dir that holds nothing but what Hydra wrote on entry (.hydra/, the log)."""
-    if run_dir.is_dir() and all(p.name in (".hydra", "train.log") for p in run_dir.iterdir()):
+    """Remove a run dir that holds nothing but what Hydra wrote on entry (.hydra/, the log) and the
+    lock, and then its parents up to the experiment's directory while they are empty: a config
+    refused before any work leaves no directory behind."""
+    if run_dir.is_dir() and all(p.name in (".hydra", "train.log", LOCK_NAME) for p in run_dir.iterdir()):
         shutil.rmtree(run_dir, ignore_errors=True)
+        for parent in list(run_dir.parents)[:2]:  # <algo>_<mp>_<task>..., then logs/<name>
+            try:
+                parent.rmdir()  # only when empty
+            except OSError:
+                break
+
+
+def _last_checkpoint(run_dir: Path) -> int | None:
+    """The iteration the run directory's checkpoint holds, or None (none, or unreadable)."""
+    try:
+        ckpt = load_checkpoint(run_dir)
+    except Exception:  # noqa: BLE001 - a report of where the run stands, never a new failure
+        return None
+    return None if ckpt is None else int(ckpt["iteration"])
 
 
 @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
 def main(cfg: DictConfig) -> float:
-    """Hydra entry point (``erl-train``); returns the last success rate (for sweepers)."""
+    """Hydra entry point (``erl-train``); returns the last success rate (for sweepers).
+
+    A config refused before any work removes the run directory Hydra made for it; Ctrl-C prints
+    one line with the last checkpointed iteration and exits 130; interruptions and failures are
+    recorded in ``train.log``."""
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        resolve_device(cfg.device)
-    except ValueError:
-        _remove_if_only_hydra_files(run_dir)  # Hydra made it before this check could run
+        metrics = train(cfg, run_dir)
+    except KeyboardInterrupt:
+        done = _last_checkpoint(run_dir)
+        where = (f"the last checkpoint holds iteration {done} ({run_dir / CHECKPOINT_NAME})" if done is not None
+                 else "no iteration was checkpointed yet")
+        line = f"erl.train: interrupted; {where}: rerun the same command to resume"
+        log.warning(line)
+        print(line, file=sys.stderr)
+        raise SystemExit(130) from None
+    except RunLockedError as err:  # the directory is the other run's: leave it as it is
+        log.error("refused: %s", err)
         raise
-    metrics = train(cfg, run_dir)
+    except Exception as err:
+        log.error("failed: %s: %s", type(err).__name__, err)  # Hydra prints the traceback
+        _remove_if_only_hydra_files(run_dir)
+        raise
     value = metrics.get("eval/success_rate", metrics.get("train/success_rate", math.nan))
     return float(value)
 

@@ -294,8 +294,9 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     iterations: int = 20
-    #: torch intra-op threads per run (1 avoids oversubscription with parallel runs)
-    num_threads: int = 1
+    #: torch intra-op threads per run; null: every core for a lone run, the cores shared out among the
+    #: jobs of a parallel launcher (hydra/launcher=local: one each on 2 cores) (erl.run.devices.torch_threads)
+    num_threads: Optional[int] = None
     #: evaluate the mean policy on held-out contexts every N iterations (0: never)
     eval_every: int = 10
     num_eval: int = 64
@@ -344,7 +345,7 @@ def _finite(v) -> bool:
 RANGES: dict[str, tuple[str, Any]] = {
     "iterations": (">= 1", lambda v: v >= 1),
     "seed": (">= 0", lambda v: v >= 0),
-    "num_threads": (">= 1", lambda v: v >= 1),
+    "num_threads": ("null or >= 1 (null: every core, shared out among parallel jobs)", lambda v: v is None or v >= 1),
     "eval_every": (">= 0 (0: never)", lambda v: v >= 0),
     "num_eval": (">= 1", lambda v: v >= 1),
     "checkpoint_every": (">= 1", lambda v: v >= 1),

@@ -1,10 +1,13 @@
-"""The training device: checked before any work, with what to do when it is not there."""
+"""The training device, checked before any work with what to do when it is not there, and the
+number of torch threads a run uses."""
 
 from __future__ import annotations
 
+import os
+
 import torch
 
-__all__ = ["resolve_device"]
+__all__ = ["resolve_device", "torch_threads", "parallel_jobs"]
 
 _CUDA_INSTALL = ("install a CUDA build of PyTorch, e.g. `pip install torch==2.13.0 --index-url "
                  "https://download.pytorch.org/whl/cu128` (pick the CUDA version of your driver), then reinstall erl")
@@ -35,3 +38,35 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "mps" and torch.backends.mps.is_available():
         return device
     raise ValueError(f"device={name!r} is not available here; erl trains on cpu or cuda[:N]")
+
+
+def parallel_jobs() -> int | None:
+    """How many jobs the running Hydra multirun's launcher runs at once on this machine (joblib's
+    ``n_jobs``; -1: one per core), or None outside such a launcher (a lone run, the basic launcher's
+    one-after-another, a cluster launcher whose jobs each get their own cores)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+            return None
+        launcher = HydraConfig.get().launcher
+    except (ImportError, ValueError):
+        return None
+    if "joblib" not in str(launcher.get("_target_", "")).lower():
+        return None
+    jobs = int(launcher.get("n_jobs") or 1)
+    return (os.cpu_count() or 1) if jobs < 0 else jobs
+
+
+def torch_threads(cfg) -> tuple[int, str]:
+    """``(threads, reason)``: ``cfg.num_threads`` when set; else (null) every core this process may
+    use for a lone run, and the cores divided among the jobs of a parallel launcher (one each when
+    there are as many jobs as cores), so that parallel runs do not oversubscribe the machine."""
+    if cfg.get("num_threads") is not None:
+        return int(cfg.num_threads), "num_threads"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    jobs = parallel_jobs()
+    if jobs is not None and jobs > 1:
+        return max(1, cores // jobs), f"num_threads=null: {cores} cores shared by the launcher's {jobs} jobs at once"
+    return cores, f"num_threads=null: every core ({cores}) of this lone run"

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import itertools
 import sys
+from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-__all__ = ["SweepPreflight", "job_overrides", "check_job", "check_sweep"]
+__all__ = ["SweepPreflight", "job_overrides", "check_job", "check_sweep", "job_dir"]
 
 
 def job_overrides(overrides: list[str]) -> list[list[str]]:
@@ -51,9 +52,10 @@ def check_job(cfg: DictConfig) -> None:
     episodic_env(cfg, parts["env"], parts["mp"], parts["weight_map"], decision_mps=parts["decision_mps"])  # the episodes' env
 
 
-def check_sweep(overrides: list[str], config_name: str = "config") -> None:
-    """Compose and :func:`check_job` every job of the sweep ``overrides``; raise one ``ValueError``
-    naming each failing job (its overrides and the reason) if any fails."""
+def check_sweep(overrides: list[str], config_name: str = "config", hydra_overrides: list[str] = ()) -> None:
+    """Compose and :func:`check_job` every job of the sweep ``overrides`` (with the multirun's
+    ``hydra_overrides``, which place its run directories); raise one ``ValueError`` naming each
+    failing job (its overrides and the reason) and each run directory several jobs would share."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.utils import JobRuntime
@@ -63,7 +65,7 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
     from erl.run.paths import conf_dir
 
     jobs = job_overrides(overrides)
-    failures = []
+    failures, dirs = [], {}
     backup = get_gh_backup()  # inside a running Hydra app: set its global state aside, put it back after
     # initialize_config_dir also names the job (JobRuntime, "app" by default), which the launcher's
     # jobs then take as hydra.job.name (their log file <name>.log): keep the running app's name
@@ -72,8 +74,11 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir()), job_name=job_name):
-            for job in jobs:
+            for num, job in enumerate(jobs):
                 try:
+                    hydra_cfg = compose(config_name, overrides=[*job, *hydra_overrides], return_hydra_config=True)
+                    dirs.setdefault(job_dir(hydra_cfg, num),
+                                    []).append(job)
                     check_job(compose(config_name, overrides=job))
                 except Exception as err:  # noqa: BLE001 - every failure is reported, with its job
                     reason = " ".join(str(err).split())  # Hydra's wrapped errors span lines
@@ -82,9 +87,35 @@ def check_sweep(overrides: list[str], config_name: str = "config") -> None:
         GlobalHydra.instance().clear()
         restore_gh_from_backup(backup)
         JobRuntime.instance().set("name", job_name)
+    shared = [f"  {path}:\n" + "\n".join(f"    {' '.join(job)}" for job in sharing)
+              for path, sharing in dirs.items() if len(sharing) > 1]
+    parts = []
     if failures:
-        raise ValueError(f"{len(failures)} of the sweep's {len(jobs)} jobs would fail before training, so none was "
-                         "started:\n" + "\n".join(failures))
+        parts.append(f"{len(failures)} of the sweep's {len(jobs)} jobs would fail before training, so none was started:\n"
+                     + "\n".join(failures))
+    if shared:  # one run per directory: two jobs there would train into each other's files
+        parts.append(f"{len(shared)} run directories would each hold several of the sweep's {len(jobs)} jobs, so "
+                     "none was started (give hydra.sweep.subdir a part that tells them apart; the default names "
+                     "every override that changes what is trained):\n" + "\n".join(shared))
+    if parts:
+        raise ValueError("\n".join(parts))
+
+
+def job_dir(cfg: DictConfig, num: int = 0) -> str:
+    """The run directory (``hydra.sweep.dir``/``hydra.sweep.subdir``) of a job's config composed with
+    ``return_hydra_config=True``, resolved as its launcher resolves it (job number ``num``)."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf, open_dict
+
+    holder = HydraConfig.instance()
+    saved = holder.cfg
+    with open_dict(cfg):
+        cfg.hydra.job.num = num
+    holder.set_config(cfg)
+    try:
+        return str(Path(OmegaConf.select(cfg, "hydra.sweep.dir")) / str(OmegaConf.select(cfg, "hydra.sweep.subdir")))
+    finally:
+        holder.cfg = saved
 
 
 class SweepPreflight(Callback):
@@ -94,7 +125,8 @@ class SweepPreflight(Callback):
         # the basic sweeper's jobs: its configured params (hydra.sweeper.params), then the command line's
         params = config.hydra.sweeper.get("params") or {}
         try:
-            check_sweep([f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task))
+            check_sweep([f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task),
+                        hydra_overrides=list(config.hydra.overrides.hydra))
         except ValueError as err:
             # Hydra turns a callback's exceptions into warnings and launches the jobs anyway;
             # SystemExit is not an Exception, so it stops the multirun here
