@@ -3,7 +3,8 @@
 #   python -m erl.experiments.box_pushing size=short|medium|full
 #   python -m erl.experiments.box_pushing size=medium    # the 16-run reproduction at 5 M interactions
 #                                                        # (docs/results/box_pushing_medium/; rerun to resume)
-#   python -m erl.experiments.box_pushing size=full skip_train=true      # re-plot an existing sweep
+#   python -m erl.experiments.box_pushing size=full skip_train=true      # redraw an existing sweep from disk
+#   python -m erl.experiments.box_pushing size=medium skip_train=true final_eval=true   # and evaluate again
 #   python -m erl.experiments.box_pushing profiles_only=true             # velocity profiles only
 size: short
 seed: 0
@@ -13,7 +14,7 @@ seeds: [0, 1, 2, 3]
 task: box_pushing_dense
 run_name: experiments_box_pushing
 launcher: null            # e.g. local (joblib, 2 jobs) or slurm
-skip_train: false         # only plot an existing sweep under sweep_dir
+skip_train: false         # only redraw from disk: the runs' metrics, the final-eval CSVs, the profiles
 profiles_only: false      # only the velocity profiles (no sweep)
 sweep_dir: null           # default: <output dir>/sweep
 results_dir: null         # figures and tables; default: the Hydra output dir
@@ -21,6 +22,8 @@ finished_only: false      # plot only runs that reached `iterations` (an interim
 success_column: train/success_rate   # or eval/success_rate (every eval_every iterations)
 return_column: train/return
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval: null          # evaluate them: null after training only; true also with skip_train=true
+                          # (rewrites the *_final_eval*.csv); false never
 final_eval_jobs: 1        # evaluations at once (processes of one thread each; the same numbers)
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 # velocity profile

@@ -3,7 +3,8 @@
 # state (algo.replan_every) or is planned once (null). Also measures the continuity of position and
 # velocity at replanning points (float64) for BMP and ProDMP.
 #   python -m erl.experiments.replanning size=short|medium
-#   python -m erl.experiments.replanning size=medium skip_train=true   # re-plot
+#   python -m erl.experiments.replanning size=medium skip_train=true   # redraw from disk, evaluate nothing
+#   python -m erl.experiments.replanning size=medium skip_train=true final_eval=true   # and evaluate again
 size: short
 replan_every: [null, 25]
 algo: tce
@@ -12,13 +13,15 @@ task: box_pushing_friction_change
 seeds: [0]
 run_name: experiments_replanning
 launcher: null
-skip_train: false
+skip_train: false         # only redraw from disk: the runs' metrics, the final-eval CSVs, replanning_continuity.csv
 finished_only: false      # report only runs that reached `iterations` (an interim look at a running sweep)
 sweep_dir: null
 results_dir: null
 success_column: train/success_rate
 continuity_mps: [bmp, prodmp]
 final_eval_episodes: 0    # > 0: every finished run's checkpoint evaluated again on that many contexts
+final_eval: null          # evaluate them: null after training only; true also with skip_train=true
+                          # (rewrites the *_final_eval*.csv); false never
 final_eval_jobs: 1        # evaluations at once (processes of one thread each; the same numbers)
 final_eval_variants: {}   # {name: [key=value, ...]}: also evaluated on that changed task
 final_eval_baselines: {}  # {name: {runs: dir of seed_<k> runs, overrides: [key=value, ...]}}: evaluated beside the modes

@@ -3,18 +3,23 @@
 ``python -m erl.experiments.box_pushing size=short|medium|full [skip_train=true]``
 
 1. Launches the sweep ``python -m erl.train -m seed=0,1,2,3 mp=bmp,prodmp algo=bbrl,tce
-   task=box_pushing_dense iterations=… hydra.sweep.dir=…`` as a subprocess (``skip_train=true``
-   only re-plots an existing sweep). Both MPs have 9 basis per DoF in total (``conf/mp/``: BMP 9
+   task=box_pushing_dense iterations=… hydra.sweep.dir=…`` as a subprocess. ``skip_train=true``
+   only redraws the figures and tables from what is on disk: the runs' ``metrics.csv``, the final
+   evaluation's CSVs and the stored velocity profiles, which it leaves as they are. Both MPs have 9 basis per DoF in total (``conf/mp/``: BMP 9
    control points, 3 of them fixed by start position/velocity and end velocity 0; ProDMP 8 + goal).
    Runs resume from their checkpoints, and finished runs are skipped, when the command is rerun.
 2. Plots the success rate against environment interactions, mean and 95 % bootstrap CI over
    seeds (:mod:`erl.run.curves`), on the interactions all seeds reached, from each run's
    ``metrics.csv``; writes the curves (``box_pushing_curves.csv``) and the success at 1, 3 and 5 M
-   interactions (``box_pushing_table.csv``).
+   interactions (``box_pushing_table.csv``). With ``final_eval_episodes`` (``size=medium``: 256),
+   every finished run's checkpoint is evaluated again on that many held-out contexts
+   (:mod:`erl.experiments.final_evaluation`; ``box_pushing_final_eval.csv``, per run
+   ``box_pushing_final_eval_seeds.csv``): after training, or with ``final_eval=true`` also with
+   ``skip_train=true``; ``final_eval=false`` never.
 3. Plots the velocity of joint 3 (``joint3``, index 2) over the 2-s episode for both MPs from the
    final checkpoint's **mean policy** on a reset context (``source="checkpoint"``), and stores it
-   as ``box_pushing_joint_velocity.csv``, from which ``skip_train=true`` redraws it when the
-   checkpoints are gone (committed results keep no checkpoints). Without either (or with
+   as ``box_pushing_joint_velocity.csv``, from which ``skip_train=true`` redraws it
+   (``profile_source=checkpoint`` computes it again from the checkpoint). Without either (or with
    ``profile_source=prior``), it falls back to weights drawn from the trainer's initial policy,
    ``N(0, init_std² I)``, with the trainer's boundary values; the figure then says so. BMP starts
    and ends at exactly zero velocity by construction; ProDMP's end velocity is not zero.
@@ -38,7 +43,8 @@ import hydra
 import numpy as np
 import torch
 
-from erl.experiments.common import CONF_DIR, REPO_ROOT, report, save_figure, save_json, save_table, settings
+from erl.experiments.common import CONF_DIR, REPO_ROOT, load_json, report, save_figure, save_json, save_table, settings
+from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 from erl.run.paths import conf_dir
 
 __all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "learning_curves", "curve_rows",
@@ -370,11 +376,13 @@ def _source_label(run_dir: Path, iteration) -> str:
 def run(cfg, out_dir) -> dict:
     """Run (or re-plot) the sweep and the velocity profiles; writes PNGs, CSVs and ``box_pushing.json``."""
     s = settings(cfg)
+    evaluate = wants_final_evaluation(s)  # checked before the sweep starts
     out_dir = Path(s.get("results_dir") or out_dir).resolve()
     sweep_dir = Path(s["sweep_dir"]).resolve() if s.get("sweep_dir") else out_dir / "sweep"
     results: dict = {}
     paths = []
     runs = None
+    previous = load_json(out_dir / f"{NAME}.json")  # read before it is rewritten
     if not s.get("profiles_only", False):
         if not s.get("skip_train", False):
             results["sweep_seconds"] = launch_sweep(s, sweep_dir)
@@ -399,16 +407,19 @@ def run(cfg, out_dir) -> dict:
             results[f"{algo}_{mp}"] = {"final_interactions": float(c.x[-1]), "final_success": float(c.mean[-1]),
                                        "ci95": [float(c.lo[-1]), float(c.hi[-1])], "seeds": c.seeds,
                                        "short_seeds": c.short_seeds}
-        from erl.experiments.final_evaluation import final_evaluation
-
-        per_seed, final = final_evaluation({f"{algo}_{mp}": seeds for (algo, mp), seeds in runs.items()}, s)
-        if final:
-            paths.append(save_table(out_dir / "box_pushing_final_eval_seeds.csv", per_seed))
-            paths.append(save_table(out_dir / "box_pushing_final_eval.csv", final))
-            results["final_evaluation"] = final
+        if evaluate:
+            per_seed, final = final_evaluation({f"{algo}_{mp}": seeds for (algo, mp), seeds in runs.items()}, s)
+            if final:
+                paths.append(save_table(out_dir / "box_pushing_final_eval_seeds.csv", per_seed))
+                paths.append(save_table(out_dir / "box_pushing_final_eval.csv", final))
+                results["final_evaluation"] = final
+        else:  # what an earlier evaluation wrote, left as it is (the JSON keeps its exact numbers)
+            _, final = stored_final_evaluation(out_dir, NAME)
+            if final:
+                results["final_evaluation"] = previous.get("final_evaluation", final)
     stored = out_dir / PROFILE_CSV
-    if s.get("skip_train", False) and stored.exists() and s.get("profile_source", "auto") == "auto" and not _has_checkpoints(s, runs):
-        profiles = load_profiles(stored)  # the committed results hold no checkpoints
+    if s.get("skip_train", False) and stored.exists() and s.get("profile_source", "auto") == "auto":
+        profiles = load_profiles(stored)  # a redraw: profile_source=checkpoint computes them again
     else:
         profiles = velocity_profiles(s, runs)
         paths.append(save_profiles(profiles, stored))
@@ -418,11 +429,6 @@ def run(cfg, out_dir) -> dict:
     results["profile_arrays"] = profiles
     results["paths"] = [str(p) for p in paths]
     return results
-
-
-def _has_checkpoints(s: dict, runs) -> bool:
-    seeds = (runs or {}).get((s["profile_algo"], s["mps"][0]), {})
-    return bool(seeds) and (seeds[min(seeds)] / "checkpoint.pt").exists()
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name=NAME)

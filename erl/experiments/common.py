@@ -17,7 +17,8 @@ from typing import Any
 from erl.run.paths import conf_dir
 from erl.run.tables import save_table
 
-__all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "save_json", "save_figure", "report"]
+__all__ = ["CONF_DIR", "REPO_ROOT", "settings", "load_config", "save_table", "load_table", "save_json", "load_json",
+           "save_figure", "report"]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: absolute path of ``conf/experiments`` (Hydra's ``config_path``; ``erl/conf`` in a wheel)
@@ -116,6 +117,42 @@ def save_json(path: str | Path, data: Mapping) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_clean(dict(data)), indent=2) + "\n")
     return path
+
+
+def load_json(path: str | Path) -> dict:
+    """The JSON object :func:`save_json` wrote to ``path``; ``{}`` where there is no such file.
+
+    Raises:
+        ValueError: naming ``path`` if it holds no JSON object.
+    """
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); restore it from version control or delete it") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} holds a JSON {type(data).__name__}, not the object an experiment writes")
+    return data
+
+
+def _cell(text: str) -> Any:
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return {"True": True, "False": False}.get(text, text)
+
+
+def load_table(path: str | Path) -> list[dict]:
+    """The rows :func:`save_table` wrote to ``path``, numbers as ``int``/``float``; an empty cell
+    (a row without that column) is left out of its row, as it was before it was written."""
+    import csv
+
+    with open(path, newline="") as f:
+        return [{k: _cell(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:

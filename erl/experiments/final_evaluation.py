@@ -3,11 +3,46 @@ than the training's periodic evaluation (:mod:`erl.evaluate`), summarised per mo
 
 from __future__ import annotations
 
-__all__ = ["final_evaluation", "differences", "FINAL_KEYS"]
+from pathlib import Path
+
+__all__ = ["final_evaluation", "differences", "wants_final_evaluation", "stored_final_evaluation", "FINAL_KEYS"]
 
 #: what a mode's row holds beside the success rate, where the evaluation reports it
 FINAL_KEYS = ("success_rate", "return", "final_pos_error", "final_rot_error", "energy", "jerk", "vel_violation_rate",
               "acc_violation_rate")
+
+
+def wants_final_evaluation(s: dict) -> bool:
+    """Whether a report evaluates the checkpoints again: ``final_eval`` true or false, or null (the
+    default) for after training but not with ``skip_train=true``, which only redraws from what is
+    on disk (the runs' metrics and the final-evaluation CSVs an earlier evaluation wrote).
+
+    Raises:
+        ValueError: for a ``final_eval`` that is not true, false or null, or true without
+            ``final_eval_episodes``.
+    """
+    flag = s.get("final_eval")
+    if flag is None:
+        return not s.get("skip_train", False)
+    if not isinstance(flag, bool):
+        raise ValueError(f"final_eval must be true, false or null (evaluate after training only), got {flag!r}")
+    if flag and not s.get("final_eval_episodes"):
+        raise ValueError(f"final_eval=true evaluates the checkpoints on final_eval_episodes contexts each, but "
+                         f"final_eval_episodes is {s.get('final_eval_episodes')!r}; pass final_eval_episodes=256 "
+                         "(size=medium's) or more")
+    return flag
+
+
+def stored_final_evaluation(out_dir: str | Path, name: str) -> tuple[list[dict], list[dict]]:
+    """The ``(per-seed rows, per-mode rows)`` an earlier :func:`final_evaluation` left in
+    ``<out_dir>/<name>_final_eval_seeds.csv`` and ``<name>_final_eval.csv`` (read, never rewritten);
+    ``[]`` for a file that is not there."""
+    from erl.experiments.common import load_table
+
+    out_dir = Path(out_dir)
+    paths = (out_dir / f"{name}_final_eval_seeds.csv", out_dir / f"{name}_final_eval.csv")
+    per_seed, per_mode = (load_table(p) if p.exists() else [] for p in paths)
+    return per_seed, per_mode
 
 
 def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tuple[list[dict], list[dict]]:

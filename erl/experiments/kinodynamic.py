@@ -14,7 +14,11 @@
 3. With ``final_eval_episodes`` (``size=medium``: 256), evaluates every finished run's checkpoint
    again on that many held-out contexts (:mod:`erl.experiments.final_evaluation`): the mean policy's
    success with a bootstrap CI over seeds and its share of episodes beyond the limits
-   (``kinodynamic_final_eval.csv``, per run ``kinodynamic_final_eval_seeds.csv``).
+   (``kinodynamic_final_eval.csv``, per run ``kinodynamic_final_eval_seeds.csv``); after training,
+   or with ``final_eval=true`` also with ``skip_train=true`` (``final_eval=false``: never).
+
+``skip_train=true`` only redraws the figure and tables from what is on disk: the runs'
+``metrics.csv`` and the final evaluation's CSVs, which it reads and leaves as they are.
 """
 
 from __future__ import annotations
@@ -25,8 +29,8 @@ from pathlib import Path
 import hydra
 
 from erl.experiments.box_pushing import finished_runs, launch_sweep, learning_curves
-from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
-from erl.experiments.final_evaluation import final_evaluation
+from erl.experiments.common import CONF_DIR, load_json, report, save_figure, save_json, save_table, settings
+from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "sweep_modes", "curve_rows", "main"]
 
@@ -133,7 +137,9 @@ def curve_rows(column: str, curves: dict) -> list[dict]:
 def run(cfg, out_dir) -> dict:
     """Run (or re-plot) the sweep; writes ``kinodynamic.png``, its CSVs and ``kinodynamic.json``."""
     s = settings(cfg)
+    evaluate = wants_final_evaluation(s)  # checked before the sweep starts
     out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, s["modes"])
+    previous = load_json(out_dir / f"{NAME}.json")  # read before it is rewritten
     violations = mode_curves(runs, s["violation_column"])
     success = mode_curves(runs, s["success_column"])
     paths = [plot(violations, success, s["success_column"], out_dir / "kinodynamic.png", s)]
@@ -141,10 +147,14 @@ def run(cfg, out_dir) -> dict:
     paths.append(save_table(out_dir / "kinodynamic_curves.csv", rows))
     table = summary_table(runs, s["violation_column"], success)
     paths.append(save_table(out_dir / "kinodynamic_table.csv", table))
-    per_seed, final = final_evaluation(runs, s)
-    if final:
-        paths.append(save_table(out_dir / "kinodynamic_final_eval_seeds.csv", per_seed))
-        paths.append(save_table(out_dir / "kinodynamic_final_eval.csv", final))
+    if evaluate:
+        per_seed, final = final_evaluation(runs, s)
+        if final:
+            paths.append(save_table(out_dir / "kinodynamic_final_eval_seeds.csv", per_seed))
+            paths.append(save_table(out_dir / "kinodynamic_final_eval.csv", final))
+    else:  # what an earlier evaluation wrote, left as it is (the JSON keeps its exact numbers)
+        _, final = stored_final_evaluation(out_dir, NAME)
+        final = previous.get("final_evaluation", final) if final else final
     results.update(table=table, final_evaluation=final)
     paths.append(save_json(out_dir / "kinodynamic.json", results))
     results["paths"] = [str(p) for p in paths]

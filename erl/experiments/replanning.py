@@ -15,11 +15,17 @@
    ``replanning_final_eval.csv`` per mode (success with a bootstrap CI over seeds, return, final
    errors, energy, jerk) and ``replanning_final_eval_seeds.csv`` per run; ``final_eval_baselines``
    adds runs trained elsewhere, evaluated on this task (``size=medium``: the box-pushing sweep's
-   TCE+BMP runs, trained without the change, under ``task.change=friction``).
+   TCE+BMP runs, trained without the change, under ``task.change=friction``). The evaluation runs
+   after training, or with ``final_eval=true`` also with ``skip_train=true`` (``final_eval=false``:
+   never).
 3. Measures the continuity at replanning points on the task itself: episodes of
    :class:`erl.collect.replanning_env.ReplanningEnv` with random weights, for each MP of
    ``continuity_mps``, and the largest ``|plan(t_k) - state(t_k)|`` over positions and velocities of
    every decision, from the measured and from the desired state (float64; ``replanning_continuity.csv``).
+
+``skip_train=true`` only redraws the figure and tables from what is on disk: the runs'
+``metrics.csv``, the final evaluation's CSVs and ``replanning_continuity.csv`` (measured only where
+it is missing), which it reads and leaves as they are.
 """
 
 from __future__ import annotations
@@ -30,8 +36,8 @@ from pathlib import Path
 import hydra
 import torch
 
-from erl.experiments.common import CONF_DIR, report, save_figure, save_json, save_table, settings
-from erl.experiments.final_evaluation import differences, final_evaluation
+from erl.experiments.common import CONF_DIR, load_json, load_table, report, save_figure, save_json, save_table, settings
+from erl.experiments.final_evaluation import differences, final_evaluation, stored_final_evaluation, wants_final_evaluation
 from erl.experiments.kinodynamic import curve_rows, find_runs, mode_curves, sweep_modes
 
 __all__ = ["run", "sweep_command", "continuity", "summary_table", "main"]
@@ -180,33 +186,47 @@ def run(cfg, out_dir) -> dict:
     exploration noise a re-planned episode can correct a sampled plan, the mean policy's cannot
     show that."""
     s = settings(cfg)
+    evaluate = wants_final_evaluation(s)  # checked before the sweep starts
     out_dir, runs, results = sweep_modes(s, out_dir, sweep_command, NAME, [_mode(r) for r in s["replan_every"]])
+    previous = load_json(out_dir / f"{NAME}.json")  # read before it is rewritten
     columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))
     curves = {column: mode_curves(runs, column) for column in columns}
     rows = [r for column in columns for r in curve_rows(column, curves[column])]
     paths = [save_table(out_dir / "replanning_curves.csv", rows)]
     table = summary_table(curves, s["success_column"])
     paths.append(save_table(out_dir / "replanning_table.csv", table))
-    per_seed, final = final_evaluation(runs, s)
-    baselines, overrides = {}, {}
-    for name, b in (s.get("final_eval_baselines") or {}).items():  # runs trained elsewhere, on this task
-        seeds = find_runs(Path(b["runs"]).parent, [Path(b["runs"]).name]).get(Path(b["runs"]).name)
-        if not seeds:
-            raise FileNotFoundError(f"final_eval_baselines.{name}: no seed_<k> runs under {b['runs']}")
-        baselines[name], overrides[name] = seeds, list(b.get("overrides") or [])
-    if baselines:
-        rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)
-        per_seed, final = per_seed + rows, final + modes
+    if evaluate:
+        per_seed, final = final_evaluation(runs, s)
+        baselines, overrides = {}, {}
+        for name, b in (s.get("final_eval_baselines") or {}).items():  # runs trained elsewhere, on this task
+            seeds = find_runs(Path(b["runs"]).parent, [Path(b["runs"]).name]).get(Path(b["runs"]).name)
+            if not seeds:
+                raise FileNotFoundError(f"final_eval_baselines.{name}: no seed_<k> runs under {b['runs']}")
+            baselines[name], overrides[name] = seeds, list(b.get("overrides") or [])
+        if baselines:
+            rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)
+            per_seed, final = per_seed + rows, final + modes
+    else:  # what an earlier evaluation wrote, baselines included, left as it is
+        per_seed, final = stored_final_evaluation(out_dir, NAME)
     paths.insert(0, plot(curves, out_dir / "replanning.png", s, final))
-    if final:
+    differences_csv = out_dir / "replanning_final_eval_differences.csv"
+    if evaluate and final:
         paths.append(save_table(out_dir / "replanning_final_eval_seeds.csv", per_seed))
         paths.append(save_table(out_dir / "replanning_final_eval.csv", final))
         diffs = differences(per_seed, [row["mode"] for row in final])
         if diffs:
-            paths.append(save_table(out_dir / "replanning_final_eval_differences.csv", diffs))
+            paths.append(save_table(differences_csv, diffs))
         results["final_differences"] = diffs
-    gaps = continuity(s["task"], s["continuity_mps"])
-    paths.append(save_table(out_dir / "replanning_continuity.csv", gaps))
+    elif final:  # the JSON keeps the exact numbers it had; the CSVs hold 6 digits
+        results["final_differences"] = previous.get("final_differences",
+                                                    load_table(differences_csv) if differences_csv.exists() else [])
+        final = previous.get("final_evaluation", final)
+    continuity_csv = out_dir / "replanning_continuity.csv"
+    if s.get("skip_train", False) and continuity_csv.exists():  # a redraw measures nothing
+        gaps = previous.get("continuity", load_table(continuity_csv))
+    else:
+        gaps = continuity(s["task"], s["continuity_mps"])
+        paths.append(save_table(continuity_csv, gaps))
     results.update(table=table, continuity=gaps, final_evaluation=final)
     paths.append(save_json(out_dir / "replanning.json", results))
     results["paths"] = [str(p) for p in paths]
