@@ -98,6 +98,8 @@ class Curve:
 
     x: np.ndarray
     per_seed: np.ndarray  # [S, n]
+    #: one key per row of ``per_seed``: a seed, or any sortable key (``erl.plot`` keys two runs of
+    #: one seed as ``(seed, run dir)``)
     seeds: list
     mean: np.ndarray = field(init=False)
     lo: np.ndarray = field(init=False)
