@@ -40,7 +40,7 @@ IGNORED_OVERRIDES = ("mp", "algo", "task", "seed", "name", "resume", "extend", "
 IGNORED_NODES = ("logger", "collector", "hydra")
 
 #: longest suffix written out; a longer one keeps its start and a digest of the whole
-MAX_SUFFIX = 96
+MAX_SUFFIX = 200
 
 #: what erl.train and its loggers write into a run directory (globs), besides Hydra's own files
 RUN_OUTPUTS = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.csv", "metrics.csv.tmp", "config.yaml",
