@@ -77,6 +77,11 @@ def sweep_command(s: dict, sweep_dir: Path) -> list[str]:
     if s.get("launcher"):
         cmd.append(f"hydra/launcher={s['launcher']}")
     cmd += [str(o) for o in (s.get("overrides") or [])]
+    if not any(str(o).startswith("hydra.sweep.subdir=") for o in cmd):
+        # the sweep's runs by their choices alone (its overrides are every run's): the directories
+        # a committed sweep was trained in, whatever erl.train's default names add
+        cmd.append("hydra.sweep.subdir=${hydra:runtime.choices.algo}_${hydra:runtime.choices.mp}_"
+                   "${hydra:runtime.choices.task}/seed_${seed}")
     return cmd
 
 

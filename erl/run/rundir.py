@@ -35,7 +35,7 @@ LOCK_NAME = ".lock"
 #: algorithm and task choices and the seed are in its path, the others are keys a resumed run may
 #: change (erl.run.checkpoint.RESUME_FREE_KEYS) and where runs are written
 IGNORED_OVERRIDES = ("mp", "algo", "task", "seed", "name", "resume", "extend", "iterations", "progress",
-                     "num_threads", "eval_every", "checkpoint_every")
+                     "num_threads", "task.num_threads", "eval_every", "checkpoint_every")
 #: config nodes none of whose keys change what is trained (how it is logged, collected, launched)
 IGNORED_NODES = ("logger", "collector", "hydra")
 

@@ -152,3 +152,25 @@ def test_threads_default_to_every_core_and_are_shared_under_a_parallel_launcher(
     monkeypatch.setattr(devices, "parallel_jobs", lambda: 2)
     n, why = torch_threads(OmegaConf.create({"num_threads": None}))
     assert n == max(1, cores // 2) and "2 jobs at once" in why
+
+
+def test_the_committed_box_pushing_sweep_resumes_in_its_directories():
+    """The experiment's sweep command names its runs by their choices, so rerunning it finds the 16
+    committed runs (the default names would add budget=full and start 16 new ones)."""
+    from hydra import compose, initialize_config_dir
+
+    import erl.run.config  # noqa: F401  (registers the schemas the options extend)
+    from erl.experiments import box_pushing
+    from erl.experiments.common import load_config
+    from erl.run.paths import conf_dir
+    from erl.run.preflight import job_dir, job_overrides
+
+    s = load_config("box_pushing", "medium")
+    cmd = box_pushing.sweep_command(s, Path(s["sweep_dir"]))
+    overrides = cmd[cmd.index("-m", 3) + 1:]
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+        dirs = [job_dir(compose("config", overrides=job, return_hydra_config=True), num)
+                for num, job in enumerate(job_overrides(overrides))]
+    assert len(dirs) == 16 and len(set(dirs)) == 16
+    for d in dirs:
+        assert (ROOT / d / "metrics.csv").exists(), d
