@@ -35,6 +35,10 @@ _BAD_WARNINGS = [int(w) for w in (
 _STATE_SPEC = mujoco.mjtState.mjSTATE_PHYSICS
 _INTEGRATION_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 _STAGE_NONE, _STAGE_VEL = int(mujoco.mjtStage.mjSTAGE_NONE), int(mujoco.mjtStage.mjSTAGE_VEL)
+#: joint positions / velocities (rad, rad/s) at or beyond this, measured or desired, are a blown-up
+#: episode: a state has failed, a desired value cannot be tracked (NaN fails the comparisons too)
+HUGE_VALUE = 1e8
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
@@ -118,6 +122,11 @@ class BoxPushingEnv(EnvBase):
     Physical instability (non-finite or huge state, MuJoCo's bad-qpos/qvel/qacc/ctrl or full-buffer
     warnings) ends that episode: reward -1000 at that step and 0 afterwards, ``done`` from that step
     on, ``unstable=True``, and the state is rolled back to the last finite one; the batch continues.
+    A desired position or velocity (or "pd" action) that is NaN, inf or beyond :data:`HUGE_VALUE` in
+    magnitude (extreme MP weights) ends its episode the same way at its step, before any torque of it
+    is applied; of such a request, the outputs ``pos_des`` / ``vel_des`` keep what float32 can hold and
+    report the held joint positions and zero velocity for the rest, so every output stays finite.
+    The other episodes of the batch are bit for bit what they are without the failing one.
 
     Differences to [4]: the rod tip is 0.30 m below the flange (fancy_gym: 0.195 m) and the arm's base
     stands at x = 0.05 m (fancy_gym: 0.16 m), because with fancy_gym's base the rod-down start is out
@@ -280,9 +289,7 @@ class BoxPushingEnv(EnvBase):
         x = np.asarray(x, dtype=np.float64)
         if x.shape != shape:
             raise ValueError(f"{name} must have shape {list(shape)}, got {list(x.shape)}")
-        if not np.isfinite(x).all():
-            raise ValueError(f"{name} must be finite; it has NaN or inf entries")
-        return x
+        return x  # NaN, inf or huge entries end their episode (run_episodes, _step_batch), not the batch
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -531,6 +538,9 @@ class BoxPushingEnv(EnvBase):
             ``goal_pos``, ``goal_quat``, ``rod_tip_pos``, ``final_pos_error``, ``final_rot_error``,
             ``energy``, ``jerk``, ``body_pos``, ``body_quat``) plus ``pd_torque`` [N, T, 7] (the
             +-10 N m PD part a) and ``rod_axis_z`` [N, T + 1].
+
+        An episode whose desired trajectory is NaN, inf or huge (:data:`HUGE_VALUE`) at some step fails
+        there, as a physics failure (see the class docstring); only shapes are refused.
         """
         n, T, D = self.num_envs, NUM_STEPS, NUM_DOF
         pos_des = self._as_array(pos_des, "pos_des", (n, T, D))
@@ -545,10 +555,20 @@ class BoxPushingEnv(EnvBase):
             "tau": np.zeros((n, T, D)), "a": np.zeros((n, T, D)),
             "bad_step": np.full(n, -1, dtype=np.int64),
         }
-        self._track(pos_des, vel_des, buf)
+        extreme = ~(np.abs(pos_des) < HUGE_VALUE) | ~(np.abs(vel_des) < HUGE_VALUE)  # [N, T, D]
+        step_bad = extreme.any(axis=2)
+        first_bad = np.where(step_bad.any(axis=1), step_bad.argmax(axis=1), T)  # T: none
+        # The entries from an episode's first extreme step on are never tracked (it fails there):
+        # zeros keep NaN and inf out of the PD law's arithmetic.
+        self._track(np.where(extreme, 0.0, pos_des), np.where(extreme, 0.0, vel_des), buf, first_bad)
         self._fresh[:] = False
         self._t[:] = T
         self._hist_q[:], self._hist_tau[:] = buf["qpos"][..., :D], buf["tau"]
+        # What float32 cannot hold of a request is reported as the held state (the joints' positions
+        # from the failing step on, zero velocity): such entries only exist from that step on.
+        held = ~(np.abs(pos_des) <= _F32_MAX)
+        pos_des = np.where(held, buf["qpos"][:, :T, :D], pos_des)
+        vel_des = np.where(~(np.abs(vel_des) <= _F32_MAX), 0.0, vel_des)
         return self._episode_output(buf, pos_des, vel_des)
 
     def _episode_batch(self) -> Batch:
@@ -562,7 +582,7 @@ class BoxPushingEnv(EnvBase):
             self._batch = b
         return self._batch
 
-    def _track(self, pos_des: np.ndarray, vel_des: np.ndarray, buf: dict) -> None:
+    def _track(self, pos_des: np.ndarray, vel_des: np.ndarray, buf: dict, first_bad: np.ndarray) -> None:
         """Whole episodes of every env: the PD law, once per control step for all envs in numpy, and
         the control step's substeps in C for all envs at once (``mujoco.batch``, the GIL released).
 
@@ -572,6 +592,9 @@ class BoxPushingEnv(EnvBase):
         the kinematics and bias forces of the new state (as ``mj_step1``) and continues from them, and
         the final states go back to the ``MjData`` for the step-level API. Kept in Python, not C,
         because the feedback law needs the state of every control step.
+
+        ``first_bad`` [N]: the control step at whose start each env fails before applying any torque
+        (its desired trajectory is extreme there), ``T`` for none.
         """
         n, T, D = self.num_envs, NUM_STEPS, NUM_DOF
         envs = np.arange(n)
@@ -586,7 +609,8 @@ class BoxPushingEnv(EnvBase):
             if t > 0:
                 # Instability during step t - 1: non-finite or huge state (NaN fails the comparisons),
                 # or MuJoCo's warnings (their counters only grow, so checking them at the end suffices).
-                bad = ~((np.abs(qpos[:, t]).max(axis=1) < 1e8) & (np.abs(qvel[:, t]).max(axis=1) < 1e8)) | raised
+                huge = ~((np.abs(qpos[:, t]).max(axis=1) < HUGE_VALUE) & (np.abs(qvel[:, t]).max(axis=1) < HUGE_VALUE))
+                bad = huge | raised
                 if t == T:
                     bad |= ((b.warning[:, _BAD_WARNINGS, 1] + self._warn0) > 0).any(axis=1)
                 bad &= alive
@@ -596,7 +620,16 @@ class BoxPushingEnv(EnvBase):
                         self._fail(self._datas[k], int(k), t - 1, buf)
                     alive &= ~bad
                     ids = np.flatnonzero(alive)
-            if t == T or (ids is not None and ids.size == 0):
+            if t == T:
+                break
+            hit = alive & (first_bad == t)
+            if hit.any():  # an untrackable desired state at step t: failed at t, held from t on
+                for k in np.flatnonzero(hit):
+                    self._in_batch[k] = False
+                    self._fail(self._datas[k], int(k), t, buf)
+                alive &= ~hit
+                ids = np.flatnonzero(alive)
+            if ids is not None and ids.size == 0:
                 break
             if self._change is not None and np.any(self._change.step == t):
                 self._on_control_step(t, envs)
@@ -842,8 +875,16 @@ class BoxPushingEnv(EnvBase):
     def _step_batch(self, envs: np.ndarray, action: np.ndarray, out: dict) -> None:
         """One control step of ``envs`` (all active): the torques of all of them at once in numpy,
         the substeps in the batch. An env's state stays in the batch until its episode ends
-        (:meth:`_leave_batch`), fails, or it is reset; the readers take it from there (:meth:`_gather`)."""
+        (:meth:`_leave_batch`), fails, or it is reset; the readers take it from there (:meth:`_gather`).
+        An env whose action is NaN or inf (in "pd" mode also huge, :data:`HUGE_VALUE`) is not stepped:
+        it fails at this step, as a physics failure; finite torques are clipped or judged by the physics."""
         D = NUM_DOF
+        act = action[envs]
+        if self.action_mode == "pd":
+            extreme = ~(np.abs(act) < HUGE_VALUE).all(axis=1)  # NaN fails the comparison
+        else:
+            extreme = ~np.isfinite(act).all(axis=1)
+        act = np.where(extreme[:, None], 0.0, act)  # never applied: keeps NaN and inf out of the arithmetic
         enter = envs[~self._in_batch[envs]]
         if enter.size:
             self._enter_batch(enter)
@@ -857,22 +898,24 @@ class BoxPushingEnv(EnvBase):
                 b.set_models(self._models)  # the batch reads the edited models again
         qpos, qvel, bias = v["qpos"][envs], v["qvel"][envs], v["qfrc_bias"][envs, :D]
         if self.action_mode == "pd":
-            a, tau = _pd_torque(action[envs, :D], action[envs, D:], qpos[:, :D], qvel[:, :D], bias)
+            a, tau = _pd_torque(act[:, :D], act[:, D:], qpos[:, :D], qvel[:, :D], bias)
         else:
-            tau = np.clip(action[envs], -TAU_MAX, TAU_MAX) if self.clip_torque else action[envs].copy()
+            tau = np.clip(act, -TAU_MAX, TAU_MAX) if self.clip_torque else act
             # Effort is charged on the torque beyond gravity/Coriolis compensation, which is
             # the PD part a in "pd" mode (and fancy_gym's step-level action).
             a = tau - bias
+        a[extreme], tau[extreme] = 0.0, 0.0
         out["a"][envs], out["tau"][envs] = a, tau
         v["ctrl"][envs] = tau
         raised = np.zeros(envs.size, dtype=bool)
-        try:
-            b.step(envs, nstep=NUM_SUBSTEPS, stage=_STAGE_VEL)
-        except SimulationError as err:  # MuJoCo raised in these envs; they kept their state
-            raised = np.isin(envs, err.ids)
+        if not extreme.all():
+            try:
+                b.step(envs[~extreme], nstep=NUM_SUBSTEPS, stage=_STAGE_VEL)
+            except SimulationError as err:  # MuJoCo raised in these envs; they kept their state
+                raised = np.isin(envs, err.ids)
         new_q, new_v = v["qpos"][envs], v["qvel"][envs]
         s = new_q.sum(axis=1) + new_v.sum(axis=1)
-        bad = raised | ~np.isfinite(s) | (np.abs(s) > 1e8)
+        bad = raised | extreme | ~np.isfinite(s) | (np.abs(s) > HUGE_VALUE)
         bad |= ((b.warning[envs][:, _BAD_WARNINGS, 1] + self._warn0[envs]) > 0).any(axis=1)
         out["obs"][envs] = self._observations(new_q, new_v, v["site_xpos"][envs], envs)
         out["rodz"][envs] = v["xmat"][envs, self._idx.rod_body, 8]

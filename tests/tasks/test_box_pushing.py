@@ -480,10 +480,6 @@ def test_bad_episode_and_step_inputs(env4):
         env4.run_episodes(pos[:, :50], vel)
     with pytest.raises(ValueError, match=r"vel_des must have shape"):
         env4.run_episodes(pos, vel[..., :6])
-    bad = pos.clone()
-    bad[0, 3, 2] = float("nan")
-    with pytest.raises(ValueError, match="must be finite"):
-        env4.run_episodes(bad, vel)
     td["action"] = torch.zeros(4, 7)
     with pytest.raises(ValueError, match=r"action \(pd mode\) must have shape \[4, 14\]"):
         env4.step(td)
