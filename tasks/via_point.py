@@ -322,29 +322,38 @@ class ViaPointEnv(EnvBase):
             ``context``) plus ``via_error`` ``[N]`` (m, worst via-point) and
             ``final_vel`` ``[N]`` (m/s); for ``D <= 3`` also what :attr:`render_spec` draws,
             ``mass_pos`` ``[N, T+1, 3]`` and ``via_points`` ``[N, V, 3]`` (zero-padded to 3D).
+
+        An episode whose desired trajectory or rollout float32 cannot hold (NaN, inf, beyond
+        3.4e38: extreme MP weights) is ``unstable`` with every output finite: it holds its start
+        state (``pos`` the start, ``vel`` and ``action`` 0), and its ``pos_des`` / ``vel_des`` keep
+        what float32 holds of the request, the start position / 0 elsewhere. The other episodes are
+        bit for bit what they are without it; only shapes are refused.
         """
         n, t, d = self.num_envs, self.num_steps, self.num_dof
         expected = (n, t, d)
-        checked = []
         for name, value in (("pos_des", pos_des), ("vel_des", vel_des)):
             if tuple(value.shape) != expected:
                 raise ValueError(f"{name} must have shape [N, T, D] = {list(expected)}, got {list(value.shape)}")
-            value32 = value.to(self.device, torch.float32)  # the simulation's dtype
-            finite = torch.isfinite(value32).flatten(1).all(-1)
-            if not finite.all():  # a caller's bug, not an unstable rollout: say so (as box pushing does)
-                beyond = " (beyond float32's range)" if torch.isfinite(value).all() else ""
-                raise ValueError(f"{name} must be finite{beyond}; envs {torch.nonzero(~finite).flatten().tolist()} "
-                                 "have NaN or inf entries")
-            checked.append(value32)
-        pos_des, vel_des = checked
+        pos_des = pos_des.to(self.device, torch.float32)  # the simulation's dtype
+        vel_des = vel_des.to(self.device, torch.float32)
+        lost = ~torch.isfinite(pos_des) | ~torch.isfinite(vel_des)  # [N, T, D]: entries float32 cannot hold
+        held = lost.flatten(1).any(-1)  # [N]
         x0 = torch.stack([self._init_pos, torch.zeros_like(self._init_pos)], -1)  # [N, D, 2]
-        u = torch.stack([pos_des, vel_des], -1)  # [N, T, D, 2]
+        u = torch.stack([pos_des, vel_des], -1).masked_fill(held.view(n, 1, 1, 1), 0.0)  # [N, T, D, 2]
         # x_t = A^t x_0 + sum_j A^(t-1-j) B u_j   for t = 0..T
         x = x0.reshape(n * d, 2) @ self._free.T + u.transpose(1, 2).reshape(n * d, t * 2) @ self._forced.T
         x = x.reshape(n, d, t + 1, 2)
         pos, vel = x[..., 0].transpose(1, 2).contiguous(), x[..., 1].transpose(1, 2).contiguous()  # [N, T+1, D]
         torque = self.kp * (pos_des - pos[:, :-1]) + self.kd * (vel_des - vel[:, :-1])
-        unstable = ~(pos.abs().flatten(1).amax(-1) < 1e3)  # also catches NaN
+        held |= ~(torch.isfinite(pos).flatten(1).all(-1) & torch.isfinite(vel).flatten(1).all(-1)
+                  & torch.isfinite(torque).flatten(1).all(-1))  # finite requests that overflow float32
+        if held.any():
+            start = self._init_pos.unsqueeze(1)  # [N, 1, D]
+            rows = held.view(n, 1, 1)
+            pos, vel = torch.where(rows, start, pos), vel.masked_fill(rows, 0.0)
+            torque = torque.masked_fill(rows, 0.0)
+            pos_des, vel_des = torch.where(lost, start, pos_des), vel_des.masked_fill(lost, 0.0)
+        unstable = ~(pos.abs().flatten(1).amax(-1) < 1e3) | held  # also catches NaN
         reward = -self.action_weight * (torque**2).sum(-1) * self.dt  # [N, T]
         via_pos, via_step = self._via()  # [N, V, D], [N, V]
         via_q = pos.gather(1, via_step.unsqueeze(-1).expand(-1, -1, d))  # [N, V, D]

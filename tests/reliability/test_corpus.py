@@ -179,9 +179,7 @@ def test_task_bad_input_is_named(case):
 
 @pytest.mark.parametrize("bad, match", [
     (torch.zeros(2, 10, 2), "pos_des must have shape \\[N, T, D\\] = \\[2, 100, 2\\], got \\[2, 10, 2\\]"),
-    (torch.full((2, 100, 2), 1e39, dtype=F64), "pos_des must be finite \\(beyond float32's range\\); envs \\[0, 1\\]"),
-    (torch.full((2, 100, 2), float("inf")), "pos_des must be finite; envs \\[0, 1\\]"),
-])
+])  # non-finite targets end only their episodes (tests/tasks/test_extreme_episodes.py)
 def test_via_point_episodes_bad_targets(bad, match):
     env = _via(batch_size=[2])
     env.reset()

@@ -97,17 +97,16 @@ def test_bad_shapes_raise():
         env.run_episodes(torch.zeros(2, 10, 2), torch.zeros(2, 10, 2))
 
 
-def test_non_finite_targets_are_refused_naming_the_envs():
+def test_non_finite_targets_end_only_their_episodes():
     env = ViaPointEnv(batch_size=[3], seed=0)
     env.reset()
     pos = torch.zeros(3, env.num_steps, env.num_dof)
     vel = torch.zeros_like(pos)
     pos[1, 5, 0] = float("nan")
     vel[2, 0, 1] = float("inf")
-    with pytest.raises(ValueError, match=r"pos_des must be finite; envs \[1\]"):
-        env.run_episodes(pos, vel)
-    with pytest.raises(ValueError, match=r"vel_des must be finite; envs \[2\]"):
-        env.run_episodes(torch.zeros_like(pos), vel)
+    out = env.run_episodes(pos, vel)
+    assert out["unstable"].tolist() == [False, True, True]
+    assert all(torch.isfinite(v).all() for v in out.values() if v.is_floating_point())
 
 
 def test_tasks_import_nothing_from_erl():
