@@ -4,7 +4,9 @@ MP weight vector and whose one step runs a whole episode.
 ``reset()`` gives the contexts and start states (``context``, ``init_pos``, ``init_vel``); ``step``
 with ``action`` = weights ``[N, P]`` turns them into desired trajectories with the MP (boundary
 conditions from the start state, :func:`erl.collect.execution.boundary_values`), runs the task's
-``run_episodes`` and returns ``reward`` = the episode return, ``done`` = True, and under
+``run_episodes`` (an episode whose weights are NaN or inf, or whose trajectory overflows, gets a NaN
+trajectory, which the task ends as ``unstable``; the other episodes run as without it) and returns
+``reward`` = the episode return, ``done`` = True, and under
 ``("next", "rollout")`` everything the task's ``run_episodes`` returns: the per-step data TCE needs
 (rewards, observations, desired positions and velocities, dones) and the task's statistics. TorchRL's
 collectors can then drive it; :func:`episodes` turns a collected batch into the flat layout the losses read.
@@ -137,11 +139,13 @@ class EpisodicEnv(EnvBase):
         start, self._start = self._start, None
         weights = tensordict.get("action")
         init_pos, init_vel = start["init_pos"].to(weights), start["init_vel"].to(weights)
+        ok = torch.isfinite(weights).all(-1)
         if self.weight_map is not None:
-            weights = self.weight_map(weights, init_pos, init_vel)
-        traj = self.mp.trajectory(weights, self.task.control_times.to(weights),
-                                  **boundary_values(self.mp, init_pos, init_vel))
-        out = self.task.run_episodes(traj.pos, traj.vel)
+            weights = self.weight_map(_zero_rows(weights, ok), init_pos, init_vel)
+            ok &= torch.isfinite(weights).all(-1)
+        pos, vel = _trajectories(self.mp, weights, ok, self.task.control_times.to(weights),
+                                 boundary_values(self.mp, init_pos, init_vel))
+        out = self.task.run_episodes(pos, vel)
         n = self.batch_size[0]
         rollout = TensorDict({k: out[k] for k in self.observation_spec["rollout"].keys()}, batch_size=self.batch_size,
                              device=self.device)
@@ -152,6 +156,39 @@ class EpisodicEnv(EnvBase):
             "done": torch.ones(n, 1, dtype=torch.bool, device=self.device),
             "terminated": torch.ones(n, 1, dtype=torch.bool, device=self.device),
         }, batch_size=self.batch_size, device=self.device)
+
+
+def _zero_rows(x: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+    return x if bool(ok.all()) else torch.where(ok.unsqueeze(-1), x, torch.zeros_like(x))
+
+
+def _trajectories(mp, weights: torch.Tensor, ok: torch.Tensor, times: torch.Tensor,
+                  values: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The MP's desired positions and velocities ``[N, T, D]`` of ``weights`` ``[N, P]``, NaN in the
+    rows that are not ``ok`` (non-finite weights) or whose trajectory overflows: the task ends those
+    episodes as ``unstable`` (the MP refuses such weights for the whole batch, so they are replaced by
+    zeros in its call). The other rows are those of the batch call, bit for bit."""
+    try:
+        traj = mp.trajectory(_zero_rows(weights, ok), times, **values)
+    except ValueError:
+        # Some finite weights overflow (the MP raises for the batch): find their rows, one row at a
+        # time in float64 with a margin of 2, so that the batch call without them cannot overflow.
+        # A refusal of the inputs themselves (shapes) also refuses zero weights, and is raised as is.
+        mp.trajectory(torch.zeros_like(weights), times, **values)
+        big = torch.finfo(weights.dtype).max / 2
+        for i in torch.nonzero(ok).flatten().tolist():
+            try:
+                row = mp.trajectory(weights[i:i + 1].double(), times.double(),
+                                    **{k: v[i:i + 1].double() for k, v in values.items()})
+                ok[i] = all(bool((x.abs() <= big).all()) for x in (row.pos, row.vel, row.acc))
+            except ValueError:
+                ok[i] = False
+        traj = mp.trajectory(_zero_rows(weights, ok), times, **values)
+    pos, vel = traj.pos, traj.vel
+    if not bool(ok.all()):
+        bad = ~ok.view(-1, 1, 1)
+        pos, vel = pos.masked_fill(bad, float("nan")), vel.masked_fill(bad, float("nan"))
+    return pos, vel
 
 
 def seeded_reset(task, reset_seed: Callable[[int], int] | None, k: int) -> tuple[TensorDictBase, int]:
