@@ -159,3 +159,19 @@ def test_a_sweep_directory_evaluates_every_run_below_it(run, tmp_path, capsys):
     assert main([str(tmp_path / "sweep"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     assert "write one run's episodes" in capsys.readouterr().err
     assert main([str(tmp_path / "sweep" / "notes")]) == 2
+
+
+def test_the_checkpoint_file_itself_names_its_run(run):
+    run_dir, rows = run
+    report = evaluate_run(run_dir / "checkpoint.pt", episodes=16)
+    assert report["eval/success_rate"] == pytest.approx(rows[-1]["eval/success_rate"], abs=0)
+
+
+def test_a_bad_checkpoint_is_named_with_advice_for_evaluation(tmp_path):
+    from erl.run.checkpoint import CheckpointError
+
+    (tmp_path / "checkpoint.pt").write_text("not a checkpoint\n")
+    with pytest.raises(CheckpointError) as err:
+        evaluate_run(tmp_path, episodes=2)
+    text = str(err.value)
+    assert str(tmp_path / "checkpoint.pt") in text and "resume=false" not in text and "evaluate another run" in text

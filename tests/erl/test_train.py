@@ -175,7 +175,11 @@ def test_multirun_sweep_and_plot(tmp_path):
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     runs = sorted(p.parent for p in sweep.rglob("metrics.csv"))
-    assert [p.parent.name + "/" + p.name for p in runs] == ["tce_bmp_via_point/seed_0", "tce_prodmp_via_point/seed_0"]
+    # each job's directory: its choices, then the overrides that change the run, sorted (not the seed,
+    # iterations, eval_every or progress)
+    changed = ",algo.critic_epochs=1,algo.episodes_per_env=2,algo.num_envs=4,algo.policy_epochs=1,num_eval=4"
+    assert [p.parent.name + "/" + p.name for p in runs] == [f"tce_bmp_via_point{changed}/seed_0",
+                                                          f"tce_prodmp_via_point{changed}/seed_0"]
     for run in runs:
         assert (run / "config.yaml").exists() and (run / "checkpoint.pt").exists()
         rows = read_metrics(run / "metrics.csv")
