@@ -21,15 +21,14 @@ or no display for the viewer.
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import shutil
-import subprocess
 import sys
 import tempfile
 import uuid
 from pathlib import Path
 from typing import Sequence
+
+from erl.logging.viewer import DEFAULT_BIND, has_display, spawn_viewer
 
 __all__ = ["main", "replay", "has_display", "NoDisplayError", "DEFAULT_BIND"]
 
@@ -50,19 +49,8 @@ def _input_file(path: Path) -> Path:
     return path
 
 
-#: where a spawned viewer listens unless ``--bind`` says otherwise: this machine only
-DEFAULT_BIND = "127.0.0.1"
-
-
 class NoDisplayError(RuntimeError):
     """A viewer was asked for on a machine without a display."""
-
-
-def has_display() -> bool:
-    """Whether a window can open: always on macOS and Windows, on Linux with X11 or Wayland."""
-    if not sys.platform.startswith("linux"):
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def _check_display() -> None:
@@ -75,7 +63,7 @@ def _check_display() -> None:
 
 def _open_recording(out: Path, application_id: str):
     """A recording that writes ``out``; a viewer, if any, opens that file when it is complete
-    (:func:`_spawn_viewer`), so nothing waits on a network connection."""
+    (:func:`erl.logging.viewer.spawn_viewer`), so nothing waits on a network connection."""
     import rerun as rr
 
     rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
@@ -87,17 +75,6 @@ def _open_recording(out: Path, application_id: str):
 def _close(rec) -> None:
     rec.flush(timeout_sec=30.0)
     rec.disconnect()
-
-
-def _spawn_viewer(path: Path, bind: str = DEFAULT_BIND, port: int = 9876) -> subprocess.Popen:
-    """Open ``path`` in a new rerun viewer whose server listens on ``bind:port`` only.
-
-    rerun's own ``spawn`` has no bind address and listens on all interfaces; its command
-    line has ``--bind``, so the viewer is started through that.
-    """
-    exe = shutil.which("rerun")
-    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
-    return subprocess.Popen([*cmd, "--bind", bind, "--port", str(port), str(path)], start_new_session=True)
 
 
 def _iteration_logged(iteration: int | None, logged: list[int], path: Path) -> bool:
@@ -251,7 +228,7 @@ def replay(path: str | Path, iteration: int | None = None, episode: int | None =
     fn = _replay_mcap if is_mcap else _replay_rrd
     code = fn(file, iteration, episode, out, list_only)
     if spawn and code == 0:
-        _spawn_viewer(out, bind, port)
+        spawn_viewer(out, bind, port)
         print(f"opened {out} in a rerun viewer listening on {bind}:{port}")
     return code
 

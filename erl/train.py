@@ -553,7 +553,7 @@ def _make_collector(cfg: DictConfig, env, mp, sampler: WeightSampler, device, re
                            **replanning, **task_cfg)
               for w, size in enumerate(sizes)]
     return make_collector(kind, sampler, shards=shards, policy_device=device, address=cfg.collector.address,
-                          threads_per_worker=threads, steps_per_episode=steps)
+                          bind=cfg.collector.bind, threads_per_worker=threads, steps_per_episode=steps)
 
 
 def _check_replanning(cfg: DictConfig) -> None:

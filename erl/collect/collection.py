@@ -108,9 +108,44 @@ def _accepts(factory, name: str) -> bool:
         return False
 
 
+def _init_local_ray(num_cpus: int, bind: str) -> None:
+    """Start a local Ray cluster whose processes listen on ``bind``: ``127.0.0.1`` or ``0.0.0.0``.
+
+    With the node IP ``127.0.0.1`` Ray binds its gRPC servers (GCS, raylet and object manager, every
+    core worker, the driver's too) and the runtime-env agent to loopback; with any other node IP it
+    binds them to every interface, so ``0.0.0.0`` is the only other choice. No dashboard is started.
+    """
+    import ray
+    from ray._private import ray_constants
+
+    if bind not in ("127.0.0.1", "0.0.0.0"):
+        raise ValueError(f"collector.bind must be 127.0.0.1 (this machine only) or 0.0.0.0 (every interface): "
+                         f"Ray listens on loopback or on every interface, nothing in between; got {bind!r}")
+    if ray.is_initialized():
+        return
+    if bind == "0.0.0.0":
+        ray.init(num_cpus=num_cpus, include_dashboard=False)
+        return
+    # ray.init replaces a loopback _node_ip_address by this machine's routable IP unless Ray runs as a
+    # single-machine cluster (ENABLE_RAY_CLUSTER false, what RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 sets,
+    # but only when ray is first imported); Ray has no public switch for it
+    enabled = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1")
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = enabled
+    node_ip = ray.util.get_node_ip_address()
+    if node_ip != "127.0.0.1":  # a Ray release that resolves loopback differently: refuse, never expose
+        ray.shutdown()
+        raise RuntimeError(f"Ray {ray.__version__} started its local cluster on {node_ip}, not 127.0.0.1, so its "
+                           "ports would be open to the network; set collector.bind=0.0.0.0 to accept that")
+
+
 def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards: list[ShardFactory] | None = None,
                    policy_device=None, address: str | None = None, threads_per_worker: int = 1,
-                   frames_per_batch: int | None = None, steps_per_episode: int = 1):
+                   frames_per_batch: int | None = None, steps_per_episode: int = 1,
+                   bind: str = "127.0.0.1"):
     """A TorchRL collector of one batch per iteration (``total_frames=-1``: it runs until shut down).
 
     Args:
@@ -122,6 +157,8 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         policy_device: where the local collector's sampler runs; workers sample on their CPU (the
             update may run on a GPU: :func:`sync_weights` sends them CPU copies).
         address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
+        bind: ray only: where a local cluster listens, ``127.0.0.1`` (this machine only) or ``0.0.0.0``
+            (every interface, which exposes its ports to the network; see :func:`_init_local_ray`).
         threads_per_worker: torch threads (and Ray CPUs) of each worker.
         frames_per_batch: local only: steps of ``env`` per batch (default: ``steps_per_episode`` per
             episode).
@@ -156,7 +193,9 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         episodes = sum(s.size for s in shards)
         raise ValueError(f"collector=ray needs the batch's {episodes} episodes to split evenly over "
                          f"collector.workers={len(frames)}; choose a divisor of {episodes}")
-    init = {"address": address} if address else {"num_cpus": len(shards) * threads_per_worker, "include_dashboard": False}
+    if not address:  # RayCollector then joins this cluster
+        _init_local_ray(len(shards) * threads_per_worker, bind)
+    init = {"address": address} if address else {}
     # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
     collector = RayCollector(shards, sampler, frames_per_batch=sum(frames), total_frames=2**62,
                              num_collectors=len(shards), sync=True, ray_init_config=init, policy_device="cpu",

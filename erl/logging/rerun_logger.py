@@ -43,6 +43,8 @@ blueprint panel or replay it with ``python -m erl.replay RUN --iteration I``.
 from __future__ import annotations
 
 import colorsys
+import logging
+import subprocess
 import uuid
 from pathlib import Path
 from typing import Any, Sequence
@@ -54,10 +56,13 @@ import torch
 
 from erl.logging.base import RolloutLogger
 from erl.logging.episode import EpisodeRecord, Scene, quat_wxyz_to_xyzw
+from erl.logging.viewer import DEFAULT_BIND, DEFAULT_PORT, check_bind, grpc_url, has_display, spawn_viewer
 
 __all__ = ["RerunLogger", "log_record", "make_blueprint", "rollout_path"]
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+log = logging.getLogger(__name__)
 
 
 def rollout_path(iteration: int, episode: int | None = None) -> str:
@@ -367,7 +372,13 @@ class RerunLogger(RolloutLogger):
         run_dir (str or Path): run directory; the recording is ``run_dir/rollouts.rrd``.
         log_every (int): log episodes every ``log_every`` iterations. Default 10.
         num_episodes (int): episodes logged per logged iteration. Default 4.
-        spawn (bool): also spawn a rerun viewer and stream to it. Default False.
+        spawn (bool): also start a rerun viewer listening on ``bind`` and stream to it; where no window can
+            open (Linux without ``DISPLAY`` / ``WAYLAND_DISPLAY``), rerun's gRPC server alone, which keeps the
+            stream for a viewer that connects later (``rerun --connect``). The process outlives the logger.
+            Default False.
+        bind (str): address the spawned viewer listens on: ``127.0.0.1`` (default) reaches it from this
+            machine only; any other address (``0.0.0.0``: every interface) exposes its port to the network,
+            without authentication.
         stream (str or bool, optional): also stream to a running viewer at this gRPC URL (``True``:
             ``rerun+http://127.0.0.1:9876/proxy``).
         save (bool): write the ``.rrd`` file. Default True.
@@ -398,6 +409,7 @@ class RerunLogger(RolloutLogger):
         spawn: bool = False,
         stream: str | bool | None = None,
         *,
+        bind: str = DEFAULT_BIND,
         save: bool = True,
         dt: float | None = None,
         episode_spacing: float = 1.0,
@@ -409,6 +421,9 @@ class RerunLogger(RolloutLogger):
         filename: str | None = None,
     ) -> None:
         self.spawn = bool(spawn)
+        self.bind = check_bind(bind, "logger.rerun.bind")
+        #: the spawned ``rerun`` process (``spawn=True``), else None
+        self.viewer: subprocess.Popen | None = None
         self.stream = DEFAULT_URL if stream is True else (stream or None)
         self.save = bool(save)
         self.episode_spacing = float(episode_spacing)
@@ -433,13 +448,18 @@ class RerunLogger(RolloutLogger):
         if self.save:
             sinks.append(rr.FileSink(str(self.path)))
         if self.spawn:
-            port = 9876 if self.stream is None else _port_of(self.stream)
+            port = DEFAULT_PORT if self.stream is None else _port_of(self.stream)
+            serve_only = not has_display()
             try:
-                rec.spawn(port=port, connect=False)
-            except Exception as exc:  # noqa: BLE001 - no viewer binary, ...
-                raise RuntimeError(f"cannot spawn the rerun viewer on port {port}: {exc}") from exc
+                self.viewer = spawn_viewer(bind=self.bind, port=port, serve_only=serve_only, wait=30.0)
+            except (OSError, RuntimeError) as exc:  # no rerun binary, port taken, ...
+                raise RuntimeError(f"cannot spawn the rerun viewer on {self.bind}:{port}: {exc}") from exc
+            if serve_only:
+                log.warning("no display: started rerun's gRPC server on %s:%d instead of a viewer; open it with "
+                            "`rerun --connect %s` (from another machine through an SSH tunnel)",
+                            self.bind, port, grpc_url(self.bind, port))
             if self.stream is None:
-                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+                sinks.append(rr.GrpcSink(grpc_url(self.bind, port)))
         if self.stream is not None:
             sinks.append(rr.GrpcSink(self.stream))
         blueprint = make_blueprint()
@@ -511,7 +531,7 @@ def _port_of(url: str) -> int:
     try:
         return int(url.rsplit(":", 1)[1].split("/", 1)[0])
     except (IndexError, ValueError):
-        return 9876
+        return DEFAULT_PORT
 
 
 def _flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:

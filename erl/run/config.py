@@ -211,8 +211,12 @@ class RerunLoggerConfig:
     _target_: str = "erl.logging.RerunLogger"
     log_every: int = 10
     num_episodes: int = 4
-    #: also start a rerun viewer and stream to it live (needs a display)
+    #: also start a rerun viewer and stream to it live; without a display, rerun's gRPC server alone,
+    #: which keeps the stream for `rerun --connect` (see erl.logging.RerunLogger)
     spawn: bool = False
+    #: address the spawned viewer listens on: 127.0.0.1 (this machine only); any other address
+    #: (0.0.0.0: every interface) exposes its port to the network, without authentication
+    bind: str = "127.0.0.1"
     #: also stream live to a running viewer at this gRPC URL, e.g. rerun+http://127.0.0.1:9876/proxy
     #: (start one with `rerun --port 9876`, on this machine or through an SSH tunnel)
     stream: Optional[str] = None
@@ -277,6 +281,10 @@ class CollectorConfig:
     threads_per_worker: int = 1
     #: ray: address of an existing cluster ("auto", "ray://host:10001"); null starts a local one
     address: Optional[str] = None
+    #: ray: where a local cluster listens: 127.0.0.1 (this machine only); 0.0.0.0 (every interface, Ray's
+    #: own default, for machines that join it) exposes its ports to the network, without authentication.
+    #: Ray binds either loopback or every interface, nothing in between
+    bind: str = "127.0.0.1"
 
 
 # ---------------------------------------------------------------------- top level
@@ -339,6 +347,16 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _is_ip(v) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(v)
+    except ValueError:
+        return False
+    return True
+
+
 #: allowed ranges of numeric keys (dotted paths; a key a config does not have is skipped).
 #: Types are the schemas' business; these are the values a type admits but training cannot use.
 RANGES: dict[str, tuple[str, Any]] = {
@@ -389,6 +407,10 @@ RANGES: dict[str, tuple[str, Any]] = {
     "collector.kind": ("local, multiprocess or ray", lambda v: v in ("local", "multiprocess", "ray")),
     "collector.workers": (">= 1", lambda v: v >= 1),
     "collector.threads_per_worker": (">= 1", lambda v: v >= 1),
+    "collector.bind": ("127.0.0.1 (this machine only) or 0.0.0.0 (every interface)",
+                       lambda v: v in ("127.0.0.1", "0.0.0.0")),
+    "logger.rerun.bind": ("an IP address: 127.0.0.1 (this machine only), one interface's, or 0.0.0.0 / ::",
+                          lambda v: _is_ip(v)),
 }
 
 

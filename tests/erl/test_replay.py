@@ -122,7 +122,7 @@ def test_viewer_listens_on_localhost_and_opens_the_finished_file(run, monkeypatc
             calls.append(cmd)
 
     monkeypatch.setenv("DISPLAY", ":0")
-    monkeypatch.setattr(replay_mod.subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(subprocess, "Popen", FakePopen)
     run_dir, _, _ = run
     assert main([str(run_dir / "rollouts.mcap"), "--iteration", "-1", "--episode", "0"]) == 0
     (cmd,) = calls
@@ -144,7 +144,7 @@ def test_no_display_fails_at_once_and_suggests_out(run, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.setattr(replay_mod.sys, "platform", "linux")
-    monkeypatch.setattr(replay_mod.subprocess, "Popen", lambda *a, **k: pytest.fail("a viewer was started"))
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: pytest.fail("a viewer was started"))
     run_dir, _, _ = run
     t0 = time.perf_counter()
     assert main([str(run_dir / "rollouts.mcap")]) == 2
