@@ -1,7 +1,8 @@
 # the batch's episodes split over `workers` Ray actors (TorchRL's RayCollector; pip install erl[ray]);
 # a local Ray cluster unless address= names one (e.g. collector.address=auto)
 # bind: where a local cluster's processes listen; 127.0.0.1 keeps them on this machine, 0.0.0.0 (every
-# interface, Ray's own default) exposes their ports to the network, without authentication
+# interface, Ray's own default) exposes their ports to the network, without authentication. Either way
+# TorchRL's weight sync (a torch.distributed TCPStore, which takes no bind address) listens on every interface
 defaults:
   - /schema/collector/base@_here_
   - _self_

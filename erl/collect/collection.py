@@ -114,6 +114,9 @@ def _init_local_ray(num_cpus: int, bind: str) -> None:
     With the node IP ``127.0.0.1`` Ray binds its gRPC servers (GCS, raylet and object manager, every
     core worker, the driver's too) and the runtime-env agent to loopback; with any other node IP it
     binds them to every interface, so ``0.0.0.0`` is the only other choice. No dashboard is started.
+    Not covered: TorchRL's weight sync for Ray actors (``RayWeightSyncScheme``, opened by the first
+    :func:`sync_weights`) listens on every interface with a ``torch.distributed.TCPStore`` master, which
+    takes no bind address.
     """
     import ray
     from ray._private import ray_constants
@@ -129,7 +132,7 @@ def _init_local_ray(num_cpus: int, bind: str) -> None:
     # ray.init replaces a loopback _node_ip_address by this machine's routable IP unless Ray runs as a
     # single-machine cluster (ENABLE_RAY_CLUSTER false, what RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 sets,
     # but only when ray is first imported); Ray has no public switch for it
-    enabled = ray_constants.ENABLE_RAY_CLUSTER
+    enabled = getattr(ray_constants, "ENABLE_RAY_CLUSTER", True)
     ray_constants.ENABLE_RAY_CLUSTER = False
     try:
         ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1")

@@ -283,7 +283,9 @@ class CollectorConfig:
     address: Optional[str] = None
     #: ray: where a local cluster listens: 127.0.0.1 (this machine only); 0.0.0.0 (every interface, Ray's
     #: own default, for machines that join it) exposes its ports to the network, without authentication.
-    #: Ray binds either loopback or every interface, nothing in between
+    #: Ray binds either loopback or every interface, nothing in between. TorchRL's weight sync for Ray
+    #: actors (RayWeightSyncScheme) opens a torch.distributed TCPStore on every interface either way: torch's
+    #: TCPStore takes no bind address
     bind: str = "127.0.0.1"
 
 

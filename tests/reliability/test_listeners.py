@@ -165,7 +165,12 @@ def test_rerun_bind_is_checked(tmp_path):
 
 def test_local_ray_cluster_listens_on_loopback():
     """``collector=ray`` with the default ``bind``: the GCS, raylet, object manager, runtime-env agent, the
-    Ray actors' and the driver's core-worker servers, as ``make_collector`` starts them."""
+    Ray actors' and the driver's core-worker servers, as ``make_collector`` starts them, all on loopback.
+
+    The one listener on every interface is TorchRL's weight sync for Ray actors (``RayWeightSyncScheme``,
+    opened by the first :func:`sync_weights`): a ``torch.distributed.TCPStore`` master, which takes no
+    bind address. The test pins that exception to that one port, so any other exposure fails.
+    """
     pytest.importorskip("ray", reason="collector=ray needs Ray (pip install 'erl[ray]'; the test extra has it)")
     import ray
 
@@ -184,12 +189,16 @@ def test_local_ray_cluster_listens_on_loopback():
     collector = None
     try:
         collector = make_collector("ray", sampler, shards=shards)
+        ray_up = listeners() - before
+        assert len({pid for _, _, pid in ray_up}) >= 4, f"fewer Ray processes listening than expected: {ray_up}"
+        exposed = _open_to_network(ray_up)
+        assert not exposed, f"{len(exposed)} of {len(ray_up)} Ray listeners on a non-loopback address: {exposed}"
         sync_weights(collector, sampler)
-        next(iter(collector))  # the actors have started and collected
-        new = listeners() - before
-        assert len({pid for _, _, pid in new}) >= 4, f"fewer Ray processes listening than expected: {new}"
-        assert not _open_to_network(new), (f"{len(_open_to_network(new))} of {len(new)} Ray listeners on a "
-                                           f"non-loopback address: {_open_to_network(new)}")
+        next(iter(collector))  # the actors have received the weights and collected
+        store = collector._weight_sync_schemes["policy"]._store  # TorchRL's TCPStore master (see above)
+        weight_sync = listeners() - before - ray_up
+        exposed = [f"{a}:{p}" for a, p, _ in weight_sync if not _is_loopback(a) and p != store.port]
+        assert not exposed, f"weight sync listens on a non-loopback address besides its TCPStore: {exposed}"
     finally:
         if collector is not None:
             close_collector(collector)
@@ -208,3 +217,24 @@ def test_ray_bind_is_checked():
     shards = [ShardFactory(ViaPointEnv, mp, 0, 2, 2, None)]
     with pytest.raises(ValueError, match=r"collector.bind must be 127.0.0.1 .* or 0.0.0.0 .*got '10.0.0.1'"):
         make_collector("ray", WeightSampler(make_policy(3, mp.num_params)), shards=shards, bind="10.0.0.1")
+
+
+def test_bind_keys_default_to_loopback_and_are_range_checked():
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    import erl.run.config as config
+
+    conf = str(Path(__file__).resolve().parents[2] / "conf")
+    with initialize_config_dir(version_base="1.3", config_dir=conf):
+        cfg = compose("config", overrides=["collector=ray", "logger=[csv,rerun]"])
+        assert cfg.collector.bind == "127.0.0.1" and cfg.logger.rerun.bind == "127.0.0.1"
+        config.validate(cfg)
+        for override, key in (("collector.bind=10.0.0.1", "collector.bind"),
+                              ("logger.rerun.bind=localhost", "logger.rerun.bind")):
+            bad = compose("config", overrides=["collector=ray", "logger=[csv,rerun]", override])
+            with pytest.raises(ValueError, match=f"config key '{key}' must be"):
+                config.validate(bad)
+        config.validate(compose("config", overrides=["collector=ray", "collector.bind=0.0.0.0", "logger=[csv,rerun]",
+                                                     "logger.rerun.bind=::"]))
