@@ -2,7 +2,8 @@
 # a local Ray cluster unless address= names one (e.g. collector.address=auto)
 # bind: where a local cluster's processes listen; 127.0.0.1 keeps them on this machine, 0.0.0.0 (every
 # interface, Ray's own default) exposes their ports to the network, without authentication. Either way
-# TorchRL's weight sync (a torch.distributed TCPStore, which takes no bind address) listens on every interface
+# TorchRL's weight sync listens with a torch.distributed TCPStore on every interface (it takes no bind
+# address) and with Gloo on the address the hostname resolves to
 defaults:
   - /schema/collector/base@_here_
   - _self_

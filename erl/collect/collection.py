@@ -116,7 +116,7 @@ def _init_local_ray(num_cpus: int, bind: str) -> None:
     binds them to every interface, so ``0.0.0.0`` is the only other choice. No dashboard is started.
     Not covered: TorchRL's weight sync for Ray actors (``RayWeightSyncScheme``, opened by the first
     :func:`sync_weights`) listens on every interface with a ``torch.distributed.TCPStore`` master, which
-    takes no bind address.
+    takes no bind address, and with Gloo pairs on the address this machine's hostname resolves to.
     """
     import ray
     from ray._private import ray_constants

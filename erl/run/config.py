@@ -284,8 +284,8 @@ class CollectorConfig:
     #: ray: where a local cluster listens: 127.0.0.1 (this machine only); 0.0.0.0 (every interface, Ray's
     #: own default, for machines that join it) exposes its ports to the network, without authentication.
     #: Ray binds either loopback or every interface, nothing in between. TorchRL's weight sync for Ray
-    #: actors (RayWeightSyncScheme) opens a torch.distributed TCPStore on every interface either way: torch's
-    #: TCPStore takes no bind address
+    #: actors (RayWeightSyncScheme) listens either way: a torch.distributed TCPStore on every interface
+    #: (torch's TCPStore takes no bind address) and Gloo on the address the hostname resolves to
     bind: str = "127.0.0.1"
 
 

@@ -88,6 +88,11 @@ def _is_loopback(address: str) -> bool:
     return ip.is_loopback
 
 
+def _unmapped(address: str) -> str:
+    ip = ipaddress.ip_address(address)
+    return str(getattr(ip, "ipv4_mapped", None) or ip)
+
+
 def _cmdline(pid: int) -> str:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -167,9 +172,10 @@ def test_local_ray_cluster_listens_on_loopback():
     """``collector=ray`` with the default ``bind``: the GCS, raylet, object manager, runtime-env agent, the
     Ray actors' and the driver's core-worker servers, as ``make_collector`` starts them, all on loopback.
 
-    The one listener on every interface is TorchRL's weight sync for Ray actors (``RayWeightSyncScheme``,
-    opened by the first :func:`sync_weights`): a ``torch.distributed.TCPStore`` master, which takes no
-    bind address. The test pins that exception to that one port, so any other exposure fails.
+    What erl does not bind is TorchRL's weight sync for Ray actors (``RayWeightSyncScheme``, opened by the
+    first :func:`sync_weights`): a ``torch.distributed.TCPStore`` master on every interface (it takes no bind
+    address) and Gloo pairs on the address this machine's hostname resolves to. The test pins those
+    exceptions to that port and that address, so any other exposure fails.
     """
     pytest.importorskip("ray", reason="collector=ray needs Ray (pip install 'erl[ray]'; the test extra has it)")
     import ray
@@ -197,7 +203,9 @@ def test_local_ray_cluster_listens_on_loopback():
         next(iter(collector))  # the actors have received the weights and collected
         store = collector._weight_sync_schemes["policy"]._store  # TorchRL's TCPStore master (see above)
         weight_sync = listeners() - before - ray_up
-        exposed = [f"{a}:{p}" for a, p, _ in weight_sync if not _is_loopback(a) and p != store.port]
+        host_ip = socket.gethostbyname(socket.gethostname())  # TorchRL's master_addr, Gloo's device
+        exposed = [f"{a}:{p}" for a, p, _ in weight_sync
+                   if not _is_loopback(a) and p != store.port and _unmapped(a) != host_ip]
         assert not exposed, f"weight sync listens on a non-loopback address besides its TCPStore: {exposed}"
     finally:
         if collector is not None:
