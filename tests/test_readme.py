@@ -20,6 +20,13 @@ QUICK_START = (
 _LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 
 
+def _anchors(page: Path) -> set[str]:
+    """GitHub's heading anchors: lower case, punctuation dropped, spaces to hyphens."""
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)  # a '# comment' in code is no heading
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+            for h in re.findall(r"^#+ (.+)$", text, re.M)}
+
+
 def _blocks(page: Path) -> list[str]:
     return re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
 
@@ -41,12 +48,13 @@ def test_every_package_has_a_readme_example():
 def test_relative_links_resolve(page):
     missing = []
     for target in _LINK.findall(page.read_text()):
-        if re.match(r"[a-z][a-z0-9+.-]*:", target) or target.startswith("#"):
-            continue  # a URL or an anchor on the same page
-        path = target.split("#", 1)[0]
-        if not (page.parent / path).exists():
+        if re.match(r"[a-z][a-z0-9+.-]*:", target):
+            continue  # a URL
+        path, _, anchor = target.partition("#")
+        linked = (page.parent / path) if path else page
+        if not linked.exists() or (anchor and linked.suffix == ".md" and anchor not in _anchors(linked)):
             missing.append(target)
-    assert not missing, f"{page.relative_to(ROOT)} links to files that do not exist: {missing}"
+    assert not missing, f"{page.relative_to(ROOT)} links to files or headings that do not exist: {missing}"
 
 
 def test_readme_is_a_front_door():
