@@ -36,6 +36,7 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 
 __all__ = ["ViaPointEnv"]
@@ -61,6 +62,11 @@ class ViaPointEnv(EnvBase):
         shard: ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of a batch of
             ``total`` (see :mod:`tasks.sharding`); full resets then draw the whole batch.
     """
+
+    #: what erl may use beyond tasks.protocol.EpisodicTask; no joint limits and no rigid bodies
+    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, step_summaries=True)
+    #: ``step``'s action is the desired ``[pos, vel]`` of the next control step, tracked by the PD law
+    action_mode = "pd"
 
     def __init__(
         self,

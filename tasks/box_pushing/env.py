@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase
 from tasks.box_pushing import rewards as R
 from tasks.box_pushing.change import CHANGES, PhysicsChange
 from tasks.box_pushing.ik import solve_ik
+from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 from tasks.box_pushing.model import (
     BOX_REGION, BOX_REST_Z, CONTROL_DT, FIXED_START, KD, KP, MIN_GOAL_DISTANCE, NUM_DOF, NUM_STEPS,
@@ -175,6 +176,9 @@ class BoxPushingEnv(EnvBase):
         [4] ALRhub/fancy_gym, ``fancy_gym/envs/mujoco/box_pushing``.
     """
 
+    #: what erl may use beyond tasks.protocol.EpisodicTask (re-planning also needs action_mode="pd")
+    capabilities = TaskCapabilities(shardable=True, replannable=True, joint_vel_limits=True, joint_acc_limits=True,
+                                    renderable=True, bodies=True, step_summaries=True)
     num_dof = NUM_DOF
     #: the Panda's joint velocity limits (rad/s, Franka's datasheet)
     joint_vel_limits = tuple(float(v) for v in QD_MAX)
