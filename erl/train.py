@@ -71,11 +71,11 @@ _EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel"
 
 
 def velocity_limits(cfg: DictConfig, env) -> list[float] | None:
-    """``algo.max_vel``, else the task's ``joint_vel_limits`` (None when neither is there)."""
+    """``algo.max_vel``, else the task's ``joint_vel_limits`` (None when neither is there); ``env``
+    is a task or its class (:class:`tasks.protocol.HasJointVelLimits`, as its capabilities declare)."""
     if cfg.algo.get("max_vel") is not None:
         return list(cfg.algo.max_vel)
-    limits = getattr(env, "joint_vel_limits", None)
-    return None if limits is None else list(limits)
+    return list(env.joint_vel_limits) if env.capabilities.joint_vel_limits else None
 
 
 def acceleration_limits(cfg: DictConfig, env) -> list[float] | None:
@@ -85,11 +85,11 @@ def acceleration_limits(cfg: DictConfig, env) -> list[float] | None:
         return list(cfg.algo.max_acc)
     if not cfg.algo.get("bound_acc", False):
         return None
-    limits = getattr(env, "joint_acc_limits", None)
-    if limits is None:
-        raise ValueError(f"algo.bound_acc=true takes the task's joint_acc_limits, which {type(env).__name__} does "
-                         "not declare: set algo.max_acc=[...] (one per DoF)")
-    return list(limits)
+    if not env.capabilities.joint_acc_limits:
+        name = env.__name__ if isinstance(env, type) else type(env).__name__
+        raise ValueError(f"algo.bound_acc=true takes the task's joint_acc_limits, which {name} does "
+                         "not declare (capabilities.joint_acc_limits): set algo.max_acc=[...] (one per DoF)")
+    return list(env.joint_acc_limits)
 
 
 def check_config(cfg: DictConfig) -> torch.device:
@@ -590,9 +590,10 @@ def _log_episodes(logger, it: int, batch: TensorDict, env, mp, times, band: bool
             bv = boundary_values(mp, batch["init_pos"], batch["init_vel"])
             dist = mp.distribution(batch[MEAN_KEY], batch[SCALE_TRIL_KEY], times, **bv)
             stats = dict(pos_std=dist.std, vel_std=dist.vel_std, pos_mean=dist.mean, vel_mean=dist.vel_mean)
-        geoms = env.render_geoms() if hasattr(env, "render_geoms") else None
-        logger.log_episodes(it, batch, geoms=geoms, body_names=getattr(env, "body_names", None),
-                            render=getattr(env, "render_spec", None), dt=env.dt, **stats)
+        caps = env.capabilities  # what the task declares it can draw (tasks.protocol)
+        geoms, body_names = (env.render_geoms(), env.body_names) if caps.bodies else (None, None)
+        logger.log_episodes(it, batch, geoms=geoms, body_names=body_names,
+                            render=env.render_spec if caps.renderable else None, dt=env.dt, **stats)
 
 
 def _remove_if_only_hydra_files(run_dir: Path) -> None:

@@ -39,6 +39,7 @@ from torchrl.weight_update import MultiProcessWeightSyncScheme
 from erl.collect.episodic_env import EpisodicEnv
 from erl.collect.replanning_env import ReplanningEnv
 from erl.run.signatures import parameters
+from tasks.protocol import check_task
 
 __all__ = ["iteration_seed", "IterationSeeds", "ShardFactory", "shard_sizes", "make_collector", "sync_weights",
            "close_collector",
@@ -111,6 +112,10 @@ class ShardFactory:
             raise ValueError(f"{self.task_factory!r} takes no shard=(offset, total), so its episodes cannot be "
                              "split over workers; use collector=local")
         task = self.task_factory(batch_size=[self.size], shard=(self.offset, self.total), **kwargs)
+        if not check_task(task).shardable:
+            raise ValueError(f"{type(task).__name__} takes shard= but does not declare capabilities.shardable "
+                             "(tasks.protocol.Shardable), so its shards' resets need not add up to the whole batch; "
+                             "use collector=local")
         if self.replan_every is not None:
             return ReplanningEnv(task, self.mp, self.replan_every, self.condition_on, reset_seed=self.reset_seed,
                                  weight_maps=self.weight_map)

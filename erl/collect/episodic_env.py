@@ -37,6 +37,7 @@ from torchrl.envs import EnvBase
 
 from erl.collect.execution import WEIGHTS_KEY, boundary_values
 from erl.nets.policy import MEAN_KEY, SAMPLING_KEY, SCALE_TRIL_KEY
+from tasks.protocol import check_task
 
 __all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY", "sampling_entry", "sampling_spec", "seeded_reset"]
 
@@ -44,19 +45,11 @@ __all__ = ["EpisodicEnv", "episodes", "ROLLOUT_KEYS", "SAMPLING_KEY", "sampling_
 ROLLOUT_KEYS = ("reward", "observation", "done", "pos_des", "vel_des", "episode_return", "success", "unstable")
 
 
-def _rollout_spec(task, mp) -> Composite:
-    """The spec of everything ``task.run_episodes`` returns: from the task's ``episode_spec()``
-    (``{key: (shape per episode, dtype)}``), or else from one probe episode of the MP's zero-weight
-    trajectory (a task that declares nothing)."""
+def _rollout_spec(task) -> Composite:
+    """The spec of everything ``task.run_episodes`` returns, from the task's ``episode_spec()``
+    (``{key: (shape per episode, dtype)}``)."""
     n = task.batch_size[0]
-    if hasattr(task, "episode_spec"):
-        layout = {key: ((n, *shape), dtype) for key, (shape, dtype) in task.episode_spec().items()}
-    else:
-        start = task.reset()
-        zeros = torch.zeros(n, mp.num_params)
-        traj = mp.trajectory(zeros, task.control_times.to(zeros),
-                             **boundary_values(mp, start["init_pos"].to(zeros), start["init_vel"].to(zeros)))
-        layout = {key: (tuple(v.shape), v.dtype) for key, v in task.run_episodes(traj.pos, traj.vel).items()}
+    layout = {key: ((n, *shape), dtype) for key, (shape, dtype) in task.episode_spec().items()}
     missing = [k for k in ROLLOUT_KEYS if k not in layout]
     if missing:
         raise ValueError(f"{type(task).__name__}.run_episodes does not return {missing}; an episodic env needs {list(ROLLOUT_KEYS)}")
@@ -73,7 +66,8 @@ class EpisodicEnv(EnvBase):
     """A task (``reset``, ``run_episodes``, ``control_times``) seen one episode per step.
 
     Args:
-        task: e.g. :class:`tasks.via_point.ViaPointEnv` or :class:`tasks.box_pushing.BoxPushingEnv`.
+        task: a :class:`tasks.protocol.EpisodicTask`, e.g. :class:`tasks.via_point.ViaPointEnv` or
+            :class:`tasks.box_pushing.BoxPushingEnv` (refused, naming the member, when it lacks one).
         mp: the movement primitive the weights parameterise; its duration must match the task's.
         reset_seed: ``k -> seed``: the task is seeded with ``reset_seed(k)`` before its ``k``-th
             reset (k = 0, 1, ...), so that a collector's own resets draw reproducible contexts
@@ -85,6 +79,7 @@ class EpisodicEnv(EnvBase):
 
     def __init__(self, task, mp, reset_seed: Callable[[int], int] | None = None,
                  weight_map: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None):
+        check_task(task)
         if abs(float(task.control_times[-1]) - (mp.t0 + mp.duration)) > 1e-6:
             raise ValueError(f"the MP lasts {mp.duration} s from t0={mp.t0} but the task's control times end at "
                              f"{float(task.control_times[-1])} s; set the MP's duration to {task.duration} s")
@@ -96,7 +91,7 @@ class EpisodicEnv(EnvBase):
             context=Unbounded(shape=(n, task.context_dim), device=dev),
             init_pos=Unbounded(shape=(n, D), device=dev),
             init_vel=Unbounded(shape=(n, D), device=dev),
-            rollout=_rollout_spec(task, mp),
+            rollout=_rollout_spec(task),
             **{SAMPLING_KEY: sampling_spec(n, task.context_dim, dev)},
             shape=(n,), device=dev,
         )
@@ -205,7 +200,8 @@ def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, de
                    whole_batch: bool = True) -> TensorDict:
     """A reset's ``"sampling"`` entry (see the module docstring); the context moments are those of
     the whole batch (``task.batch_contexts``), as :meth:`erl.nets.normalization.RunningNorm.update`
-    computes them. ``contexts`` are this reset's, used when the task cannot be sharded or when
+    computes them. ``contexts`` are this reset's, used when the task is not
+    :class:`tasks.protocol.Shardable` (its ``capabilities``) or when
     ``whole_batch`` is False: then they are policy inputs the env's own rows hold (re-planned
     decisions), their moments are this shard's, and ``reset_index`` must be 0: there is nothing for
     a sampler to merge (:class:`erl.collect.replanning_env.ReplanningEnv`: merged after collection)."""
@@ -213,8 +209,10 @@ def sampling_entry(task, contexts: torch.Tensor, seed: int, reset_index: int, de
         raise ValueError(f"a sampling entry of the env's own rows (whole_batch=False) is never merged by a "
                          f"sampler: its reset_index must be 0, got {reset_index}")
     n = task.batch_size[0]
-    offset, total = getattr(task, "episode_offset", 0), getattr(task, "episodes_total", n)
-    batch = getattr(task, "batch_contexts", None) if whole_batch else None  # tasks.sharding: left by every full reset
+    offset, total, batch = 0, n, None
+    if task.capabilities.shardable:
+        offset, total = task.episode_offset, task.episodes_total
+        batch = task.batch_contexts if whole_batch else None  # tasks.sharding: left by every full reset
     contexts = (contexts if batch is None else batch).reshape(-1, contexts.shape[-1]).float()
 
     def rows(x):  # one value for every episode of this shard (a view, no copies)

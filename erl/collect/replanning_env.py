@@ -56,6 +56,7 @@ from torchrl.envs import EnvBase
 
 from erl.collect.episodic_env import SAMPLING_KEY, sampling_entry, sampling_spec, seeded_reset
 from erl.collect.execution import boundary_values
+from tasks.protocol import check_task
 
 __all__ = ["decision_mps_for", "ReplanningEnv", "CONDITION_ON", "DecisionMPs", "decision_rows", "decisions", "episode_states"]
 
@@ -122,8 +123,9 @@ class ReplanningEnv(EnvBase):
     ``success``, ``control_times``) whose episodes re-plan every ``replan_every`` control steps.
 
     Args:
-        task: e.g. :class:`tasks.box_pushing.BoxPushingEnv` (``action_mode="pd"``) or
-            :class:`tasks.via_point.ViaPointEnv`.
+        task: a :class:`tasks.protocol.EpisodicTask` that declares ``replannable``
+            (:class:`tasks.protocol.Replannable`, ``action_mode="pd"``), e.g.
+            :class:`tasks.box_pushing.BoxPushingEnv` or :class:`tasks.via_point.ViaPointEnv`.
         mp: the MP the weights parameterise (BMP with ``start="pos+vel"`` or ProDMP); its duration
             must match the task's.
         replan_every: control steps per decision, a divisor of the task's ``num_steps``.
@@ -139,6 +141,11 @@ class ReplanningEnv(EnvBase):
     def __init__(self, task, mp, replan_every: int, condition_on: str = "measured",
                  reset_seed: Callable[[int], int] | None = None, weight_maps=None,
                  decision_mps: DecisionMPs | None = None):
+        caps = check_task(task)
+        if not caps.replannable:
+            raise ValueError(f"{type(task).__name__} does not declare capabilities.replannable (step-based tracking "
+                             "with joint_state() and success(), tasks.protocol.Replannable), so its episodes cannot "
+                             "re-plan: leave algo.replan_every unset")
         T = int(task.num_steps)
         if isinstance(replan_every, bool) or not isinstance(replan_every, int) or replan_every < 1 or T % replan_every:
             divisors = [r for r in range(1, T + 1) if T % r == 0]
@@ -149,7 +156,7 @@ class ReplanningEnv(EnvBase):
         if abs(float(task.control_times[-1]) - mp.end_time) > 1e-6 or abs(mp.t0) > 1e-9:
             raise ValueError(f"the MP spans [{mp.t0}, {mp.end_time}] s but the task's control times end at "
                              f"{float(task.control_times[-1])} s; set t0=0 and duration={task.duration}")
-        if getattr(task, "action_mode", "pd") != "pd":
+        if task.action_mode != "pd":
             raise ValueError(f"replanning tracks desired positions and velocities: the task needs action_mode='pd', "
                              f"got {task.action_mode!r}")
         if T // replan_every > 1:
@@ -166,11 +173,14 @@ class ReplanningEnv(EnvBase):
         f = lambda *shape, dtype=torch.float32: Unbounded(shape=(n, *shape), dtype=dtype, device=dev)
         render = {k: f(R + 1, *v.shape[1:], dtype=v.dtype) for k, v in self._render_state().items()}
         render.update({k: f(*v.shape[1:], dtype=v.dtype) for k, v in self._render_static().items()})
-        if hasattr(task, "episode_summary"):  # the task's per-episode values, at the episode's last decision
-            shapes = task.episode_spec() if hasattr(task, "episode_spec") else {}
-            render["summary"] = Composite({k: f(*shapes.get(k, ((), torch.float32))[0],
-                                                dtype=shapes.get(k, ((), torch.float32))[1])
-                                           for k in task.summary_keys}, shape=(n,), device=dev)
+        if caps.step_summaries:  # the task's per-episode values, at the episode's last decision
+            shapes = task.episode_spec()
+            undeclared = [k for k in task.summary_keys if k not in shapes]
+            if undeclared:
+                raise ValueError(f"{type(task).__name__}.summary_keys {undeclared} are not in its episode_spec(): "
+                                 "each summary is a per-episode key of run_episodes")
+            render["summary"] = Composite({k: f(*shapes[k][0], dtype=shapes[k][1]) for k in task.summary_keys},
+                                          shape=(n,), device=dev)
         rollout = Composite(
             reward=f(R), done=Binary(shape=(n, R), dtype=torch.bool, device=dev), observation=f(R + 1, obs_dim),
             pos_des=f(R, D), vel_des=f(R, D), plan_start_pos=f(D, dtype=F64), plan_start_vel=f(D, dtype=F64),
@@ -193,12 +203,12 @@ class ReplanningEnv(EnvBase):
         """The measured joint state and the task's render keys of the state now."""
         q, v = self.task.joint_state()
         out = {"pos": q.float(), "vel": v.float()}
-        if hasattr(self.task, "render_state"):
+        if self.task.capabilities.renderable:
             out.update(self.task.render_state())
         return out
 
     def _render_static(self) -> dict[str, torch.Tensor]:
-        return self.task.render_static() if hasattr(self.task, "render_static") else {}
+        return self.task.render_static() if self.task.capabilities.renderable else {}
 
     def mp_at(self, k: int):
         """The MP of decision ``k``: ``mp`` re-planned at ``k · replan_every · dt`` (``mp`` for k = 0)."""
