@@ -19,8 +19,6 @@ from tasks.protocol import (CAPABILITY_PROTOCOLS, EPISODE_KEYS, EpisodicTask, Ta
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK_CONFIGS = sorted(p.stem for p in (ROOT / "conf" / "task").glob("*.yaml"))
-#: the sections a render_spec may hold (docs/interfaces.md, erl.logging.episode.RENDER_SECTIONS)
-RENDER_SECTIONS = {"frames", "targets", "paths", "points"}
 N = 3
 
 
@@ -166,8 +164,9 @@ def test_declared_rendering_names_keys_of_the_episode(task):
     spec = task.episode_spec()
     task.reset()
     if caps.renderable:
-        render = task.render_spec
-        assert isinstance(render, dict) and set(render) <= RENDER_SECTIONS, render
+        from erl.logging.episode import check_render_spec  # the loggers' own validation of a render_spec
+
+        render = check_render_spec(task.render_spec)
         named = {k for section in render.values() for entry in section.values()
                  for k in (entry.values() if isinstance(entry, dict) else [entry]) if isinstance(k, str)}
         assert named <= set(spec), sorted(named - set(spec))
