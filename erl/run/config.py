@@ -125,6 +125,7 @@ BBRLLossConfig = _schema("erl.algos.bbrl.BBRLLoss", "loss", ":class:`erl.algos.b
 TCELossConfig = _schema("erl.algos.tce.TCELoss", "loss", ":class:`erl.algos.tce.TCELoss`")
 ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
 BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
+HopperJumpTaskConfig = _schema("tasks.hopper_jump.HopperJumpEnv", "task", ":class:`tasks.hopper_jump.HopperJumpEnv`")
 
 
 # ---------------------------------------------------------------------- algo
@@ -449,6 +450,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="schema/algo", name="tce", node=TCEConfig)
     cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
     cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
+    cs.store(group="schema/task", name="hopper_jump", node=HopperJumpTaskConfig)
     cs.store(group="schema/collector", name="base", node=CollectorConfig)
     return cs
 
