@@ -182,7 +182,9 @@ class HopperJumpEnv(EnvBase):
         #: contexts of the whole batch at the last full reset (tasks.sharding)
         self.batch_contexts = torch.zeros(self.episodes_total, self.context_dim, device=self.device)
         self._make_specs()
-        self._reset_rows(np.arange(n), *self._draw(n))
+        # a state to start from before the first reset, drawn from nothing: a shard's generator must
+        # stay in step with the whole batch's (tasks.sharding)
+        self._reset_rows(np.arange(n), np.zeros((n, NUM_DOF)), np.full(n, GOAL_X_RANGE[0]))
 
     def _make_specs(self) -> None:
         n, dev = self.num_envs, self.device

@@ -1,0 +1,203 @@
+"""HopperJumpEnv: TorchRL specs, the reference's constants, reward and max_height by hand from the
+recorded states, shards = the whole batch, unstable episodes, and the Hydra task config."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import check_env_specs
+
+from tasks.hopper_jump import HopperJumpEnv
+
+torch.set_num_threads(1)
+
+T = 250  # fancy_gym hopper_jump.py: MAX_EPISODE_STEPS_HOPPERJUMP
+
+
+def _rot_y(phi: np.ndarray, x: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """(x, z) of the vector (x, 0, z) rotated by ``phi`` about +y (the hopper's plane is x-z)."""
+    return np.cos(phi) * x + np.sin(phi) * z, -np.sin(phi) * x + np.cos(phi) * z
+
+
+def _foot_site(qpos: np.ndarray) -> np.ndarray:
+    """fancy_gym's ``foot_site`` ``[..., 3]`` by hand from ``qpos`` ``[..., 6]``: planar kinematics of
+    gymnasium's hopper.xml (torso at (rootx, rootz); thigh 0.2 m below the torso's hinge; leg joint
+    0.45 m down the thigh; foot joint 0.5 m down the leg; joint axes (0, -1, 0), the root's (0, 1, 0))
+    and the site 0.06 m below the foot joint (fancy_gym's hopper_jump.xml: foot joint at
+    (-0.065, 0, 0), site at (-0.065, 0, -0.06) in the foot body)."""
+    x, z = qpos[..., 0], qpos[..., 1]
+    phi0 = qpos[..., 2]
+    phi1 = phi0 - qpos[..., 3]
+    phi2 = phi1 - qpos[..., 4]
+    phi3 = phi2 - qpos[..., 5]
+    for phi, length in ((phi0, 0.2), (phi1, 0.45), (phi2, 0.5), (phi3, 0.06)):
+        dx, dz = _rot_y(phi, 0.0, -length)
+        x, z = x + dx, z + dz
+    return np.stack([x, np.zeros_like(x), z], axis=-1)
+
+
+@pytest.fixture(scope="module")
+def episode():
+    """Three episodes of a swinging joint-space trajectory (the PD law saturates at times): the env,
+    its reset, the desired trajectories and the output."""
+    env = HopperJumpEnv(batch_size=[3], seed=3, num_threads=1)
+    start = env.reset()
+    t = env.control_times.double()[None, :, None]
+    freq = torch.tensor([1.0, 1.5, 2.5], dtype=torch.float64)[:, None, None]
+    amp = torch.tensor([1.5, 1.0, 1.2], dtype=torch.float64)
+    pos = start["init_pos"].double()[:, None] + amp * torch.sin(2 * np.pi * freq * t)
+    vel = amp * 2 * np.pi * freq * torch.cos(2 * np.pi * freq * t)
+    return env, start, pos.float(), vel.float(), env.run_episodes(pos.float(), vel.float())
+
+
+def test_check_env_specs():
+    env = HopperJumpEnv(batch_size=[3], seed=0, num_threads=1)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["context"].shape == (3, env.context_dim) == (3, 4)
+    assert td["init_pos"].shape == td["init_vel"].shape == (3, env.num_dof) == (3, 3)
+    assert td["observation"].shape == (3, env.obs_dim) == (3, 16)
+
+
+def test_reference_constants():
+    env = HopperJumpEnv(batch_size=[2], seed=0, num_threads=1)
+    # fancy_gym: frame skip 4 on the 2 ms step, 250 steps: 2 s
+    assert env.dt == pytest.approx(0.008) and env.num_steps == T and env.duration == pytest.approx(2.0)
+    assert torch.allclose(env.control_times, 0.008 * torch.arange(1, T + 1, dtype=torch.float32))
+    import gymnasium
+
+    xml = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "hopper.xml"
+    assert xml.is_file()  # the model comes from the installed package
+    m = env.model
+    assert m.nq == m.nv == 6 and m.nu == 3 and m.opt.timestep == 0.002
+    assert np.allclose(m.actuator_gear[:, 0], 200.0) and np.allclose(m.actuator_ctrlrange, [[-1, 1]] * 3)
+
+
+def test_reset_draws_the_reference_contexts():
+    env = HopperJumpEnv(batch_size=[200], seed=1, num_threads=1)
+    td = env.reset()
+    ctx, init = td["context"].double().numpy(), td["init_pos"].double().numpy()
+    # fancy_gym reset_model: qpos[3] ~ U(-0.5, 0), qpos[4] ~ U(-0.2, 0), qpos[5] ~ U(0, 0.785), goal x ~ U(0.3, 1.35)
+    lo, hi = np.array([-0.5, -0.2, 0.0, 0.3]), np.array([0.0, 0.0, 0.785, 1.35])
+    assert (ctx >= lo - 1e-6).all() and (ctx <= hi + 1e-6).all()
+    assert (ctx.min(0) < lo + 0.1 * (hi - lo)).all() and (ctx.max(0) > hi - 0.1 * (hi - lo)).all()
+    assert np.allclose(ctx[:, :3], init) and (td["init_vel"] == 0).all()
+    obs = td["observation"].double().numpy()
+    qpos0 = np.concatenate([np.zeros((200, 1)), np.full((200, 1), 1.5), np.zeros((200, 1)), init], axis=1)
+    assert np.allclose(obs[:, :6], qpos0, atol=1e-6) and np.allclose(obs[:, 6:12], 0.0)
+    goal = np.stack([ctx[:, 3], np.zeros(200), np.zeros(200)], axis=1)
+    assert np.allclose(obs[:, 12:15], _foot_site(qpos0) - goal, atol=1e-5)
+    assert np.allclose(obs[:, 15], ctx[:, 3])
+
+
+def test_reward_by_hand_from_recorded_states(episode):
+    env, start, pos_des, vel_des, out = episode
+    qpos, qvel = out["qpos"].double().numpy(), out["qvel"].double().numpy()  # [N, T + 1, 6]
+    assert np.allclose(qpos[:, 0, 3:6], start["init_pos"].double().numpy(), atol=1e-6)
+    # the PD law of fancy_gym's default controller (p 1.0, d 0.1), clipped to the action space
+    a = np.clip(1.0 * (pos_des.double().numpy() - qpos[:, :-1, 3:6]) + 0.1 * (vel_des.double().numpy() - qvel[:, :-1, 3:6]),
+                -1.0, 1.0)
+    assert np.allclose(out["action"].double().numpy(), a, atol=1e-4)
+    assert (np.abs(a) == 1.0).mean() > 0.05  # the clip is exercised
+    goal_x = start["context"][:, 3].double().numpy()[:, None]
+    after = qpos[:, 1:]
+    height = after[..., 1]  # the torso's origin is (rootx, rootz)
+    foot = _foot_site(after)
+    dist = np.sqrt((foot[..., 0] - goal_x) ** 2 + foot[..., 1] ** 2 + foot[..., 2] ** 2)
+    state = np.concatenate([after[..., 2:], qvel[:, 1:]], axis=-1)
+    healthy = (height > 0.5) & (np.abs(state) < 100).all(-1)
+    # fancy/HopperJump-v0: 1.0 * (-3 dist + 3 height + healthy_reward 1.0 * healthy) - 1e-3 |a|^2
+    reward = -3.0 * dist + 3.0 * height + 1.0 * healthy - 1e-3 * (a**2).sum(-1)
+    assert np.allclose(out["reward"].double().numpy(), reward, atol=2e-4)
+    assert np.allclose(out["foot_pos"][:, 1:].double().numpy(), foot, atol=1e-5)
+    assert np.allclose(out["episode_return"].double().numpy(), reward.sum(-1), rtol=1e-4, atol=1e-2)
+    assert np.array_equal(out["healthy"].numpy(), healthy)
+    # observation: qpos, qvel clipped to 10, foot - goal, goal x
+    obs = out["observation"].double().numpy()
+    assert np.allclose(obs[:, 1:, :6], after, atol=1e-6) and np.allclose(obs[:, 1:, 6:12], np.clip(qvel[:, 1:], -10, 10))
+    goal = np.concatenate([goal_x[..., None], np.zeros((3, 1, 2))], axis=-1)
+    assert np.allclose(obs[:, 1:, 12:15], foot - goal, atol=1e-5)
+    assert np.allclose(out["pos"].numpy(), out["qpos"][..., 3:6].numpy())
+    assert not out["unstable"].any()
+    assert np.array_equal(out["success"].numpy(), healthy[:, -1])
+
+
+def test_max_height_is_the_recorded_torso_maximum(episode):
+    env, start, pos_des, vel_des, out = episode
+    heights = out["qpos"][:, 1:, 1].double()  # torso heights after every step
+    assert torch.allclose(out["max_height"].double(), heights.amax(-1).clamp(min=0.0), atol=1e-6)
+    assert torch.allclose(out["torso_pos"][..., 2], out["qpos"][..., 1], atol=1e-6)
+
+
+def test_sharded_equals_unsharded():
+    whole = HopperJumpEnv(batch_size=[4], seed=7, num_threads=1)
+    shards = [HopperJumpEnv(batch_size=[2], seed=7, num_threads=1, shard=(o, 4)) for o in (0, 2)]
+    td = whole.reset()
+    parts = [s.reset() for s in shards]
+    assert torch.equal(torch.cat([p["context"] for p in parts]), td["context"])
+    for s in shards:
+        assert torch.equal(s.batch_contexts, whole.batch_contexts)
+    gen = torch.Generator().manual_seed(0)
+    pos = td["init_pos"][:, None] + 0.5 * torch.randn(4, T, 3, generator=gen)
+    vel = torch.randn(4, T, 3, generator=gen)
+    out = whole.run_episodes(pos, vel)
+    outs = [s.run_episodes(pos[o:o + 2], vel[o:o + 2]) for s, o in zip(shards, (0, 2))]
+    for key in ("reward", "qpos", "max_height", "success", "observation"):
+        assert torch.equal(torch.cat([o[key] for o in outs]), out[key]), key
+
+
+def test_nan_request_is_unstable_and_leaves_the_others_alone(episode):
+    env, start, pos_des, vel_des, ref = episode
+    bad = pos_des.clone()
+    bad[1, 100:, 0] = float("nan")
+    env.set_seed(3)
+    env.reset()
+    out = env.run_episodes(bad, vel_des)
+    assert out["unstable"].tolist() == [False, True, False]
+    for key in ("reward", "qpos", "max_height"):
+        assert torch.equal(out[key][[0, 2]], ref[key][[0, 2]]), key
+        assert torch.isfinite(out[key]).all()
+    assert torch.equal(out["reward"][1, :100], ref["reward"][1, :100]) and (out["reward"][1, 100:] == 0).all()
+    assert (out["qpos"][1, 100:] == out["qpos"][1, 100]).all()  # held from the failing step
+    assert torch.isfinite(out["pos_des"]).all() and not out["success"][1]
+
+
+def test_run_episodes_refuses_bad_shapes():
+    env = HopperJumpEnv(batch_size=[2], seed=0, num_threads=1)
+    env.reset()
+    with pytest.raises(ValueError, match=r"pos_des must have shape \[N, T, D\] = \[2, 250, 3\]"):
+        env.run_episodes(torch.zeros(2, 100, 3), torch.zeros(2, 100, 3))
+
+
+def test_step_api_matches_run_episodes():
+    env = HopperJumpEnv(batch_size=[2], seed=5, num_threads=1)
+    td = env.reset()
+    gen = torch.Generator().manual_seed(1)
+    pos = td["init_pos"][:, None] + 0.4 * torch.randn(2, T, 3, generator=gen)
+    vel = torch.randn(2, T, 3, generator=gen)
+    out = env.run_episodes(pos, vel)
+    env.set_seed(5)
+    env.reset()
+    rewards = []
+    for t in range(T):
+        step = env.step(td.set("action", torch.cat([pos[:, t], vel[:, t]], -1)))["next"]
+        rewards.append(step["reward"][:, 0])
+    assert torch.allclose(torch.stack(rewards, 1), out["reward"], atol=1e-6)
+    assert step["done"].all()
+    assert torch.allclose(env.episode_summary()["max_height"], out["max_height"])
+
+
+def test_hydra_task_config():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from erl.run.config import register_configs
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[2] / "conf"
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
+        cfg = compose("config", overrides=["task=hopper_jump"])
+    assert cfg.task._target_ == "tasks.hopper_jump.HopperJumpEnv"
+    env = instantiate(cfg.task, batch_size=[2], seed=0)
+    assert env.num_steps == T and env.height_weight == 3.0 and env.healthy_reward == 1.0
