@@ -67,7 +67,7 @@ __all__ = ["train", "main", "check_config", "build", "iteration_seed", "velocity
 log = logging.getLogger(__name__)
 
 EVAL_SEED_OFFSET = 1_000_003
-_EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel", "energy", "jerk")
+_EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel", "energy", "jerk", "max_height")
 
 
 def velocity_limits(cfg: DictConfig, env) -> list[float] | None:
