@@ -47,12 +47,14 @@ reference's own health test at the episode's last step: the hopper landed and st
 0.5 m), and the episode is not ``unstable``.
 
 Differences, deliberate: the reward reads the torso height and foot site from the kinematics of the
-state after each step, where the reference reads MuJoCo's ``xpos`` after ``mj_step`` (those of the
-last RK4 stage, about 1e-5 m off); the sparse variant (``HopperJumpSparse-v0``) is not provided.
+state after each step, where the reference reads MuJoCo's ``xpos`` after ``mj_step``, those of the
+last RK4 stage (typically 1e-7 m off, up to 1e-4 m at an impact); the sparse variant
+(``HopperJumpSparse-v0``) is not provided.
 
 References:
-    [1] O. Celik, D. Zhou, G. Li, P. Becker, G. Neumann. "Specializing Versatile Skill Libraries
-        using Local Mixture of Experts", CoRL 2021; fancy_gym, github.com/ALRhub/fancy_gym.
+    [1] fancy_gym, github.com/ALRhub/fancy_gym (``fancy_gym/envs/mujoco/hopper_jump/``), the task of
+        F. Otto, O. Celik, H. Zhou, H. Ziesche, N. A. Vien, G. Neumann. "Deep Black-Box Reinforcement
+        Learning with Movement Primitives", CoRL 2022, and of its successors (TCE, TOP-ERL).
     [2] gymnasium ``envs/mujoco/assets/hopper.xml`` (Hopper-v5's model), Farama Foundation.
 
 Examples:
