@@ -7,10 +7,10 @@ holds each to the protocol).
 
 from importlib import import_module
 
-__all__ = ["BoxPushingEnv", "ViaPointEnv", "TASKS"]
+__all__ = ["BoxPushingEnv", "ViaPointEnv", "HopperJumpEnv", "TASKS"]
 
 #: every task class by name, with the module that defines it
-TASKS = {"BoxPushingEnv": "tasks.box_pushing", "ViaPointEnv": "tasks.via_point"}
+TASKS = {"BoxPushingEnv": "tasks.box_pushing", "ViaPointEnv": "tasks.via_point", "HopperJumpEnv": "tasks.hopper_jump"}
 
 
 def __getattr__(name: str):

@@ -80,6 +80,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 
 __all__ = ["HopperJumpEnv", "load_model"]
@@ -135,6 +136,12 @@ class HopperJumpEnv(EnvBase):
         shard: ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of a batch of
             ``total`` (see :mod:`tasks.sharding`); full resets then draw the whole batch.
     """
+
+    #: what erl may use beyond tasks.protocol.EpisodicTask; no joint limits (the hopper's actuators
+    #: are torque-clipped, not speed-limited) and no rigid bodies drawn
+    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, step_summaries=True)
+    #: ``step``'s action is the desired ``[pos, vel]`` of the next control step, tracked by the PD law
+    action_mode = "pd"
 
     def __init__(
         self,
@@ -351,6 +358,18 @@ class HopperJumpEnv(EnvBase):
     def render_spec(self) -> dict:
         """What the rollout loggers draw (erl.logging's ``render_spec``): torso and foot paths, the goal."""
         return {"paths": {"torso": "torso_pos", "foot": "foot_pos"}, "points": {"goal": "goal_pos"}}
+
+    def render_state(self) -> dict[str, torch.Tensor]:
+        """The torso and foot positions now ``[N, 3]`` (m), for episodes stepped through ``step``."""
+        v = self._v
+        return {"torso_pos": self._tensor(v["xpos"][:, self._torso]),
+                "foot_pos": self._tensor(v["site_xpos"][:, self._foot_site])}
+
+    def render_static(self) -> dict[str, torch.Tensor]:
+        """The goal ``[N, 1, 3]`` (m): on the floor at the episode's goal x."""
+        goal = np.zeros((self.num_envs, 1, 3))
+        goal[:, 0, 0] = self._goal_x
+        return {"goal_pos": self._tensor(goal)}
 
     def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
