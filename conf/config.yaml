@@ -44,7 +44,7 @@ hydra:
 
       mp: bmp, prodmp, prodmp_reference, promp
       algo: bbrl, bbrl_reference, tce, tce_reference
-      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_random_init_dense, box_pushing_random_init_temporal_sparse, box_pushing_random_init_temporal_spatial_sparse, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, via_point
+      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_random_init_dense, box_pushing_random_init_temporal_sparse, box_pushing_random_init_temporal_spatial_sparse, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, metaworld, via_point
       logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small
       collector: local, multiprocess, ray

@@ -15,7 +15,7 @@ Layout::
     conf/config.yaml            defaults: base_config, mp, algo, task, logger, budget, specialize
     conf/mp/{bmp,promp,prodmp}.yaml        -> BMPConfig, ProMPConfig, ProDMPConfig
     conf/algo/{bbrl,tce}.yaml               -> BBRLConfig, TCEConfig
-    conf/task/{via_point,box_pushing_*}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig
+    conf/task/{via_point,box_pushing_*,metaworld}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig, MetaWorldTaskConfig
     conf/logger/{none,csv,rerun,mcap}.yaml  -> LoggersConfig (several at once: logger=[csv,rerun])
     conf/collector/{local,multiprocess,ray}.yaml -> CollectorConfig (erl.collect.collection)
     conf/budget/{small,full}.yaml           small default job (~1 min) | reference batch sizes (_global_)
@@ -51,6 +51,7 @@ __all__ = [
     "TCEConfig",
     "ViaPointTaskConfig",
     "BoxPushingTaskConfig",
+    "MetaWorldTaskConfig",
     "CSVLoggerConfig",
     "RerunLoggerConfig",
     "McapLoggerConfig",
@@ -125,6 +126,7 @@ BBRLLossConfig = _schema("erl.algos.bbrl.BBRLLoss", "loss", ":class:`erl.algos.b
 TCELossConfig = _schema("erl.algos.tce.TCELoss", "loss", ":class:`erl.algos.tce.TCELoss`")
 ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
 BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
+MetaWorldTaskConfig = _schema("tasks.metaworld.MetaWorldEnv", "task", ":class:`tasks.metaworld.MetaWorldEnv`")
 
 
 # ---------------------------------------------------------------------- algo
@@ -449,6 +451,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="schema/algo", name="tce", node=TCEConfig)
     cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
     cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
+    cs.store(group="schema/task", name="metaworld", node=MetaWorldTaskConfig)
     cs.store(group="schema/collector", name="base", node=CollectorConfig)
     return cs
 
