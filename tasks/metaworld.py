@@ -128,7 +128,7 @@ def _check_name(env_name: str) -> str:
     names = mt1_names()
     if env_name not in names:
         raise ValueError(f"env_name={env_name!r} is not a Meta-World MT1 task; the {len(names)} MT1 tasks are: "
-                         f"{', '.join(names)}")
+                         f"{', '.join(sorted(names))}")
     return env_name
 
 

@@ -1,0 +1,158 @@
+"""MetaWorldEnv: TorchRL specs, contexts = the library's goal variants, tracking, Meta-World's own
+scripted policies succeed through the adapter, bad names refused, a tiny training run."""
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import check_env_specs
+
+metaworld = pytest.importorskip("metaworld", reason="scripts/install.sh installs metaworld 3.1.1")
+
+from tasks.metaworld import MetaWorldEnv, mt1_names  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def _rand_vec(env: MetaWorldEnv, i: int) -> np.ndarray:
+    """The goal variant of episode ``i`` as Meta-World stores it in its task (``rand_vec``)."""
+    return pickle.loads(env.variants[env._variant[i]].data)["rand_vec"]
+
+
+def test_check_env_specs_and_shapes():
+    env = MetaWorldEnv("reach-v3", batch_size=[2], seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    assert env.num_dof == 4 and env.dt == pytest.approx(0.0125) and env.num_steps == 400
+    assert env.duration == pytest.approx(5.0)
+    assert torch.allclose(env.control_times, 0.0125 * torch.arange(1, 401))
+    assert td["observation"].shape == (2, env.obs_dim) == (2, 39)
+    assert td["init_pos"].shape == td["init_vel"].shape == (2, 4)
+    assert torch.equal(td["init_vel"], torch.zeros(2, 4))
+    # the start is the mocap, welded to the hand: within a few mm of the hand position obs[0:3]
+    assert torch.allclose(td["init_pos"][:, :3], td["observation"][:, :3], atol=0.01)
+
+
+@pytest.mark.parametrize("name", ["reach-v3", "push-v3"])
+def test_context_is_the_object_and_goal_of_the_drawn_variant(name):
+    env = MetaWorldEnv(name, batch_size=[3], seed=1)
+    td = env.reset()
+    assert env.context_dim == 6  # reach, push: object obs[4:7] and goal obs[36:39]
+    obs = td["observation"].double()
+    assert torch.equal(td["context"], torch.cat([obs[:, 4:7], obs[:, 36:39]], -1).float())
+    for i in range(3):
+        # reach-v3 / push-v3 draw rand_vec = [object xyz, goal xyz] (their reset_model; push puts
+        # the goal at the object's height)
+        rand_vec = _rand_vec(env, i)
+        assert np.allclose(td["context"][i, 3:5].numpy(), rand_vec[3:5], atol=1e-6)
+        assert np.allclose(td["context"][i, :2].numpy(), rand_vec[:2], atol=2e-3)  # object after settling
+    assert torch.equal(env.batch_contexts, td["context"])
+
+
+def test_variants_are_seeded():
+    a, b = MetaWorldEnv("reach-v3", batch_size=[4], seed=3), MetaWorldEnv("reach-v3", batch_size=[4], seed=3)
+    ca, cb = a.reset()["context"], b.reset()["context"]
+    assert torch.equal(ca, cb)
+    a.set_seed(4)
+    assert not torch.equal(a.reset()["context"], ca)
+
+
+def test_shards_reset_the_rows_of_the_whole_batch():
+    whole = MetaWorldEnv("reach-v3", batch_size=[4], seed=5).reset()["context"]
+    shard = MetaWorldEnv("reach-v3", batch_size=[2], seed=5, shard=(2, 4))
+    assert torch.equal(shard.reset()["context"], whole[2:])
+    assert torch.equal(shard.batch_contexts, whole)
+
+
+def test_bad_names_and_durations_are_refused():
+    names = mt1_names()
+    assert len(names) == 50 and "reach-v3" in names and "door-open-v3" in names
+    with pytest.raises(ValueError, match=r"reach-v2.*door-open-v3.*reach-v3.*window-close-v3"):
+        MetaWorldEnv("reach-v2")
+    with pytest.raises(ValueError, match=r"500"):
+        MetaWorldEnv("reach-v3", duration=7.0)  # 560 steps: beyond Meta-World's horizon
+    with pytest.raises(ValueError, match=r"multiple of dt"):
+        MetaWorldEnv("reach-v3", duration=1.001)
+
+
+def test_library_class_fails_on_this_mujoco_and_the_adapter_constructs():
+    """metaworld 3.1.1 writes 11 weld values into eq_data rows of mjNEQDATA (12 on MuJoCo 4)."""
+    import mujoco
+
+    if mujoco.mjNEQDATA == 11:
+        pytest.skip("MuJoCo with 11 eq_data entries: the library constructs as it is")
+    with pytest.raises(ValueError, match="broadcast"):
+        metaworld.env_dict.ALL_V3_ENVIRONMENTS["reach-v3"]()
+    env = MetaWorldEnv("reach-v3", batch_size=[1])
+    weld = env.envs[0].model.eq_data[env.envs[0].model.eq_type == mujoco.mjtEq.mjEQ_WELD]
+    assert weld.shape[0] >= 1
+    assert np.array_equal(weld[:, :11], np.tile([0, 0, 0, 0, 0, 0, -1, 0, 0, 0, 5.0], (weld.shape[0], 1)))
+
+
+def test_tracking_puts_the_mocap_on_the_desired_path():
+    """Steps below 1 cm: the mocap lands on each desired position (Meta-World moves it by action / 100)."""
+    env = MetaWorldEnv("reach-v3", batch_size=[2], duration=1.0, seed=0)
+    start = env.reset()["init_pos"]
+    s = torch.linspace(0, 1, env.num_steps).view(1, -1, 1)
+    pos = start[:, None] + s * torch.tensor([0.08, -0.05, 0.06, 0.0])  # ~1.4 mm per step
+    out = env.run_episodes(pos, torch.zeros_like(pos))
+    assert torch.allclose(out["pos"][:, 1:, :3], pos[..., :3], atol=1e-6)
+    assert (out["observation"][:, -1, :3] - pos[:, -1, :3]).norm(dim=-1).max() < 0.01  # the hand follows
+    assert out["reward"].shape == (2, env.num_steps) and torch.isfinite(out["reward"]).all()
+    assert out["episode_return"].shape == (2,) and not out["unstable"].any()
+    # a jump of 10 cm is clipped to 1 cm per step
+    far = start[:, None].expand(2, env.num_steps, 4) + torch.tensor([0.1, 0.0, 0.0, 0.0])
+    env.reset()
+    out = env.run_episodes(far, torch.zeros_like(far))
+    assert torch.allclose(out["pos"][:, 1, 0] - start[:, 0], torch.full((2,), 0.01), atol=1e-6)
+    assert torch.allclose(out["action"][:, 0, 0], torch.ones(2))
+
+
+def test_non_finite_requests_end_only_their_episode():
+    env = MetaWorldEnv("reach-v3", batch_size=[2], duration=0.5, seed=0)
+    start = env.reset()["init_pos"]
+    pos = start[:, None].expand(2, env.num_steps, 4).clone()
+    pos[1, 10:, 0] = float("nan")
+    out = env.run_episodes(pos, torch.zeros_like(pos))
+    assert out["unstable"].tolist() == [False, True] and not out["success"][1]
+    for key in ("observation", "reward", "pos", "pos_des", "vel_des", "action", "episode_return"):
+        assert torch.isfinite(out[key]).all(), key
+    assert torch.equal(out["observation"][1, 11:], out["observation"][1, 10:11].expand(env.num_steps - 10, 39))
+
+
+@pytest.mark.parametrize("name", ["reach-v3", "push-v3"])
+def test_scripted_policies_succeed_through_the_adapter(name):
+    """Meta-World's bundled scripted policy on the adapter's envs (weld fix included), 3 variants."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    env = MetaWorldEnv(name, batch_size=[3], seed=2)
+    env.reset()
+    policy = ENV_POLICY_MAP[name]()
+    for i, e in enumerate(env.envs):
+        obs, succeeded = env._obs[i].copy(), False
+        for _ in range(e.max_path_length):
+            obs, _, _, _, info = e.step(policy.get_action(obs))
+            if info["success"]:
+                succeeded = True
+                break
+        assert succeeded, f"{name} variant {env._variant[i]}"
+
+
+def test_one_training_iteration(tmp_path):
+    """erl.train with task=metaworld end to end, tiny sizes (1 s episodes)."""
+    from hydra import compose, initialize_config_dir
+
+    from erl.run.metrics import read_metrics
+    from erl.run.paths import conf_dir
+    from erl.train import train
+
+    overrides = ["task=metaworld", "task.env_name=reach-v3", "task.duration=1.0", "algo.loss.num_points=10", "iterations=1", "progress=false",
+                 "num_threads=1", "algo.num_envs=2", "algo.episodes_per_env=1", "num_eval=2",
+                 "algo.policy_epochs=1", "algo.critic_epochs=1", "algo.critic.hidden=[16]", "logger=[csv]"]
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+        cfg = compose("config", overrides=overrides)
+    train(cfg, tmp_path)
+    rows = read_metrics(tmp_path / "metrics.csv")
+    assert len(rows) == 1
+    assert 0.0 <= float(rows[0]["train/success_rate"]) <= 1.0 and np.isfinite(float(rows[0]["train/return"]))
