@@ -27,8 +27,10 @@ observation at reset: of the hand ``obs[0:3]``, the main object ``obs[4:7]``, th
 variants (e.g. reach and push: object and goal, 6 entries; fancy_gym's context masks pick the same
 kind of entries per task by hand).
 
-Success: ``info["success"]`` of the episode's last step, as TCE counts it (its samplers read
-``info["success"][-1]`` of each episode); ``success_any`` is ``info["success"]`` at any step.
+Success (``success_at="last"``, the default): ``info["success"]`` of the episode's last step, as
+TCE counts it (TCE_RL's samplers read ``info["success"][-1]`` of each episode's step infos, and
+fancy_gym's MP wrapper steps every episode to its end); ``success_at="any"``: at any step.
+``success_any`` (any step) comes with every episode.
 Reward: Meta-World's per-step reward (0..10); the episode return is their sum.
 
 Meta-World 3.1.1 writes 11 weld parameters into ``eq_data`` (MuJoCo 3.3's ``mjNEQDATA``); our
@@ -162,6 +164,7 @@ class MetaWorldEnv(EnvBase):
         batch_size: ``[N]`` number of parallel episodes.
         duration: episode length in s, a multiple of ``dt`` of at most 500 steps (Meta-World's horizon).
         variants_seed: seed of ``metaworld.MT1``'s 50 goal variants (the same for every episode drawn).
+        success_at: ``"last"``: an episode succeeds when its last step does; ``"any"``: when any step does.
         seed: seed of the draw of a variant per episode.
         device: torch device of the outputs.
         shard: ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of a batch of
@@ -169,9 +172,12 @@ class MetaWorldEnv(EnvBase):
     """
 
     def __init__(self, env_name: str = "reach-v3", batch_size=(1,), duration: float = 5.0,
-                 variants_seed: int = 0, seed: int | None = 0, device="cpu",
+                 variants_seed: int = 0, success_at: str = "last", seed: int | None = 0, device="cpu",
                  shard: tuple[int, int] | None = None):
         _check_name(env_name)
+        if success_at not in ("last", "any"):
+            raise ValueError(f"success_at must be 'last' or 'any', got {success_at!r}")
+        self.success_at = success_at
         batch_size = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size must be [N] with N >= 1, got {list(batch_size)}")
@@ -334,9 +340,13 @@ class MetaWorldEnv(EnvBase):
         pos = np.stack([self._start_of(e) for e in self.envs])
         return self._tensor(pos), torch.zeros(self.num_envs, NUM_DOF, device=self.device)
 
+    def _succeeded(self) -> np.ndarray:
+        hit = self._succ_last if self.success_at == "last" else self._succ_any
+        return hit & ~self._unstable
+
     def success(self) -> torch.Tensor:
-        """``[N]`` bool: ``info["success"]`` of the last step taken, and no instability."""
-        return self._tensor(self._succ_last & ~self._unstable, torch.bool)
+        """``[N]`` bool: the success of the steps taken so far (``success_at``), and no instability."""
+        return self._tensor(self._succeeded(), torch.bool)
 
     @property
     def summary_keys(self) -> tuple[str, ...]:
@@ -366,7 +376,7 @@ class MetaWorldEnv(EnvBase):
         Returns:
             TensorDict ``[N]``: ``observation`` ``[N, T+1, 39]`` (Meta-World's), ``reward`` ``[N, T]``,
             ``done``, ``pos`` ``[N, T+1, 4]`` (mocap xyz, r_close), ``pos_des``, ``vel_des``,
-            ``action`` ``[N, T, 4]`` (the env actions), ``episode_return``, ``success`` (last step),
+            ``action`` ``[N, T, 4]`` (the env actions), ``episode_return``, ``success`` (``success_at``),
             ``success_any`` (any step, float for the summaries), ``unstable``, ``context`` and
             ``variant`` (the goal variant's index).
 
@@ -406,7 +416,7 @@ class MetaWorldEnv(EnvBase):
             "observation": f(obs), "reward": f(reward), "done": f(done, torch.bool), "pos": f(pos),
             "pos_des": pos_out, "vel_des": vel_out, "action": f(action),
             "episode_return": f(reward.sum(-1)),
-            "success": f(self._succ_last & ~unstable, torch.bool),
+            "success": f(self._succeeded(), torch.bool),
             "success_any": f(self._succ_any & ~unstable), "unstable": f(unstable, torch.bool),
             "context": f(context), "variant": f(self._variant, torch.int64),
         }, batch_size=[n], device=self.device)

@@ -156,3 +156,24 @@ def test_one_training_iteration(tmp_path):
     rows = read_metrics(tmp_path / "metrics.csv")
     assert len(rows) == 1
     assert 0.0 <= float(rows[0]["train/success_rate"]) <= 1.0 and np.isfinite(float(rows[0]["train/return"]))
+
+
+@pytest.mark.parametrize("success_at", ["last", "any"])
+def test_success_counts_the_last_step_or_any_step(success_at):
+    """A reach that touches the goal halfway and returns: Meta-World's info["success"] holds at
+    some step but not at the last one."""
+    env = MetaWorldEnv("reach-v3", batch_size=[2], duration=2.5, success_at=success_at, seed=0)
+    td = env.reset()
+    start = td["init_pos"]
+    tcp_offset = torch.tensor(np.stack([e.tcp_center - e.data.mocap_pos[0] for e in env.envs]), dtype=torch.float32)
+    goal = start.clone()
+    goal[:, :3] = td["context"][:, 3:6] - tcp_offset  # the mocap where the fingers' centre is on the goal
+    half = env.num_steps // 2
+    s = torch.linspace(0, 1, half).view(1, -1, 1)
+    pos = torch.cat([start[:, None] + s * (goal - start)[:, None], goal[:, None] + s * (start - goal)[:, None]], 1)
+    out = env.run_episodes(pos, torch.zeros_like(pos))
+    assert out["success_any"].bool().all()
+    assert out["success"].tolist() == ([False, False] if success_at == "last" else [True, True])
+    assert torch.equal(env.success(), out["success"])
+    with pytest.raises(ValueError, match="success_at"):
+        MetaWorldEnv("reach-v3", success_at="end")
