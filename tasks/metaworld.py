@@ -357,14 +357,36 @@ class MetaWorldEnv(EnvBase):
         """``{"success_any": [N]}`` of the episode stepped so far."""
         return {"success_any": self._tensor(self._succ_any & ~self._unstable)}
 
+    # ------------------------------------------------------------------ rendering
+    @property
+    def render_spec(self) -> dict:
+        """What the rollout loggers draw (erl.logging's ``render_spec``): the hand's and the main
+        object's paths (``obs[0:3]``, ``obs[4:7]``) and the goal (``obs[36:39]``)."""
+        return {"paths": {"hand": "hand_pos", "object": "object_pos"}, "points": {"goal": "goal_points"}}
+
+    @staticmethod
+    def _render_keys(obs: np.ndarray) -> dict[str, np.ndarray]:
+        """:attr:`render_spec`'s keys of observations ``[N, S, 39]``: paths ``[N, S, 3]``, goal ``[N, 1, 3]``."""
+        return {"hand_pos": obs[..., 0:3], "object_pos": obs[..., 4:7], "goal_points": obs[:, -1:, 36:39]}
+
+    def render_state(self) -> dict[str, torch.Tensor]:
+        """The current state's moving keys of :attr:`render_spec`, ``[N, 3]`` each (replanning)."""
+        keys = self._render_keys(self._obs[:, None])
+        return {k: self._tensor(keys[k][:, 0]) for k in ("hand_pos", "object_pos")}
+
+    def render_static(self) -> dict[str, torch.Tensor]:
+        """The episode's goal ``[N, 1, 3]`` (:attr:`render_spec`)."""
+        return {"goal_points": self._tensor(self._render_keys(self._obs[:, None])["goal_points"])}
+
     # ------------------------------------------------------------------ episodic API
     def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
         T, D, f, b = self.num_steps, NUM_DOF, torch.float32, torch.bool
         return {"observation": ((T + 1, OBS_DIM), f), "reward": ((T,), f), "done": ((T,), b),
-                "pos": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f), "action": ((T, D), f),
+                "pos": ((T + 1, D), f), "vel": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f), "action": ((T, D), f),
                 "episode_return": ((), f), "success": ((), b), "unstable": ((), b),
-                "context": ((self.context_dim,), f), "success_any": ((), f), "variant": ((), torch.int64)}
+                "context": ((self.context_dim,), f), "success_any": ((), f), "variant": ((), torch.int64),
+                "hand_pos": ((T + 1, 3), f), "object_pos": ((T + 1, 3), f), "goal_points": ((1, 3), f)}
 
     def run_episodes(self, pos_des: torch.Tensor, vel_des: torch.Tensor) -> TensorDict:
         """Track desired trajectories from the current reset state for a whole episode.
@@ -375,10 +397,12 @@ class MetaWorldEnv(EnvBase):
 
         Returns:
             TensorDict ``[N]``: ``observation`` ``[N, T+1, 39]`` (Meta-World's), ``reward`` ``[N, T]``,
-            ``done``, ``pos`` ``[N, T+1, 4]`` (mocap xyz, r_close), ``pos_des``, ``vel_des``,
+            ``done``, ``pos`` ``[N, T+1, 4]`` (mocap xyz, r_close), ``vel`` (the mocap's steps over
+            ``dt``, r_close's joint velocity), ``pos_des``, ``vel_des``,
             ``action`` ``[N, T, 4]`` (the env actions), ``episode_return``, ``success`` (``success_at``),
-            ``success_any`` (any step, float for the summaries), ``unstable``, ``context`` and
-            ``variant`` (the goal variant's index).
+            ``success_any`` (any step, float for the summaries), ``unstable``, ``context``,
+            ``variant`` (the goal variant's index) and :attr:`render_spec`'s ``hand_pos``,
+            ``object_pos`` ``[N, T+1, 3]`` and ``goal_points`` ``[N, 1, 3]``.
 
         An episode with a non-finite desired value or state is ``unstable``: it holds its last
         state from that step on (reward 0, action 0), its ``pos_des`` / ``vel_des`` entries that are
@@ -393,16 +417,22 @@ class MetaWorldEnv(EnvBase):
         pos = np.zeros((n, t + 1, NUM_DOF))
         reward, action = np.zeros((n, t)), np.zeros((n, t, NUM_DOF))
         context = self._context_of(self._obs)
+        grip_vel = np.zeros((n, t + 1))
         obs[:, 0], pos[:, 0] = self._obs, self._init_pos
         for i in range(n):
+            r_close = self.envs[i].data.joint("r_close")
             for k in range(t):
                 if not self._unstable[i]:
                     reward[i, k], action[i, k] = self._step_env(i, des[i, k])
                 obs[i, k + 1] = self._obs[i]
-                pos[i, k + 1] = self._start_of(self.envs[i]) if not self._unstable[i] else pos[i, k]
                 if self._unstable[i]:
-                    action[i, k] = 0.0
+                    pos[i, k + 1], action[i, k] = pos[i, k], 0.0
+                else:
+                    pos[i, k + 1], grip_vel[i, k + 1] = self._start_of(self.envs[i]), r_close.qvel[0]
             self._t[i] = t
+        # the mocap moves by set positions (no velocity of its own): its steps over dt
+        vel = np.concatenate([np.zeros((n, 1, 3)), np.diff(pos[..., :3], axis=1) / self.dt], 1)
+        vel = np.concatenate([vel, grip_vel[..., None]], -1)
         done = np.zeros((n, t), dtype=bool)
         done[:, -1] = True
         f = self._tensor
@@ -413,12 +443,13 @@ class MetaWorldEnv(EnvBase):
         vel_out = torch.where(torch.isfinite(vel_out), vel_out, torch.zeros_like(vel_out))
         unstable = self._unstable.copy()
         return TensorDict({
-            "observation": f(obs), "reward": f(reward), "done": f(done, torch.bool), "pos": f(pos),
+            "observation": f(obs), "reward": f(reward), "done": f(done, torch.bool), "pos": f(pos), "vel": f(vel),
             "pos_des": pos_out, "vel_des": vel_out, "action": f(action),
             "episode_return": f(reward.sum(-1)),
             "success": f(self._succeeded(), torch.bool),
             "success_any": f(self._succ_any & ~unstable), "unstable": f(unstable, torch.bool),
             "context": f(context), "variant": f(self._variant, torch.int64),
+            **{k: f(v) for k, v in self._render_keys(obs).items()},
         }, batch_size=[n], device=self.device)
 
     def close(self, *args, **kwargs):

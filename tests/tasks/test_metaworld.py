@@ -140,7 +140,8 @@ def test_scripted_policies_succeed_through_the_adapter(name):
 
 
 def test_one_training_iteration(tmp_path):
-    """erl.train with task=metaworld end to end, tiny sizes (1 s episodes)."""
+    """erl.train with task=metaworld end to end, tiny sizes (1 s episodes), episodes logged to MCAP
+    with the hand's path of render_spec."""
     from hydra import compose, initialize_config_dir
 
     from erl.run.metrics import read_metrics
@@ -149,13 +150,19 @@ def test_one_training_iteration(tmp_path):
 
     overrides = ["task=metaworld", "task.env_name=reach-v3", "task.duration=1.0", "algo.loss.num_points=10", "iterations=1", "progress=false",
                  "num_threads=1", "algo.num_envs=2", "algo.episodes_per_env=1", "num_eval=2",
-                 "algo.policy_epochs=1", "algo.critic_epochs=1", "algo.critic.hidden=[16]", "logger=[csv]"]
+                 "algo.policy_epochs=1", "algo.critic_epochs=1", "algo.critic.hidden=[16]", "logger=[csv,mcap]",
+                 "logger.mcap.log_every=1", "logger.mcap.num_episodes=1"]
     with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
         cfg = compose("config", overrides=overrides)
     train(cfg, tmp_path)
     rows = read_metrics(tmp_path / "metrics.csv")
     assert len(rows) == 1
     assert 0.0 <= float(rows[0]["train/success_rate"]) <= 1.0 and np.isfinite(float(rows[0]["train/return"]))
+    from erl.logging.reader import read_mcap
+
+    (episode,) = read_mcap(tmp_path).episodes
+    hand = episode.data["hand_pos"]
+    assert hand.shape == (81, 3) and torch.allclose(hand, episode.data["observation"][:, :3].to(hand))
 
 
 @pytest.mark.parametrize("success_at", ["last", "any"])
