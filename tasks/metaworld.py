@@ -24,8 +24,9 @@ joint position, as fancy_gym's ``current_pos``), ``init_vel = 0``.
 Context: the positions the task varies among its goal variants, read from the 39-entry
 observation at reset: of the hand ``obs[0:3]``, the main object ``obs[4:7]``, the second object
 ``obs[11:14]`` and the goal ``obs[36:39]``, each 3-vector kept when it differs between the 50
-variants (e.g. reach and push: object and goal, 6 entries; fancy_gym's context masks pick the same
-kind of entries per task by hand).
+variants (reach, push and most others: object and goal, 6 entries; plate-slide, assembly: the goal;
+hammer, bin-picking, sweep-into: the object, as fancy_gym's per-task context masks have them; handle
+and door-lock tasks also the hand, which the object moves at reset).
 
 Success (``success_at="last"``, the default): ``info["success"]`` of the episode's last step, as
 TCE counts it (TCE_RL's samplers read ``info["success"][-1]`` of each episode's step infos, and

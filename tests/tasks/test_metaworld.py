@@ -50,6 +50,14 @@ def test_context_is_the_object_and_goal_of_the_drawn_variant(name):
     assert torch.equal(env.batch_contexts, td["context"])
 
 
+@pytest.mark.parametrize("name, slices", [("plate-slide-v3", ((36, 39),)), ("hammer-v3", ((4, 7),))])
+def test_context_is_what_the_task_varies(name, slices):
+    """fancy_gym's Meta-World MP wrappers list plate-slide among the tasks where only the goal
+    changes and hammer among those where only the object does (their context masks)."""
+    env = MetaWorldEnv(name, batch_size=[1])
+    assert env._context_slices == slices and env.context_dim == 3
+
+
 def test_variants_are_seeded():
     a, b = MetaWorldEnv("reach-v3", batch_size=[4], seed=3), MetaWorldEnv("reach-v3", batch_size=[4], seed=3)
     ca, cb = a.reset()["context"], b.reset()["context"]
