@@ -96,7 +96,7 @@ def mt1_names() -> tuple[str, ...]:
 
 def _reset_mocap_welds(self) -> None:
     """Meta-World's ``SawyerMocapBase.reset_mocap_welds`` for any ``mjNEQDATA >= 11``: the same 11
-    values, the remaining entries left as the model has them."""
+    values; the entry MuJoCo added after them keeps the value the model compiled with (1)."""
     if self.model.nmocap > 0 and self.model.eq_data is not None:
         for i in range(self.model.eq_data.shape[0]):
             if self.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
@@ -139,7 +139,7 @@ def _check_name(env_name: str) -> str:
 def _mt1_tasks(env_name: str, variants_seed: int) -> tuple:
     """The 50 goal variants of MT1 ``env_name`` as ``metaworld.MT1(env_name, seed=variants_seed)``
     draws them, built from the weld-fixed class (``metaworld.MT1`` itself constructs the original
-    class, which fails on MuJoCo >= 3.17, so its task maker is called with ours)."""
+    class, which fails on our MuJoCo, so its task maker is called with ours)."""
     from metaworld import _MT_OVERRIDE, _make_tasks  # the body of metaworld.MT1.__init__
 
     cls = weld_fixed_class(env_name)
