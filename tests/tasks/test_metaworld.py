@@ -192,3 +192,28 @@ def test_success_counts_the_last_step_or_any_step(success_at):
     assert torch.equal(env.success(), out["success"])
     with pytest.raises(ValueError, match="success_at"):
         MetaWorldEnv("reach-v3", success_at="end")
+
+
+def test_run_episodes_equals_the_step_loop():
+    """The whole-episode path and TorchRL's step (replanning's path) run the same physics."""
+    env = MetaWorldEnv("push-v3", batch_size=[2], duration=0.5, seed=4)
+    g = torch.Generator().manual_seed(0)
+    env.set_seed(7)
+    start = env.reset()["init_pos"]
+    pos = start[:, None] + 0.05 * torch.randn(2, env.num_steps, 4, generator=g).cumsum(1) / env.num_steps ** 0.5
+    vel = torch.zeros_like(pos)
+    out = env.run_episodes(pos, vel)
+    env.set_seed(7)
+    td = env.reset()
+    obs, rew = [td["observation"]], []
+    for t in range(env.num_steps):
+        td.set("action", torch.cat([pos[:, t], vel[:, t]], -1))
+        td = env.step(td)["next"]
+        obs.append(td["observation"])
+        rew.append(td["reward"][:, 0])
+    assert td["truncated"].all() and not td["terminated"].any()
+    assert torch.equal(torch.stack(obs, 1), out["observation"])
+    assert torch.equal(torch.stack(rew, 1), out["reward"])
+    assert torch.equal(env.success(), out["success"])
+    assert torch.equal(env.episode_summary()["success_any"], out["success_any"])
+    assert torch.equal(env.joint_state()[0], out["pos"][:, -1])
