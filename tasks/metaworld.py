@@ -1,6 +1,8 @@
 """Meta-World MT1 tasks as a batched episodic TorchRL env (end-effector and gripper MPs).
 
-Each of the ``N`` episodes is one ``metaworld`` Sawyer env (a list stepped in a loop). A full
+Each of the ``N`` episodes is one ``metaworld`` Sawyer env, stepped in a loop in this process
+(Meta-World computes rewards and contact tests in Python under the GIL, most of a step's cost, so
+threads would gain little; ``collector=multiprocess`` splits a batch over processes). A full
 reset draws, per episode and seeded, one of the 50 goal variants of MT1 (``metaworld.MT1``'s
 ``train_tasks``: object and goal positions) and resets that env to it.
 
@@ -11,11 +13,12 @@ command. Tracking, per control step ``t``:
     a_t = \\operatorname{clip}\\big([(x^{des}_t - x^{mocap}_t) / s,\\; g^{des}_t], -1, 1\\big),
 
 where ``s = env.action_scale = 1/100``: Meta-World moves the mocap by ``s * a`` (at most 1 cm per
-step), so dividing the position error by ``s`` makes the mocap land on the desired position
-whenever the error is below 1 cm. This is what fancy_gym's Meta-World MP wrapper computes
-(``MetaWorldController``: ``[des_xyz - cur_xyz, des_gripper]``, clipped to the action space) with
-its ``current_pos = mocap_pos / action_scale``: it plans in units of ``s`` (cm), we plan in m and
-divide the error. (TCE's fork of fancy_gym compares the desired position with ``mocap_pos`` in m
+step) and clips it to its mocap bounds, so dividing the position error by ``s`` makes the mocap
+land on the desired position whenever the error is below 1 cm and the position inside those bounds.
+The desired velocity is not used. This is what fancy_gym's Meta-World MP wrapper computes
+(``MetaWorldController``: ``[des_xyz - cur_xyz, des_gripper]``, clipped to the action space, no
+velocity term) with its ``current_pos = mocap_pos / action_scale``: it plans in units of ``s``
+(cm), we plan in m and divide the error. (TCE's fork of fancy_gym compares the desired position with ``mocap_pos`` in m
 without the division, so there the mocap moves only 1% of the error per step.)
 
 Start: ``init_pos = [mocap_pos, q_r_close]`` (the mocap, welded to the hand, and the right finger's
