@@ -15,7 +15,8 @@ Layout::
     conf/config.yaml            defaults: base_config, mp, algo, task, logger, budget, specialize
     conf/mp/{bmp,promp,prodmp}.yaml        -> BMPConfig, ProMPConfig, ProDMPConfig
     conf/algo/{bbrl,tce}.yaml               -> BBRLConfig, TCEConfig
-    conf/task/{via_point,box_pushing_*}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig
+    conf/task/{via_point,box_pushing_*,hopper_jump,metaworld}.yaml -> ViaPointTaskConfig, BoxPushingTaskConfig,
+                                              HopperJumpTaskConfig, MetaWorldTaskConfig
     conf/logger/{none,csv,rerun,mcap}.yaml  -> LoggersConfig (several at once: logger=[csv,rerun])
     conf/collector/{local,multiprocess,ray}.yaml -> CollectorConfig (erl.collect.collection)
     conf/budget/{small,full}.yaml           small default job (~1 min) | reference batch sizes (_global_)
@@ -51,6 +52,8 @@ __all__ = [
     "TCEConfig",
     "ViaPointTaskConfig",
     "BoxPushingTaskConfig",
+    "HopperJumpTaskConfig",
+    "MetaWorldTaskConfig",
     "CSVLoggerConfig",
     "RerunLoggerConfig",
     "McapLoggerConfig",
@@ -126,6 +129,7 @@ TCELossConfig = _schema("erl.algos.tce.TCELoss", "loss", ":class:`erl.algos.tce.
 ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
 BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
 HopperJumpTaskConfig = _schema("tasks.hopper_jump.HopperJumpEnv", "task", ":class:`tasks.hopper_jump.HopperJumpEnv`")
+MetaWorldTaskConfig = _schema("tasks.metaworld.MetaWorldEnv", "task", ":class:`tasks.metaworld.MetaWorldEnv`")
 
 
 # ---------------------------------------------------------------------- algo
@@ -451,6 +455,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
     cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
     cs.store(group="schema/task", name="hopper_jump", node=HopperJumpTaskConfig)
+    cs.store(group="schema/task", name="metaworld", node=MetaWorldTaskConfig)
     cs.store(group="schema/collector", name="base", node=CollectorConfig)
     return cs
 
