@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 __all__ = ["SweepPreflight", "job_overrides", "check_job", "check_sweep", "job_dir"]
 
@@ -125,8 +125,11 @@ class SweepPreflight(Callback):
         # the basic sweeper's jobs: its configured params (hydra.sweeper.params), then the command line's
         params = config.hydra.sweeper.get("params") or {}
         try:
-            check_sweep([f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task),
-                        hydra_overrides=list(config.hydra.overrides.hydra))
+            # unresolved: an override like hydra.sweep.subdir=seed_${seed} is each job's to resolve
+            overrides = config.hydra.overrides
+            task = OmegaConf.to_container(overrides.task, resolve=False)
+            placing = OmegaConf.to_container(overrides.hydra, resolve=False) if "hydra" in overrides else []
+            check_sweep([f"{k}={v}" for k, v in params.items()] + task, hydra_overrides=placing)
         except ValueError as err:
             # Hydra turns a callback's exceptions into warnings and launches the jobs anyway;
             # SystemExit is not an Exception, so it stops the multirun here
