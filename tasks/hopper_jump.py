@@ -82,6 +82,7 @@ from torchrl.envs import EnvBase
 
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
+from tasks.specs import start_spec
 
 __all__ = ["HopperJumpEnv", "load_model"]
 
@@ -197,13 +198,7 @@ class HopperJumpEnv(EnvBase):
 
     def _make_specs(self) -> None:
         n, dev = self.num_envs, self.device
-        self.observation_spec = Composite(
-            observation=Unbounded(shape=(n, OBS_DIM), device=dev),
-            context=Unbounded(shape=(n, self.context_dim), device=dev),
-            init_pos=Unbounded(shape=(n, NUM_DOF), device=dev),
-            init_vel=Unbounded(shape=(n, NUM_DOF), device=dev),
-            shape=self.batch_size, device=dev,
-        )
+        self.observation_spec = start_spec(n, OBS_DIM, self.context_dim, NUM_DOF, dev)
         # step-wise action: desired joint positions (rad) and velocities (rad/s) of the step
         self.action_spec = Unbounded(shape=(n, 2 * NUM_DOF), device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)

@@ -68,6 +68,7 @@ from torchrl.envs import EnvBase
 
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
+from tasks.specs import start_spec
 
 __all__ = ["MetaWorldEnv", "mt1_names", "weld_fixed_class"]
 
@@ -237,13 +238,7 @@ class MetaWorldEnv(EnvBase):
 
     def _make_specs(self) -> None:
         n, dev = self.num_envs, self.device
-        self.observation_spec = Composite(
-            observation=Unbounded(shape=(n, OBS_DIM), device=dev),
-            context=Unbounded(shape=(n, self.context_dim), device=dev),
-            init_pos=Unbounded(shape=(n, NUM_DOF), device=dev),
-            init_vel=Unbounded(shape=(n, NUM_DOF), device=dev),
-            shape=(n,), device=dev,
-        )
+        self.observation_spec = start_spec(n, OBS_DIM, self.context_dim, NUM_DOF, dev)
         # step-wise action: desired position and velocity of the next control step (as the via-point task's)
         self.action_spec = Unbounded(shape=(n, 2 * NUM_DOF), device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)

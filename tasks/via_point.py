@@ -38,6 +38,7 @@ from torchrl.envs import EnvBase
 
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
+from tasks.specs import start_spec
 
 __all__ = ["ViaPointEnv"]
 
@@ -124,14 +125,7 @@ class ViaPointEnv(EnvBase):
         self._dq = torch.zeros(n, d, device=self.device)
         self._t = torch.zeros(n, dtype=torch.long, device=self.device)
         self._via_error = torch.zeros(n, device=self.device)  # worst via-point error so far (step API)
-        self.observation_spec = Composite(
-            observation=Unbounded(shape=(n, self.obs_dim), device=self.device),
-            context=Unbounded(shape=(n, self.context_dim), device=self.device),
-            init_pos=Unbounded(shape=(n, d), device=self.device),
-            init_vel=Unbounded(shape=(n, d), device=self.device),
-            shape=batch_size,
-            device=self.device,
-        )
+        self.observation_spec = start_spec(n, self.obs_dim, self.context_dim, d, self.device)
         # step-wise action: desired position and velocity of the next control step
         self.action_spec = Unbounded(shape=(n, 2 * d), device=self.device)
         self.reward_spec = Unbounded(shape=(n, 1), device=self.device)

@@ -64,7 +64,7 @@ def test_preflight_refuses_jobs_that_would_share_a_directory():
     text = str(err.value)
     assert "1 run directories would each hold several" in text and "logs/x/same/seed_0" in text
     assert "algo.policy_lr=0.001" in text and "algo.policy_lr=0.0003" in text
-    # the default names tell them apart, also for the README's kinodynamic line
+    # the default names tell them apart, also for the kinodynamic line of docs/training.md
     check_sweep([*VIA_POINT, "iterations=1", "algo.policy_lr=0.001,0.0003", "algo.kinodynamic=none,penalty", "algo.max_vel=[1.0]"],
                 hydra_overrides=["hydra.sweep.dir=logs/x"])
 
