@@ -1,10 +1,17 @@
 """Test-wide setup: tests/ on sys.path (for the shared modules ``episode_fixtures`` and ``short_runs``),
-and the ``count_calls`` fixture."""
+one torch thread per test process, and the ``count_calls`` fixture."""
 
+import os
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+# One torch thread per test process (each xdist worker, each run a test starts, which inherit it):
+# erl's num_threads=null takes every core otherwise, and two workers that each spin two OpenMP
+# threads on two cores run several times slower than one thread each. Set it before running pytest
+# to give each process more.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 

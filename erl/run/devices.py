@@ -60,12 +60,24 @@ def parallel_jobs() -> int | None:
 
 
 def torch_threads(num_threads: int | None) -> tuple[int, str]:
-    """``(threads, reason)``: ``num_threads`` (the config's ``num_threads``) when set; else (None) every
-    core this process may use for a lone run, and the cores divided among the jobs of a parallel
-    launcher (one each when there are as many jobs as cores), so that parallel runs do not
-    oversubscribe the machine."""
+    """``(threads, reason)``: ``num_threads`` (the config's ``num_threads``) when set; else (None) the
+    environment's ``OMP_NUM_THREADS`` when set (the variable every OpenMP program and torch itself
+    read, so that a process told to use one thread does not take every core); else every core this
+    process may use for a lone run, and the cores divided among the jobs of a parallel launcher (one
+    each when there are as many jobs as cores), so that parallel runs do not oversubscribe the
+    machine."""
     if num_threads is not None:
         return int(num_threads), "num_threads"
+    omp = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if omp:
+        # OpenMP allows a nested list ("4,2"): the first entry is the outermost level's, the one torch uses
+        first = omp.split(",")[0].strip()
+        if not first.isdigit() or int(first) < 1:
+            raise ValueError(
+                f"OMP_NUM_THREADS={omp!r} is not a positive integer; set it to the number of threads "
+                f"(e.g. OMP_NUM_THREADS=1), unset it, or set the config's num_threads"
+            )
+        return int(first), f"num_threads=null: OMP_NUM_THREADS={omp}"
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     jobs = parallel_jobs()
     if jobs is not None and jobs > 1:

@@ -196,12 +196,33 @@ def test_threads_default_to_every_core_and_are_shared_under_a_parallel_launcher(
     import erl.run.devices as devices
 
     cores = len(os.sched_getaffinity(0))
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert torch_threads(3) == (3, "num_threads")  # the config's num_threads, not the whole config
     n, why = torch_threads(None)
     assert n == cores and "every core" in why
     monkeypatch.setattr(devices, "parallel_jobs", lambda: 2)
     n, why = torch_threads(None)
     assert n == max(1, cores // 2) and "2 jobs at once" in why
+
+
+@pytest.mark.parametrize("value, threads", [("1", 1), ("3", 3), (" 2 ", 2), ("4,2", 4)])
+def test_threads_follow_omp_num_threads_when_the_config_leaves_them_open(monkeypatch, value, threads):
+    """A process started with OMP_NUM_THREADS=1 (a test worker, a cluster job given one core) keeps to
+    it, rather than taking every core; the config's num_threads still wins."""
+    import erl.run.devices as devices
+
+    monkeypatch.setenv("OMP_NUM_THREADS", value)
+    monkeypatch.setattr(devices, "parallel_jobs", lambda: 2)  # the environment wins over the launcher's share
+    n, why = torch_threads(None)
+    assert n == threads and f"OMP_NUM_THREADS={value.strip()}" in why
+    assert torch_threads(5) == (5, "num_threads")
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "four", "1.5", ","])
+def test_a_bad_omp_num_threads_is_named(monkeypatch, value):
+    monkeypatch.setenv("OMP_NUM_THREADS", value)
+    with pytest.raises(ValueError, match=r"OMP_NUM_THREADS=.*not a positive integer"):
+        torch_threads(None)
 
 
 def test_the_committed_box_pushing_sweep_resumes_in_its_directories():
