@@ -25,7 +25,25 @@ from erl.logging.reader import (
     read_mcap,
     read_rrd,
 )
-from erl.logging.rerun_logger import RerunLogger, make_blueprint
+
+# rerun-sdk takes about a second to import: it is imported when a rerun logger or blueprint is first
+# asked for (PEP 562), not by every run that logs to CSV or MCAP only, nor by every collector worker
+_LAZY = {"RerunLogger": "erl.logging.rerun_logger", "make_blueprint": "erl.logging.rerun_logger"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "EpisodeLogger",

@@ -328,6 +328,12 @@ def resume_or_start(run_dir: Path, config: dict, modules: Mapping[str, Any], *, 
                          f"got iterations={iterations}")
     if trained_for != iterations:
         log.info("extending %s from iterations=%s to %d", run_dir, trained_for, iterations)
+    missing = [name for name in modules if name not in ckpt]
+    if missing:
+        raise ValueError(
+            f"{run_dir / CHECKPOINT_NAME} holds no {', '.join(missing)} (it holds {', '.join(sorted(ckpt))}): it is "
+            f"not a checkpoint of this algorithm's loop; pass resume=false to start over there or choose another name=..."
+        )
     for name, module in modules.items():
         module.load_state_dict(ckpt[name])
     log.info("resuming %s from its checkpoint at iteration %d", run_dir, ckpt["iteration"])

@@ -41,7 +41,7 @@ from erl.run.optim import make_lr_schedule, make_optimizer
 from erl.run.provenance import save_config
 
 __all__ = ["EVAL_SEED_OFFSET", "RunParts", "Optimisers", "LoopSettings", "Run", "build", "setup",
-           "velocity_limits", "acceleration_limits", "make_loggers", "make_trust_region", "start_process"]
+           "velocity_limits", "acceleration_limits", "make_loggers", "make_trust_region", "start_process", "resume_run"]
 
 log = logging.getLogger(__name__)
 
@@ -329,6 +329,27 @@ def start_process(cfg: DictConfig) -> dict[str, Any]:
     return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
 
 
+def resume_run(cfg: DictConfig, config: dict[str, Any], run_dir: Path, modules: dict[str, Any],
+               dt: float) -> tuple[Progress, list]:
+    """Resume ``run_dir``'s checkpoint into ``modules`` (or start over there,
+    :func:`erl.run.checkpoint.resume_or_start`), write ``config.yaml`` and ``version.json`` unless the
+    run is finished, and open the loggers: ``metrics.csv`` cut back to the checkpoint (the rows past it
+    are recomputed, not duplicated), the hyper-parameters logged once per run. Returns the progress
+    and the loggers; every training loop, on-policy or TOP-ERL's, starts here."""
+    progress = resume_or_start(run_dir, config, modules, resume=cfg.resume, iterations=cfg.iterations,
+                               extend=cfg.extend, checkpoint_every=cfg.checkpoint_every)
+    if progress.start_iter < cfg.iterations or not (run_dir / "config.yaml").exists():
+        # a finished run keeps the config it was trained with
+        save_config(run_dir, config, progress.start_iter)  # config.yaml, and version.json: the erl that trains it
+    loggers = make_loggers(cfg.logger, run_dir, dt)
+    for lg in loggers:
+        if isinstance(lg, MetricsLogger):
+            lg.truncate(progress.start_iter)
+        elif not progress.resumed:
+            lg.log_hparams(cfg)
+    return progress, loggers
+
+
 def setup(cfg: DictConfig, run_dir: Path, device: torch.device) -> Run:
     """The :class:`Run` of ``cfg`` in ``run_dir``: its parts, optimisers and progress (resumed from
     the directory's checkpoint, or started over there), ``config.yaml``, loggers and collector."""
@@ -348,17 +369,7 @@ def setup(cfg: DictConfig, run_dir: Path, device: torch.device) -> Run:
                             collector_kind=cfg.collector.kind)
     modules = {"policy": parts.policy, "critic": parts.critic, "trust_region": parts.trust_region,
                **optimisers.modules()}  # the checkpoint's names (Run.modules)
-    progress = resume_or_start(run_dir, config, modules, resume=cfg.resume, iterations=cfg.iterations,
-                               extend=cfg.extend, checkpoint_every=cfg.checkpoint_every)
-    if progress.start_iter < cfg.iterations or not (run_dir / "config.yaml").exists():
-        # a finished run keeps the config it was trained with
-        save_config(run_dir, config, progress.start_iter)  # config.yaml, and version.json: the erl that trains it
-    loggers = make_loggers(cfg.logger, run_dir, parts.task.dt)
-    for lg in loggers:
-        if isinstance(lg, MetricsLogger):
-            lg.truncate(progress.start_iter)  # rows past the checkpoint are recomputed, not duplicated
-        elif not progress.resumed:
-            lg.log_hparams(cfg)
+    progress, loggers = resume_run(cfg, config, run_dir, modules, parts.task.dt)
     # episodes through a TorchRL collector (erl.collect.collection): one step of the episodic env per
     # episode (or decision), sampled as μ + L·ε; the k-th reset (the collector's first, then its reset
     # after each batch's done) draws the contexts and noise of iteration start_iter + k from its seed

@@ -10,7 +10,9 @@ on-policy algorithms use (:func:`erl.run.setup.make_run_collector`) and go to To
 Resume: the checkpoint holds the replay buffer (its ``state_dict``: storage and write cursor) with
 the networks, their target copies and the optimisers; the buffer's sampler draws from a generator
 seeded per iteration and torch is reseeded per iteration, so a resumed run repeats the
-uninterrupted one bit for bit.
+uninterrupted one bit for bit. Resuming, its checks (the same config, ``extend`` for more
+iterations) and the run's records and loggers are the on-policy runs' own
+(:func:`erl.run.setup.resume_run`).
 """
 
 from __future__ import annotations
@@ -37,12 +39,9 @@ from erl.collect.episodic_env import EpisodicEnv, episodes
 from erl.collect.replanning_env import CONDITION_ON
 from erl.evaluate import episode_metrics, evaluate
 from erl.nets.policy import MEAN_KEY, SCALE_TRIL_KEY, WeightSampler
-from erl.run.checkpoint import CHECKPOINT_NAME, clean_stale_files, config_diff, load_checkpoint, save_checkpoint
-from erl.run.metrics import MetricsLogger, read_metrics
+from erl.run.checkpoint import save_checkpoint
 from erl.run.optim import RUN_HINT, check_finite, check_module_finite, gradient_step, make_lr_schedule, make_optimizer
-from erl.run.provenance import save_config
-from erl.run.rundir import clear_previous_run
-from erl.run.setup import EVAL_SEED_OFFSET, RunParts, make_loggers, make_run_collector, make_trust_region, start_process
+from erl.run.setup import EVAL_SEED_OFFSET, RunParts, make_run_collector, make_trust_region, resume_run, start_process
 
 __all__ = ["train_top_erl", "build_top_erl", "make_replay_buffer"]
 
@@ -105,63 +104,21 @@ def train_top_erl(cfg: DictConfig, run_dir: Path, device: torch.device) -> dict[
     replay = make_replay_buffer(algo.buffer_size, algo.batch_size, device)
 
     # ---------------------------------------------------------------- resume
-    for stale in clean_stale_files(run_dir):
-        log.info("removed %s, left half-written by an interrupted run", stale)
-    ckpt = None if cfg.resume is False else load_checkpoint(run_dir)
-    if cfg.resume is True and ckpt is None:
-        raise FileNotFoundError(f"resume=true but {run_dir / CHECKPOINT_NAME} does not exist")
-    start_iter, interactions, wall_offset = 0, 0, 0.0
-    if ckpt is not None:
-        diff = config_diff(ckpt["config"], cfg_dict)
-        if diff:
-            raise ValueError(f"{run_dir} holds a checkpoint of a different config ({'; '.join(diff)}); pass "
-                             "resume=false to start over there or choose another name=...")
-        if ckpt["config"].get("iterations") != cfg.iterations and not cfg.extend:
-            raise ValueError(f"{run_dir} holds a run of iterations={ckpt['config'].get('iterations')} "
-                             f"({ckpt['iteration']} trained); this command asks for iterations={cfg.iterations}: pass "
-                             "extend=true to continue it, resume=false to start over, or another name=...")
-        if cfg.iterations < ckpt["iteration"]:
-            raise ValueError(f"extend=true needs iterations >= the {ckpt['iteration']} already trained in {run_dir}, "
-                             f"got iterations={cfg.iterations}")
-        if "replay" not in ckpt:
-            raise ValueError(f"{run_dir / CHECKPOINT_NAME} holds no replay buffer (not a TOP-ERL checkpoint); pass "
-                             "resume=false to start over there or choose another name=...")
-        policy.load_state_dict(ckpt["policy"])
-        critic.load_state_dict(ckpt["critic"])
-        loss_fn.target_critic.load_state_dict(ckpt["target_critic"])
-        loss_fn.old_policy.load_state_dict(ckpt["old_policy"])
-        trust_region.load_state_dict(ckpt["trust_region"])
-        for obj, key in ((policy_opt, "policy_opt"), (critic_opt, "critic_opt"), (policy_sched, "policy_sched"),
-                         (critic_sched, "critic_sched"), (replay, "replay")):
-            obj.load_state_dict(ckpt[key])
-        start_iter, interactions, wall_offset = ckpt["iteration"], ckpt["interactions"], ckpt["wall_time"]
-        log.info("resuming %s from its checkpoint at iteration %d (%d episodes replayed)", run_dir, start_iter,
-                 len(replay))
-    else:
-        metrics_csv = run_dir / "metrics.csv"
-        if cfg.resume is None and metrics_csv.exists() and len(read_metrics(metrics_csv)) >= max(cfg.checkpoint_every, 1):
-            raise FileNotFoundError(f"{metrics_csv} holds iterations but {run_dir / CHECKPOINT_NAME} is missing, so the "
-                                    "run cannot resume; pass resume=false to start it over, or restore the checkpoint")
-        clear_previous_run(run_dir)
-    if start_iter < cfg.iterations or not (run_dir / "config.yaml").exists():
-        save_config(run_dir, cfg, start_iter)  # config.yaml, and version.json: the erl that trains it
-    loggers = make_loggers(cfg.logger, run_dir, env.dt)
-    for lg in loggers:
-        if isinstance(lg, MetricsLogger):
-            lg.truncate(start_iter)
-        elif ckpt is None:
-            lg.log_hparams(cfg)
+    # everything the checkpoint holds beside the counts, under its names: the on-policy runs' and the
+    # target critic, the old policy and the replay buffer (its storage and write cursor)
+    modules = {"policy": policy, "critic": critic, "trust_region": trust_region,
+               "target_critic": loss_fn.target_critic, "old_policy": loss_fn.old_policy,
+               "policy_opt": policy_opt, "critic_opt": critic_opt, "policy_sched": policy_sched,
+               "critic_sched": critic_sched, "replay": replay}
+    progress, loggers = resume_run(cfg, cfg_dict, run_dir, modules, env.dt)
+    if progress.resumed:
+        log.info("%s: %d episodes in the resumed replay buffer", run_dir, len(replay))
+    start_iter, interactions = progress.start_iter, progress.interactions
 
     def checkpoint(next_iter: int) -> None:
-        save_checkpoint(run_dir, {
-            "iteration": next_iter, "interactions": interactions,
-            "wall_time": wall_offset + time.perf_counter() - t_start, "config": cfg_dict,
-            "policy": policy.state_dict(), "critic": critic.state_dict(), "trust_region": trust_region.state_dict(),
-            "target_critic": loss_fn.target_critic.state_dict(), "old_policy": loss_fn.old_policy.state_dict(),
-            "policy_opt": policy_opt.state_dict(), "critic_opt": critic_opt.state_dict(),
-            "policy_sched": policy_sched.state_dict(), "critic_sched": critic_sched.state_dict(),
-            "replay": replay.state_dict(),
-        })
+        save_checkpoint(run_dir, {"iteration": next_iter, "interactions": interactions,
+                                  "wall_time": progress.wall_time(), "config": cfg_dict,
+                                  **{name: module.state_dict() for name, module in modules.items()}})
 
     # ---------------------------------------------------------------- collector
     sampler = WeightSampler(policy)
@@ -175,7 +132,7 @@ def train_top_erl(cfg: DictConfig, run_dir: Path, device: torch.device) -> dict[
 
     # ---------------------------------------------------------------- loop
     metrics: dict[str, float] = {}
-    t_start = time.perf_counter()
+    progress.start_clock()
     bar = tqdm(range(start_iter, cfg.iterations), initial=start_iter, total=cfg.iterations, disable=not cfg.progress,
                desc=f"top_erl/{type(mp).__name__}", dynamic_ncols=True)
     for it in bar:
@@ -228,7 +185,7 @@ def train_top_erl(cfg: DictConfig, run_dir: Path, device: torch.device) -> dict[
                                      "diag/q_mean": out["q_mean"], "diag/segment_length": out["segment_length"]})
             loss_fn.update_old_policy()
         with warnings.catch_warnings():  # the schedules run per iteration, also those without updates (warm-up)
-            warnings.filterwarnings("ignore", message="Detected call of `lr_scheduler.step\(\)` before")
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler.step\(\)` before")
             policy_sched.step(), critic_sched.step()
         check_module_finite("policy", policy, grads=False)
 
@@ -256,7 +213,7 @@ def train_top_erl(cfg: DictConfig, run_dir: Path, device: torch.device) -> dict[
         t_total = time.perf_counter() - t_iter
         metrics.update({"perf/interactions_per_s": num_episodes * env.num_steps / t_total,
                         "perf/collect_s": t_collect, "perf/update_s": t_update, "perf/iteration_s": t_total,
-                        "perf/wall_time": wall_offset + time.perf_counter() - t_start})
+                        "perf/wall_time": progress.wall_time()})
 
         # 5. log, checkpoint
         for lg in loggers:

@@ -401,3 +401,27 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path, monkeypat
         assert all(torch.equal(ca[key][k], cb[key][k]) for k in ca[key]), key
     sa, sb = ca["replay"]["_storage"]["_storage"], cb["replay"]["_storage"]["_storage"]
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_more_iterations_need_extend_and_then_continue_the_run(tmp_path):
+    """The resume rules of the on-policy runs hold for TOP-ERL (one code path): another
+    ``iterations`` is refused without ``extend=true`` and continues the run with it."""
+    train_via_point(tmp_path, *FAST, "iterations=2", "algo.critic_epochs=1", "algo.policy_epochs=1")
+    with pytest.raises(ValueError, match=r"iterations=2 \(2 trained\).*extend=true"):
+        train_via_point(tmp_path, *FAST, "iterations=3", "algo.critic_epochs=1", "algo.policy_epochs=1")
+    rows = train_via_point(tmp_path, *FAST, "iterations=3", "extend=true", "algo.critic_epochs=1",
+                           "algo.policy_epochs=1")
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
+    assert load_checkpoint(tmp_path)["iteration"] == 3
+
+
+def test_a_checkpoint_without_the_replay_buffer_is_refused_by_name(tmp_path):
+    """A checkpoint of the same config that lacks TOP-ERL's entries (here its replay buffer, removed)
+    is refused with the missing entry named, not loaded half."""
+    train_via_point(tmp_path, *FAST, "iterations=1", "algo.critic_epochs=1", "algo.policy_epochs=1")
+    path = tmp_path / "checkpoint.pt"
+    state = torch.load(path, weights_only=True)
+    del state["replay"]
+    torch.save(state, path)
+    with pytest.raises(ValueError, match=r"holds no replay .*not a checkpoint of this algorithm's loop"):
+        train_via_point(tmp_path, *FAST, "iterations=2", "extend=true", "algo.critic_epochs=1", "algo.policy_epochs=1")
