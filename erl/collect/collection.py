@@ -225,8 +225,10 @@ class _WatchedMultiSyncCollector(MultiSyncCollector):
             raise
 
 
-def _init_local_ray(num_cpus: int, bind: str) -> None:
-    """Start a local Ray cluster whose processes listen on ``bind``: ``127.0.0.1`` or ``0.0.0.0``.
+def _init_local_ray(num_cpus: int, bind: str) -> bool:
+    """Start a local Ray cluster whose processes listen on ``bind``: ``127.0.0.1`` or ``0.0.0.0``;
+    returns whether it started one (False: this process had already joined a Ray runtime, which
+    is used as it is and left running).
 
     With the node IP ``127.0.0.1`` Ray binds its gRPC servers (GCS, raylet and object manager, every
     core worker, the driver's too) and the runtime-env agent to loopback; with any other node IP it
@@ -241,10 +243,10 @@ def _init_local_ray(num_cpus: int, bind: str) -> None:
         raise ValueError(f"collector.bind must be 127.0.0.1 (this machine only) or 0.0.0.0 (every interface): "
                          f"Ray listens on loopback or on every interface, nothing in between; got {bind!r}")
     if ray.is_initialized():
-        return
+        return False
     if bind == "0.0.0.0":
         ray.init(num_cpus=num_cpus, include_dashboard=False)
-        return
+        return True
     # ray.init replaces a loopback _node_ip_address by this machine's routable IP unless Ray runs as a
     # single-machine cluster (ENABLE_RAY_CLUSTER false, what RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 sets,
     # but only when ray is first imported); Ray has no public switch for it
@@ -259,6 +261,7 @@ def _init_local_ray(num_cpus: int, bind: str) -> None:
         ray.shutdown()
         raise RuntimeError(f"Ray {ray.__version__} started its local cluster on {node_ip}, not 127.0.0.1, so its "
                            "ports would be open to the network; set collector.bind=0.0.0.0 to accept that")
+    return True
 
 
 #: the Ray collectors whose local cluster make_collector started (kept here, not as an attribute on
@@ -280,7 +283,9 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         shards: the workers' env factories of ``multiprocess`` and ``ray``, one per worker.
         policy_device: where the local collector's sampler runs; workers sample on their CPU (the
             update may run on a GPU: :func:`sync_weights` sends them CPU copies).
-        address: ray only: an existing cluster; None starts a local one of ``len(shards)`` workers.
+        address: ray only: an existing cluster; None joins the Ray runtime this process has already
+            started (``ray.init`` by the caller, left running after the run), else starts a local one
+            of ``len(shards)`` workers, which :func:`close_collector` stops.
         bind: ray only: where a local cluster listens, ``127.0.0.1`` (this machine only) or ``0.0.0.0``
             (every interface, which exposes its ports to the network; see :func:`_init_local_ray`).
         threads_per_worker: torch threads (and Ray CPUs) of each worker.
@@ -320,8 +325,8 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
         episodes = sum(s.size for s in shards)
         raise ValueError(f"collector=ray needs the batch's {episodes} episodes to split evenly over "
                          f"collector.workers={len(frames)}; choose a divisor of {episodes}")
-    if not address:  # RayCollector then joins this cluster
-        _init_local_ray(len(shards) * threads_per_worker, bind)
+    # RayCollector then joins this cluster; one this process had joined before stays up after the run
+    started = not address and _init_local_ray(len(shards) * threads_per_worker, bind)
     init = {"address": address} if address else {}
     # total_frames: RayCollector stops at it (it takes no -1); erl.train stops by its iterations
     # the weights through Ray's object store: TorchRL's default, RayWeightSyncScheme, would listen on every
@@ -332,7 +337,7 @@ def make_collector(kind: str, sampler, *, env: EpisodicEnv | None = None, shards
                              remote_configs={"num_cpus": threads_per_worker},
                              collector_kwargs=[{"frames_per_batch": f, "auto_register_policy_transforms": False}
                                                for f in frames])
-    if address is None:
+    if started:
         _STARTED_RAY.add(collector)  # close_collector then stops the local cluster
     return collector
 

@@ -19,19 +19,27 @@ ray = pytest.importorskip("ray", reason="collector=ray needs Ray (pip install 'e
 
 @pytest.fixture(scope="module")
 def ray_collector():
-    """A local two-actor ``collector=ray`` over via-point shards, and the learner's sampler."""
+    """A two-actor ``collector=ray`` over via-point shards, and the learner's sampler, in a local
+    loopback Ray runtime of three CPUs that this process joined before (as a user's own
+    ``ray.init``), so one more actor fits beside the two."""
+    from erl.collect.collection import _init_local_ray
+
     if ray.is_initialized():
         pytest.skip("an earlier test left a Ray runtime in this process")
     torch.set_num_threads(1)
     torch.manual_seed(0)
+    assert _init_local_ray(3, "127.0.0.1")
     mp = BMP(num_dof=2, duration=2.0, num_basis=4)
     sampler = WeightSampler(make_policy(3, mp.num_params))
     shards = [ShardFactory(ViaPointEnv, mp, 2 * w, 2, 4, None) for w in range(2)]
-    collector = make_collector("ray", sampler, shards=shards)
+    collector = None
     try:
+        collector = make_collector("ray", sampler, shards=shards)
         yield collector, sampler
     finally:
-        close_collector(collector)
+        if collector is not None:
+            close_collector(collector)
+        ray.shutdown()
 
 
 def _flat(weights: TensorDict) -> dict[str, torch.Tensor]:
@@ -95,3 +103,21 @@ def test_weights_that_do_not_fit_the_workers_policy_are_refused(ray_collector):
     learner = _flat(TensorDict.from_module(sampler))
     for w in _on_workers(collector):
         assert all(torch.equal(w[key], learner[key]) for key in learner)
+
+
+def test_a_ray_runtime_the_process_had_joined_stays_up_when_its_collectors_close(ray_collector):
+    """Collectors made while this process is in a Ray runtime (here the fixture's; for a user, their
+    own ``ray.init``) join it, and closing one leaves the runtime, and the other collector on it,
+    running: erl stops only a cluster it started itself."""
+    from erl.collect import collection
+
+    collector, sampler = ray_collector
+    mp = BMP(num_dof=2, duration=2.0, num_basis=4)
+    second = make_collector("ray", WeightSampler(make_policy(3, mp.num_params)),
+                            shards=[ShardFactory(ViaPointEnv, mp, 0, 2, 2, None)])
+    assert second not in collection._STARTED_RAY and collector not in collection._STARTED_RAY
+    next(iter(second))
+    close_collector(second)
+    assert ray.is_initialized()
+    sync_weights(collector, sampler)  # the first collector's actors still answer
+    assert next(iter(collector)).numel() == 4  # both shards of 2 episodes
