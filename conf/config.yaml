@@ -52,7 +52,7 @@ hydra:
 
       mp: bmp, bmp_hopper, bmp_metaworld, prodmp, prodmp_hopper_reference, prodmp_metaworld_reference, prodmp_reference, promp
       algo: bbrl, bbrl_reference, tce, tce_reference, top_erl
-      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_random_init_dense, box_pushing_random_init_temporal_sparse, box_pushing_random_init_temporal_spatial_sparse, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, hopper_jump, metaworld, via_point
+      task: box_pushing_dense, box_pushing_friction_change, box_pushing_mass_change, box_pushing_random_init_dense, box_pushing_random_init_temporal_sparse, box_pushing_random_init_temporal_spatial_sparse, box_pushing_temporal_sparse, box_pushing_temporal_spatial_sparse, hopper_jump, hopper_jump_sparse, metaworld, via_point
       logger: csv, mcap, none, rerun, tensorboard, wandb
       budget: full, small
       collector: local, multiprocess, ray

@@ -1,4 +1,5 @@
-"""Batched hopper jump, the ERL benchmark task of fancy_gym's ``fancy/HopperJump-v0`` [1].
+"""Batched hopper jump, the ERL benchmark task of fancy_gym's ``fancy/HopperJump-v0`` and its sparse
+variant ``fancy/HopperJumpSparse-v0`` [1] (:class:`HopperJumpSparseEnv`, what TCE and TOP-ERL report).
 
 A planar one-legged hopper (gymnasium's ``hopper.xml`` [2], loaded from the installed package)
 starts standing 1.5 m high and must jump as high as possible and land near a goal on the floor, in
@@ -13,14 +14,15 @@ Taken from fancy_gym (github.com/ALRhub/fancy_gym, ``fancy_gym/envs/...``):
   ``MAX_EPISODE_STEPS_HOPPERJUMP = 250`` control steps (2 s); ``init_qpos[1] = 1.5``; ``reset_model``:
   joint noise ``qpos[3] ~ U(-0.5, 0)``, ``qpos[4] ~ U(-0.2, 0)``, ``qpos[5] ~ U(0, 0.785)`` rad, zero
   velocity, goal ``(x, 0, 0)`` with ``x ~ U(0.3, 1.35)`` m; ``step``: the reward (below),
-  ``max_height`` = the largest torso height after any step (from 0); the ``foot_site`` (the point
-  0.06 m below the foot joint; gymnasium's model lacks it and gets it here, see :func:`load_model`).
+  ``max_height`` = the largest torso height after any step (from 0), the floor contact (below); the
+  ``foot_site`` (the point 0.06 m below the foot joint; gymnasium's model lacks it and gets it here,
+  see :func:`load_model`).
 * ``__init__.py``, ``register(id='fancy/HopperJump-v0', kwargs={"sparse": False, "healthy_reward": 1.0,
-  "contact_weight": 0.0, "height_weight": 3.0})`` over ``HopperJumpEnv``'s defaults
-  ``forward_reward_weight=1.0``, ``ctrl_cost_weight=1e-3``, ``dist_weight=3.0``,
-  ``terminate_when_unhealthy=False``, ``healthy_state_range=(-100, 100)``,
-  ``healthy_z_range=(0.5, inf)``, ``healthy_angle_range=(-inf, inf)``. With ``contact_weight`` 0
-  the reference's landing-distance term vanishes, so it is not computed here.
+  "contact_weight": 0.0, "height_weight": 3.0})`` and ``register(id='fancy/HopperJumpSparse-v0',
+  kwargs={"sparse": True})`` over ``HopperJumpEnv``'s defaults ``forward_reward_weight=1.0``,
+  ``ctrl_cost_weight=1e-3``, ``healthy_reward=2.0``, ``contact_weight=2.0``, ``height_weight=10.0``,
+  ``dist_weight=3.0``, ``terminate_when_unhealthy=False``, ``healthy_state_range=(-100, 100)``,
+  ``healthy_z_range=(0.5, inf)``, ``healthy_angle_range=(-inf, inf)``.
 * ``mujoco/hopper_jump/mp_wrapper.py``: the MP's joints ``qpos[3:6]`` / ``qvel[3:6]``
   (``current_pos`` / ``current_vel``) and the context (``context_mask``): the start joint positions
   (3) and the goal's x (1).
@@ -28,16 +30,35 @@ Taken from fancy_gym (github.com/ALRhub/fancy_gym, ``fancy_gym/envs/...``):
   so the defaults hold): ``'controller_type': 'motor', 'p_gains': 1.0, 'd_gains': 0.1``;
   ``black_box/black_box_wrapper.py`` ``step`` clips the PD output to the action space (the
   actuators' ``ctrlrange`` [-1, 1]) before every env step.
+* TCE's and TOP-ERL's ``fancy_ProDMP_TCE/HopperJumpSparse-v0`` (github.com/BruceGeLi/fancy_gymnasium,
+  branch ``tce_final``) is this env: ``envs/__init__.py`` registers the same ``HopperJumpSparse-v0``
+  with ``add_mp_types=[..., 'ProDMP_TCE']``; ``registry.py`` ``_BB_DEFAULTS['ProDMP_TCE']`` holds only
+  the same motor controller (p 1.0, d 0.1) and ``make_tce``, whose ``TCEWrapper`` clips the PD output
+  the same way and runs the 250 steps; the MP itself is built by TCE_RL (``conf/mp/``). Its
+  ``hopper_jump.py`` differs only in the ``info`` it returns (``has_left_floor``, ``num_steps``).
 
-Reward of step ``t`` (``HopperJumpEnv.step``, dense), from the state after the step:
+Floor contact (``step``, ``_is_floor_foot_contact``): a contact between the geoms ``floor`` and
+``foot_geom`` (gymnasium's hopper.xml has both names: the plane and the foot's capsule) among the
+MjData's contacts, looked for only until the hopper has landed. ``init_floor_contact``: the first
+step with it (the hopper starts 0.25 m up and falls onto its foot); ``has_left_floor``: a later step
+without it; ``contact_with_floor``: a step with it after that, the landing, where ``contact_dist`` =
+:math:`\\lVert p^{foot} - g \\rVert` is taken (``None`` until then).
+
+Reward of step ``t`` of ``T`` = 250 (``HopperJumpEnv.step``), from the state after the step:
 
 .. math::
-    r_t = w_h z_t - w_d \\lVert p^{foot}_t - g \\rVert + w_{ok}\\,\\mathrm{healthy}_t
-          - w_u \\lVert a_t \\rVert^2
+    R_t = w_h h_t - w_d \\lVert p^{foot}_t - g \\rVert - w_c\\,c_t + w_{ok}\\,\\mathrm{healthy}_t
 
-with the torso height :math:`z_t` (m), the foot site :math:`p^{foot}_t`, the goal :math:`g`,
-``healthy`` = gymnasium's ``HopperEnv.is_healthy`` (:math:`z_t > 0.5` and every entry of
-``(qpos[2:], qvel)`` in (-100, 100)), and the clipped action :math:`a_t`.
+    r_t = R_t - w_u \\lVert a_t \\rVert^2 \\ \\text{(dense)}, \\qquad
+    r_t = [t = T]\\,R_t - w_u \\lVert a_t \\rVert^2 \\ \\text{(sparse)}
+
+with :math:`h_t` the torso height :math:`z_t` (m; dense) or the largest so far, ``max_height``
+(sparse), the foot site :math:`p^{foot}_t`, the goal :math:`g`, :math:`c_t` = ``contact_dist or 5``
+(m: 5 until the landing), ``healthy`` = gymnasium's ``HopperEnv.is_healthy`` (:math:`z_t > 0.5` and
+every entry of ``(qpos[2:], qvel)`` in (-100, 100)) and its ``healthy_reward`` property
+``float(is_healthy or terminate_when_unhealthy) * healthy_reward`` (``terminate_when_unhealthy`` is
+False in both registrations), and the clipped action :math:`a_t`. Dense weights
+:math:`(w_h, w_d, w_c, w_{ok}, w_u)` = (3, 3, 0, 1, 1e-3), sparse (10, 3, 2, 2, 1e-3).
 
 Observation (16, ``HopperJumpEnv._get_obs``): qpos (6), qvel clipped to [-10, 10] (6), foot site −
 goal (3), goal x (1).
@@ -48,8 +69,13 @@ reference's own health test at the episode's last step: the hopper landed and st
 
 Differences, deliberate: the reward reads the torso height and foot site from the kinematics of the
 state after each step, where the reference reads MuJoCo's ``xpos`` after ``mj_step``, those of the
-last RK4 stage (typically 1e-7 m off, up to 1e-4 m at an impact); the sparse variant
-(``HopperJumpSparse-v0``) is not provided.
+last RK4 stage (typically 1e-7 m off, up to 1e-4 m at an impact); the floor contact likewise comes
+from the collision of the state after the step (the reference's ``data.contact`` are the last RK4
+stage's: a contact event moves by a step only where the foot crosses the contact margin between the
+two). An episode that ends ``unstable`` never reaches step 250, so in the sparse task it gets only
+its control costs. TCE_RL's ``make_mdp_reward`` (``mprl/util/util_experiment.py``: the rewards from
+the first ``has_left_floor`` step on summed onto that step) belongs to its learner, not to the env:
+:meth:`HopperJumpEnv.run_episodes` gives ``has_left_floor`` per step for it.
 
 References:
     [1] fancy_gym, github.com/ALRhub/fancy_gym (``fancy_gym/envs/mujoco/hopper_jump/``), the task of
@@ -84,7 +110,7 @@ from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 from tasks.specs import start_spec
 
-__all__ = ["HopperJumpEnv", "load_model"]
+__all__ = ["HopperJumpEnv", "HopperJumpSparseEnv", "load_model"]
 
 NUM_DOF = 3  # thigh, leg, foot joints: qpos[3:6]
 FRAME_SKIP = 4  # hopper_jump.py: MujocoEnv.__init__(self, xml_file, 4, ...)
@@ -99,6 +125,9 @@ HEALTHY_Z_MIN = 0.5  # m, HopperJumpEnv healthy_z_range=(0.5, inf)
 HEALTHY_STATE_MAX = 100.0  # HopperJumpEnv healthy_state_range=(-100.0, 100.0)
 OBS_VEL_CLIP = 10.0  # gymnasium HopperEnv._get_obs: np.clip(qvel, -10, 10)
 OBS_DIM = 16
+NO_CONTACT_DIST = 5.0  # m, hopper_jump.py step: contact_reward = -(self.contact_dist or 5) * self._contact_weight
+#: the geoms of hopper_jump.py ``_is_floor_foot_contact`` (gymnasium's hopper.xml names them alike)
+FLOOR_GEOM, FOOT_GEOM = "floor", "foot_geom"
 #: the foot site in gymnasium's ``foot`` body frame: fancy_gym's ``foot_site`` (0.065 m behind the
 #: foot body's origin and 0.06 m down, i.e. 0.06 m below the foot joint) where gymnasium's foot body
 #: origin sits 0.13 m forward and 0.1 m down from its joint (``foot`` pos / ``foot_joint`` pos)
@@ -131,8 +160,10 @@ class HopperJumpEnv(EnvBase):
         batch_size: ``[N]`` parallel episodes.
         seed: seed of the task's generator (start postures and goals).
         num_threads: physics threads (default: CPU count, at most N).
-        healthy_reward, height_weight, dist_weight, ctrl_cost_weight: the reward's weights
-            (``fancy/HopperJump-v0``'s by default).
+        healthy_reward, height_weight, dist_weight, contact_weight, ctrl_cost_weight: the reward's
+            weights (``fancy/HopperJump-v0``'s by default).
+        sparse: the reward of ``HopperJumpSparse-v0``: the task terms at the last step only, with
+            ``max_height`` for the height (:class:`HopperJumpSparseEnv` has its weights).
         device: torch device of the outputs.
         shard: ``(offset, total)``: these ``N`` episodes are rows ``offset ..`` of a batch of
             ``total`` (see :mod:`tasks.sharding`); full resets then draw the whole batch.
@@ -152,7 +183,9 @@ class HopperJumpEnv(EnvBase):
         healthy_reward: float = 1.0,
         height_weight: float = 3.0,
         dist_weight: float = 3.0,
+        contact_weight: float = 0.0,
         ctrl_cost_weight: float = 1e-3,
+        sparse: bool = False,
         device: str | torch.device = "cpu",
         shard: tuple[int, int] | None = None,
     ):
@@ -162,15 +195,18 @@ class HopperJumpEnv(EnvBase):
         if num_threads is not None and (not isinstance(num_threads, int) or num_threads < 1):
             raise ValueError(f"num_threads must be a positive int or None, got {num_threads!r}")
         weights = dict(healthy_reward=healthy_reward, height_weight=height_weight, dist_weight=dist_weight,
-                       ctrl_cost_weight=ctrl_cost_weight)
+                       contact_weight=contact_weight, ctrl_cost_weight=ctrl_cost_weight)
         for name, value in weights.items():
-            if not np.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if not isinstance(sparse, bool):
+            raise ValueError(f"sparse must be True or False, got {sparse!r}")
         super().__init__(device=device, batch_size=batch_size)
         n = self.num_envs = batch_size[0]
         self.episode_offset, self.episodes_total = check_shard(shard, n)
         self.healthy_reward, self.height_weight = float(healthy_reward), float(height_weight)
         self.dist_weight, self.ctrl_cost_weight = float(dist_weight), float(ctrl_cost_weight)
+        self.contact_weight, self.sparse = float(contact_weight), sparse
         self.model = load_model()
         self.num_dof, self.num_steps = NUM_DOF, NUM_STEPS
         self.dt = float(self.model.opt.timestep) * FRAME_SKIP
@@ -179,9 +215,12 @@ class HopperJumpEnv(EnvBase):
         self.context_dim, self.obs_dim = NUM_DOF + 1, OBS_DIM
         self.num_threads = min(os.cpu_count() or 1, n) if num_threads is None else min(num_threads, n)
         self._batch = Batch(self.model, n, nthread=self.num_threads, persistent=True)
-        self._v = {k: self._batch.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "site_xpos")}
+        self._v = {k: self._batch.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "site_xpos", "ncon")}
         self._torso = self.model.body("torso").id
         self._foot_site = self.model.site("foot_site").id
+        self._floor_foot = np.array([self.model.geom(FLOOR_GEOM).id, self.model.geom(FOOT_GEOM).id])
+        # mujoco.batch binds no contact list: an env's contacts are read from a copy of its MjData
+        self._scratch = mujoco.MjData(self.model)
         self._ctrl_low, self._ctrl_high = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
         self._rng = np.random.default_rng(0 if seed is None else int(seed))
         self._goal_x = np.zeros(n)
@@ -189,6 +228,10 @@ class HopperJumpEnv(EnvBase):
         self._t = np.zeros(n, dtype=np.int64)
         self._max_height = np.zeros(n)
         self._unstable = np.zeros(n, dtype=bool)
+        # hopper_jump.py's init_floor_contact, has_left_floor, contact_with_floor, contact_dist (NaN: None)
+        self._touched, self._left, self._landed = (np.zeros(n, dtype=bool) for _ in range(3))
+        self._contact_dist = np.full(n, np.nan)
+        self._goal_dist = np.zeros(n)
         #: contexts of the whole batch at the last full reset (tasks.sharding)
         self.batch_contexts = torch.zeros(self.episodes_total, self.context_dim, device=self.device)
         self._make_specs()
@@ -223,6 +266,14 @@ class HopperJumpEnv(EnvBase):
         b.forward(rows, stage=_STAGE_VEL)
         self._init_joints[rows], self._goal_x[rows] = joints, goal_x
         self._t[rows], self._max_height[rows], self._unstable[rows] = 0, 0.0, False
+        self._touched[rows], self._left[rows], self._landed[rows] = False, False, False
+        self._contact_dist[rows] = np.nan
+        self._goal_dist[rows] = np.linalg.norm(self._v["site_xpos"][rows, self._foot_site] - self._goal(rows), axis=1)
+
+    def _goal(self, rows=slice(None)) -> np.ndarray:
+        """The goals ``[N, 3]`` (m) of ``rows``: on the floor at their goal x."""
+        x = self._goal_x[rows]
+        return np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
 
     def _context(self) -> np.ndarray:
         return np.concatenate([self._init_joints, self._goal_x[:, None]], axis=1)
@@ -263,17 +314,47 @@ class HopperJumpEnv(EnvBase):
         return np.concatenate([v["qpos"], np.clip(v["qvel"], -OBS_VEL_CLIP, OBS_VEL_CLIP),
                                v["site_xpos"][:, self._foot_site] - goal, self._goal_x[:, None]], axis=1)
 
-    def _rewards(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        """The reward terms ``[N]`` of the state now, after a step that applied ``action`` ``[N, 3]``."""
+    def _health(self) -> np.ndarray:
+        """``[N]`` bool: gymnasium's ``HopperEnv.is_healthy`` of the state now."""
+        v = self._v
+        state = np.concatenate([v["qpos"][:, 2:], v["qvel"]], axis=1)  # state_vector()[2:]
+        return (np.abs(state) < HEALTHY_STATE_MAX).all(axis=1) & (v["qpos"][:, 1] > HEALTHY_Z_MIN)
+
+    def _floor_contact(self, rows: np.ndarray) -> np.ndarray:
+        """``[N]`` bool: ``_is_floor_foot_contact`` of the state now, for the envs ``rows`` (False elsewhere)."""
+        found = np.zeros(self.num_envs, dtype=bool)
+        for i in np.flatnonzero(rows & (self._v["ncon"] > 0)):
+            self._batch.get_data(int(i), self._scratch)
+            geoms = self._scratch.contact.geom  # [ncon, 2]
+            found[i] = ((geoms == self._floor_foot) | (geoms == self._floor_foot[::-1])).all(axis=1).any()
+        return found
+
+    def _advance(self, action: np.ndarray, alive: np.ndarray, last: np.ndarray | bool) -> dict[str, np.ndarray]:
+        """The reward ``[N]`` of the state now, after a step that applied ``action`` ``[N, 3]``, as
+        hopper_jump.py's ``step`` computes it; advances the ``alive`` envs' episode records (largest
+        height, floor contact, landing distance). ``last``: whether that step was the episode's last."""
         v = self._v
         height = v["xpos"][:, self._torso, 2]  # get_body_com("torso")[2]
-        foot = v["site_xpos"][:, self._foot_site]
+        foot = v["site_xpos"][:, self._foot_site].copy()
         goal_dist = np.sqrt((foot[:, 0] - self._goal_x) ** 2 + foot[:, 1] ** 2 + foot[:, 2] ** 2)
-        state = np.concatenate([v["qpos"][:, 2:], v["qvel"]], axis=1)  # state_vector()[2:]
-        healthy = (np.abs(state) < HEALTHY_STATE_MAX).all(axis=1) & (v["qpos"][:, 1] > HEALTHY_Z_MIN)
-        reward = (self.height_weight * height - self.dist_weight * goal_dist + self.healthy_reward * healthy
-                  - self.ctrl_cost_weight * (action**2).sum(axis=1))
-        return {"reward": reward, "height": height, "healthy": healthy, "foot": foot.copy()}
+        healthy = self._health()
+        self._max_height = np.where(alive, np.maximum(self._max_height, height), self._max_height)
+        self._goal_dist = np.where(alive, goal_dist, self._goal_dist)
+        # the reference's contact flags, in its order; it stops looking once the hopper has landed
+        contact = self._floor_contact(alive & ~self._landed)
+        self._touched |= contact
+        self._left |= alive & self._touched & ~contact
+        landing = ~self._landed & self._left & contact
+        self._landed |= landing
+        self._contact_dist = np.where(landing, goal_dist, self._contact_dist)
+        # `contact_dist or 5`: a landing exactly on the goal counts as none there too
+        contact_term = np.where(self._landed & (self._contact_dist != 0.0), self._contact_dist, NO_CONTACT_DIST)
+        task = (self.height_weight * (self._max_height if self.sparse else height) - self.dist_weight * goal_dist
+                - self.contact_weight * contact_term + self.healthy_reward * healthy)
+        if self.sparse:  # hopper_jump.py: only once self._steps >= MAX_EPISODE_STEPS_HOPPERJUMP
+            task = np.where(last, task, 0.0)
+        reward = task - self.ctrl_cost_weight * (action**2).sum(axis=1)
+        return {"reward": reward, "height": height, "healthy": healthy, "foot": foot}
 
     def _control_step(self, ids: np.ndarray, q_des: np.ndarray, qd_des: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One control step of envs ``ids`` (the others hold): the clipped PD action ``[N, 3]``, held for
@@ -307,9 +388,8 @@ class HopperJumpEnv(EnvBase):
             self._restore(np.flatnonzero(blown), before[0], before[1])
             self._unstable |= blown
             active &= ~blown
-        terms = self._rewards(action)
+        terms = self._advance(action, active, self._t + 1 >= NUM_STEPS)
         reward = np.where(active, terms["reward"], 0.0)
-        self._max_height = np.where(active, np.maximum(self._max_height, terms["height"]), self._max_height)
         self._t = np.where(active, self._t + 1, self._t)
         done = (self._t >= NUM_STEPS) | self._unstable
         return TensorDict({**self._start_keys(), "observation": self._tensor(self._observation()),
@@ -337,16 +417,22 @@ class HopperJumpEnv(EnvBase):
         return torch.as_tensor(self._healthy_now() & ~self._unstable, device=self.device)
 
     def _healthy_now(self) -> np.ndarray:
-        return self._rewards(np.zeros((self.num_envs, NUM_DOF)))["healthy"]
+        return self._health()
 
     @property
     def summary_keys(self) -> tuple[str, ...]:
         """The per-episode keys of :meth:`run_episodes` that :meth:`episode_summary` gives."""
-        return ("max_height",)
+        return ("max_height", "goal_dist", "contact_dist")
 
     def episode_summary(self) -> dict[str, torch.Tensor]:
-        """``{"max_height": [N]}`` (m) of the episode stepped so far."""
-        return {"max_height": self._tensor(self._max_height)}
+        """``max_height``, ``goal_dist`` and ``contact_dist`` ``[N]`` (m) of the episode stepped so far
+        (see :meth:`run_episodes`)."""
+        return {"max_height": self._tensor(self._max_height), "goal_dist": self._tensor(self._goal_dist),
+                "contact_dist": self._tensor(self._contact_term())}
+
+    def _contact_term(self) -> np.ndarray:
+        """``[N]`` (m): the landing's foot-to-goal distance, :data:`NO_CONTACT_DIST` where there was none."""
+        return np.where(self._landed, self._contact_dist, NO_CONTACT_DIST)
 
     # ------------------------------------------------------------------ episodic hot path
     @property
@@ -375,7 +461,8 @@ class HopperJumpEnv(EnvBase):
                 "action": ((T, D), f), "episode_return": ((), f), "success": ((), b), "unstable": ((), b),
                 "context": ((self.context_dim,), f), "max_height": ((), f), "qpos": ((T + 1, nq), f),
                 "qvel": ((T + 1, nv), f), "torso_pos": ((T + 1, 3), f), "foot_pos": ((T + 1, 3), f),
-                "goal_pos": ((1, 3), f), "healthy": ((T,), b)}
+                "goal_pos": ((1, 3), f), "healthy": ((T,), b), "goal_dist": ((), f), "contact_dist": ((), f),
+                "has_left_floor": ((T,), b)}
 
     def run_episodes(self, pos_des, vel_des) -> TensorDictBase:
         """Track desired joint trajectories for whole episodes from the reset state, all envs at once.
@@ -391,7 +478,11 @@ class HopperJumpEnv(EnvBase):
             ``vel_des``, ``action`` ``[N, T, 3]`` (the clipped motor control; torque = 200 × action
             N·m), ``episode_return``, ``success``, ``unstable``, ``context``) plus ``max_height``
             ``[N]`` (m), ``qpos`` / ``qvel`` ``[N, T+1, 6]`` (the whole state), ``torso_pos`` /
-            ``foot_pos`` ``[N, T+1, 3]`` (m), ``goal_pos`` ``[N, 1, 3]`` and ``healthy`` ``[N, T]``.
+            ``foot_pos`` ``[N, T+1, 3]`` (m), ``goal_pos`` ``[N, 1, 3]``, ``healthy`` ``[N, T]``,
+            ``goal_dist`` ``[N]`` (m, the foot site's distance to the goal after the last step),
+            ``contact_dist`` ``[N]`` (m, at the landing; 5, the reward's value, where the hopper
+            never landed after leaving the floor) and ``has_left_floor`` ``[N, T]`` (the
+            reference's flag after each step: what TCE_RL's ``make_mdp_reward`` reads).
 
         An episode whose request float32 cannot hold (NaN, inf, beyond 3.4e38) at some step, or whose
         simulation fails there, is ``unstable``: it holds its state from that step on, with zero
@@ -411,7 +502,7 @@ class HopperJumpEnv(EnvBase):
         qpos, qvel = np.zeros((n, T + 1, self.model.nq)), np.zeros((n, T + 1, self.model.nv))
         torso, foot = np.zeros((n, T + 1, 3)), np.zeros((n, T + 1, 3))
         reward, action = np.zeros((n, T)), np.zeros((n, T, D))
-        healthy = np.zeros((n, T), dtype=bool)
+        healthy, left = np.zeros((n, T), dtype=bool), np.zeros((n, T), dtype=bool)
         qpos[:, 0], qvel[:, 0] = v["qpos"], v["qvel"]
         torso[:, 0], foot[:, 0] = v["xpos"][:, self._torso], v["site_xpos"][:, self._foot_site]
         alive = np.ones(n, dtype=bool)
@@ -422,13 +513,13 @@ class HopperJumpEnv(EnvBase):
             if blown.any():
                 self._restore(np.flatnonzero(blown), qpos[:, t], qvel[:, t])
                 alive &= ~blown
-            terms = self._rewards(a)
+            terms = self._advance(a, alive, t == T - 1)
             qpos[:, t + 1], qvel[:, t + 1] = v["qpos"], v["qvel"]
             torso[:, t + 1], foot[:, t + 1] = v["xpos"][:, self._torso], terms["foot"]
             reward[:, t] = np.where(alive, terms["reward"], 0.0)
             action[:, t] = np.where(alive[:, None], a, 0.0)
             healthy[:, t] = terms["healthy"] & alive
-            self._max_height = np.where(alive, np.maximum(self._max_height, terms["height"]), self._max_height)
+            left[:, t] = self._left
         self._unstable = ~alive
         self._t[:] = T
         held = np.broadcast_to(qpos[:, :T, 3:6], lost.shape)
@@ -452,6 +543,8 @@ class HopperJumpEnv(EnvBase):
             "unstable": torch.as_tensor(~alive, device=self.device), "context": f(self._context()),
             "max_height": f(self._max_height), "qpos": f(qpos), "qvel": f(qvel), "torso_pos": f(torso),
             "foot_pos": f(foot), "goal_pos": f(goal), "healthy": torch.as_tensor(healthy, device=self.device),
+            "goal_dist": f(self._goal_dist), "contact_dist": f(self._contact_term()),
+            "has_left_floor": torch.as_tensor(left, device=self.device),
         }, batch_size=[n], device=self.device)
 
     def _as_array(self, x, name: str) -> np.ndarray:
@@ -462,3 +555,35 @@ class HopperJumpEnv(EnvBase):
         if x.shape != shape:
             raise ValueError(f"{name} must have shape [N, T, D] = {list(shape)}, got {list(x.shape)}")
         return x
+
+
+class HopperJumpSparseEnv(HopperJumpEnv):
+    """``fancy/HopperJumpSparse-v0`` (TCE's and TOP-ERL's hopper task): :class:`HopperJumpEnv` with
+    ``sparse=True`` and ``HopperJumpEnv``'s constructor defaults of fancy_gym's ``hopper_jump.py`` as
+    the weights; see the module docstring.
+
+    Examples:
+        >>> env = HopperJumpSparseEnv(batch_size=[2], seed=0)
+        >>> td = env.reset()
+        >>> pos = td["init_pos"][:, None].expand(2, env.num_steps, 3)
+        >>> out = env.run_episodes(pos, torch.zeros_like(pos))
+        >>> bool((out["reward"][:, :-1] <= 0).all())  # only control costs before the last step
+        True
+    """
+
+    def __init__(
+        self,
+        batch_size: Sequence[int] = (1,),
+        seed: int | None = 0,
+        num_threads: int | None = None,
+        healthy_reward: float = 2.0,
+        height_weight: float = 10.0,
+        dist_weight: float = 3.0,
+        contact_weight: float = 2.0,
+        ctrl_cost_weight: float = 1e-3,
+        device: str | torch.device = "cpu",
+        shard: tuple[int, int] | None = None,
+    ):
+        super().__init__(batch_size=batch_size, seed=seed, num_threads=num_threads, healthy_reward=healthy_reward,
+                         height_weight=height_weight, dist_weight=dist_weight, contact_weight=contact_weight,
+                         ctrl_cost_weight=ctrl_cost_weight, sparse=True, device=device, shard=shard)

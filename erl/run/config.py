@@ -139,6 +139,8 @@ TopErlLossConfig = _schema("erl.algos.top_erl.TopErlLoss", "loss", ":class:`erl.
 ViaPointTaskConfig = _schema("tasks.via_point.ViaPointEnv", "task", ":class:`tasks.via_point.ViaPointEnv`")
 BoxPushingTaskConfig = _schema("tasks.box_pushing.BoxPushingEnv", "task", ":class:`tasks.box_pushing.BoxPushingEnv`")
 HopperJumpTaskConfig = _schema("tasks.hopper_jump.HopperJumpEnv", "task", ":class:`tasks.hopper_jump.HopperJumpEnv`")
+HopperJumpSparseTaskConfig = _schema("tasks.hopper_jump.HopperJumpSparseEnv", "task",
+                                     ":class:`tasks.hopper_jump.HopperJumpSparseEnv`")
 MetaWorldTaskConfig = _schema("tasks.metaworld.MetaWorldEnv", "task", ":class:`tasks.metaworld.MetaWorldEnv`")
 
 
@@ -561,6 +563,7 @@ def register_configs() -> ConfigStore:
     cs.store(group="schema/task", name="via_point", node=ViaPointTaskConfig)
     cs.store(group="schema/task", name="box_pushing", node=BoxPushingTaskConfig)
     cs.store(group="schema/task", name="hopper_jump", node=HopperJumpTaskConfig)
+    cs.store(group="schema/task", name="hopper_jump_sparse", node=HopperJumpSparseTaskConfig)
     cs.store(group="schema/task", name="metaworld", node=MetaWorldTaskConfig)
     cs.store(group="schema/collector", name="base", node=CollectorConfig)
     return cs

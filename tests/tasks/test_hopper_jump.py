@@ -201,3 +201,183 @@ def test_hydra_task_config():
     assert cfg.task._target_ == "tasks.hopper_jump.HopperJumpEnv"
     env = instantiate(cfg.task, batch_size=[2], seed=0)
     assert env.num_steps == T and env.height_weight == 3.0 and env.healthy_reward == 1.0
+
+
+# ---------------------------------------------------------------------- the sparse variant
+def _reference_contacts(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """``[N, T]`` bool: fancy_gym's ``_is_floor_foot_contact`` of the recorded states after each step,
+    by mujoco alone: each state replayed into a fresh MjData of gymnasium's hopper.xml, ``mj_forward``,
+    and its contacts scanned for the ``floor`` - ``foot_geom`` pair."""
+    import gymnasium
+    import mujoco
+
+    xml = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "hopper.xml"
+    model = mujoco.MjModel.from_xml_path(str(xml))
+    data = mujoco.MjData(model)
+    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    foot = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "foot_geom")
+    n, steps = qpos.shape[0], qpos.shape[1] - 1
+    found = np.zeros((n, steps), dtype=bool)
+    for i in range(n):
+        for t in range(steps):
+            data.qpos[:], data.qvel[:] = qpos[i, t + 1], qvel[i, t + 1]
+            mujoco.mj_forward(model, data)
+            found[i, t] = any({int(c.geom1), int(c.geom2)} == {floor, foot} for c in data.contact[:data.ncon])
+    return found
+
+
+def _reference_landing(contact: np.ndarray, goal_dist: np.ndarray) -> tuple[list, np.ndarray]:
+    """fancy_gym hopper_jump.py ``step``'s flags over one episode's per-step contacts ``[T]``:
+    ``(contact_dist or None, has_left_floor [T])``, written as the reference's loop."""
+    init_floor_contact = has_left_floor = contact_with_floor = False
+    contact_dist, left = None, []
+    for t in range(len(contact)):
+        has_floor_contact = bool(contact[t]) if not contact_with_floor else False
+        if not init_floor_contact:
+            init_floor_contact = has_floor_contact
+        if init_floor_contact and not has_left_floor:
+            has_left_floor = not has_floor_contact
+        if not contact_with_floor and has_left_floor:
+            contact_with_floor = has_floor_contact
+        if contact_dist is None and contact_with_floor:
+            contact_dist = goal_dist[t]
+        left.append(has_left_floor)
+    return contact_dist, np.array(left)
+
+
+def _jump(env, crouch, extend, jump_at: float) -> torch.Tensor:
+    """A hand-made desired trajectory ``[T, 3]`` (rad): crouch from 0.1 s, extend at ``jump_at`` s, and
+    bend the knees again for the landing 0.3 s later (held at zero velocity)."""
+    t = env.control_times.double()
+    pos = torch.zeros(T, 3, dtype=torch.float64)
+    pos[t >= 0.1] = torch.tensor(crouch, dtype=torch.float64)
+    pos[t >= jump_at] = torch.tensor(extend, dtype=torch.float64)
+    pos[t >= jump_at + 0.3] = torch.tensor([-0.5, -0.5, 0.0], dtype=torch.float64)
+    return pos
+
+
+@pytest.fixture(scope="module")
+def sparse_episode():
+    """Three sparse episodes: two jumps that leave the floor and land, and one that holds the start
+    posture (it falls onto its foot and stands, never leaving the floor)."""
+    from tasks.hopper_jump import HopperJumpSparseEnv
+
+    env = HopperJumpSparseEnv(batch_size=[3], seed=0, num_threads=1)
+    start = env.reset()
+    pos = torch.stack([_jump(env, [-2.2, -2.5, 1.0], [1.0, 1.0, -1.0], 0.4),
+                       _jump(env, [-2.2, -1.5, 1.0], [1.0, 1.0, -1.0], 0.4),
+                       start["init_pos"][2].double().expand(T, 3)]).float()
+    vel = torch.zeros_like(pos)
+    return env, start, pos, vel, env.run_episodes(pos, vel)
+
+
+def test_sparse_check_env_specs_and_reference_weights():
+    from tasks.hopper_jump import HopperJumpSparseEnv
+
+    env = HopperJumpSparseEnv(batch_size=[2], seed=0, num_threads=1)
+    check_env_specs(env)
+    # fancy_gym registers HopperJumpSparse-v0 with HopperJumpEnv's constructor defaults
+    assert env.sparse and (env.healthy_reward, env.contact_weight, env.height_weight) == (2.0, 2.0, 10.0)
+    assert (env.dist_weight, env.ctrl_cost_weight) == (3.0, 1e-3)
+    assert env.num_steps == T and env.context_dim == 4 and env.obs_dim == 16
+
+
+def test_sparse_reward_by_hand_from_recorded_states_and_contacts(sparse_episode):
+    env, start, pos_des, vel_des, out = sparse_episode
+    qpos, qvel = out["qpos"].double().numpy(), out["qvel"].double().numpy()
+    a = np.clip(1.0 * (pos_des.double().numpy() - qpos[:, :-1, 3:6]) + 0.1 * (vel_des.double().numpy() - qvel[:, :-1, 3:6]),
+                -1.0, 1.0)
+    goal_x = start["context"][:, 3].double().numpy()[:, None]
+    after = qpos[:, 1:]
+    foot = _foot_site(after)
+    dist = np.sqrt((foot[..., 0] - goal_x) ** 2 + foot[..., 1] ** 2 + foot[..., 2] ** 2)  # [N, T]
+    contact = _reference_contacts(qpos, qvel)
+    state = np.concatenate([after[:, -1, 2:], qvel[:, -1]], axis=-1)
+    healthy_last = (after[:, -1, 1] > 0.5) & (np.abs(state) < 100).all(-1)
+    max_height = np.maximum(after[..., 1].max(-1), 0.0)  # the torso height, from 0 at the reset
+    reward = -1e-3 * (a**2).sum(-1)  # the control cost at every step
+    landed = []
+    for i in range(3):
+        contact_dist, left = _reference_landing(contact[i], dist[i])
+        landed.append(contact_dist is not None)
+        assert np.array_equal(out["has_left_floor"][i].numpy(), left), i
+        # HopperJumpSparse-v0 at step 250: 1.0 * (-3 dist + 10 max_height - 2 (contact_dist or 5) + 2 healthy)
+        reward[i, -1] += (-3.0 * dist[i, -1] + 10.0 * max_height[i] - 2.0 * (contact_dist or 5)
+                          + 2.0 * float(healthy_last[i]))
+        assert out["contact_dist"][i].item() == pytest.approx(contact_dist or 5.0, abs=1e-5)
+    assert landed == [True, True, False]  # two jumps landed, the third never left the floor
+    assert (max_height[:2] > 1.6).all()  # real jumps: above the 1.5 m start
+    assert np.allclose(out["reward"].double().numpy(), reward, atol=2e-4)
+    assert (out["reward"][:, :-1] <= 0).all() and (out["reward"][:, -1] > 1.0).all()
+    assert np.allclose(out["max_height"].double().numpy(), max_height, atol=1e-6)
+    assert np.allclose(out["goal_dist"].double().numpy(), dist[:, -1], atol=1e-5)
+    assert out["contact_dist"][2].item() == 5.0  # never landed: the reward's 5 m
+
+
+def test_sparse_sharded_equals_unsharded():
+    from tasks.hopper_jump import HopperJumpSparseEnv
+
+    whole = HopperJumpSparseEnv(batch_size=[4], seed=7, num_threads=1)
+    shards = [HopperJumpSparseEnv(batch_size=[2], seed=7, num_threads=1, shard=(o, 4)) for o in (0, 2)]
+    td = whole.reset()
+    for s in shards:
+        s.reset()
+    pos = torch.stack([_jump(whole, [-2.2, -2.5, 1.0], [1.0, 1.0, -1.0], 0.4 + 0.05 * k) for k in range(4)]).float()
+    vel = torch.zeros_like(pos)
+    out = whole.run_episodes(pos, vel)
+    outs = [s.run_episodes(pos[o:o + 2], vel[o:o + 2]) for s, o in zip(shards, (0, 2))]
+    assert out["has_left_floor"].any(-1).all()
+    for key in ("reward", "qpos", "max_height", "goal_dist", "contact_dist", "has_left_floor", "success"):
+        assert torch.equal(torch.cat([o[key] for o in outs]), out[key]), key
+    assert torch.equal(torch.cat([s.batch_contexts[o:o + 2] for s, o in zip(shards, (0, 2))]), td["context"])
+
+
+def test_sparse_step_api_matches_run_episodes(sparse_episode):
+    env, start, pos, vel, out = sparse_episode
+    env.set_seed(0)
+    td = env.reset()
+    rewards = []
+    for t in range(T):
+        step = env.step(td.set("action", torch.cat([pos[:, t], vel[:, t]], -1)))["next"]
+        rewards.append(step["reward"][:, 0])
+    assert torch.allclose(torch.stack(rewards, 1), out["reward"], atol=1e-6) and step["done"].all()
+    summary = env.episode_summary()
+    assert set(summary) == set(env.summary_keys) == {"max_height", "goal_dist", "contact_dist"}
+    for key in env.summary_keys:
+        assert torch.allclose(summary[key], out[key]), key
+
+
+def test_sparse_unstable_episode_gets_only_its_control_costs(sparse_episode):
+    env, start, pos, vel, ref = sparse_episode
+    bad = pos.clone()
+    bad[0, 200:, 1] = float("inf")
+    env.set_seed(0)
+    env.reset()
+    out = env.run_episodes(bad, vel)
+    assert out["unstable"].tolist() == [True, False, False]
+    assert torch.equal(out["reward"][1:], ref["reward"][1:]) and torch.equal(out["reward"][0, :200], ref["reward"][0, :200])
+    assert (out["reward"][0, 200:] == 0).all()  # no step 250, no sparse reward
+    for key in ("max_height", "goal_dist", "contact_dist"):
+        assert torch.isfinite(out[key]).all(), key
+
+
+def test_sparse_flag_refuses_non_bools():
+    with pytest.raises(ValueError, match="sparse must be True or False, got 'yes'"):
+        HopperJumpEnv(batch_size=[1], sparse="yes")
+    with pytest.raises(ValueError, match="contact_weight must be a finite number, got nan"):
+        HopperJumpEnv(batch_size=[1], contact_weight=float("nan"))
+
+
+def test_hydra_sparse_task_config():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from erl.run.config import register_configs
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[2] / "conf"
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
+        cfg = compose("config", overrides=["task=hopper_jump_sparse"])
+    assert cfg.task._target_ == "tasks.hopper_jump.HopperJumpSparseEnv"
+    env = instantiate(cfg.task, batch_size=[2], seed=0)
+    assert env.sparse and env.height_weight == 10.0 and env.contact_weight == 2.0 and env.healthy_reward == 2.0
