@@ -46,7 +46,8 @@ __all__ = ["evaluate", "evaluation_batch", "evaluation_episodes", "episode_metri
            "group_differences", "wilson_interval", "main"]
 
 #: the tasks' per-episode values averaged into the metrics where a task gives them
-EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel", "energy", "jerk", "max_height")
+EPISODE_STATS = ("final_pos_error", "final_rot_error", "via_error", "final_vel", "energy", "jerk", "max_height",
+                 "goal_dist", "contact_dist")
 
 
 def violation_rates(mp, rows: TensorDict, num_episodes: int, max_vel: torch.Tensor | list[float] | None,

@@ -27,7 +27,10 @@ overrides: []                   # every run's, before the task's own
 # Meta-World: the MP plans xyz + gripper over 5 s at 12.5 ms (400 steps; tasks/metaworld.py), success as
 # TCE counts it (info["success"] of the last step). Held-out goals: metaworld.MT1 draws its 50 goal
 # variants from `variants_seed`; training uses seed 0's, the final evaluation also another seed's 50.
-# Hopper jump: 250 steps of 8 ms (tasks/hopper_jump.py), its metric the largest torso height (m).
+# Hopper jump: 250 steps of 8 ms (tasks/hopper_jump.py), its metric the largest torso height (m). The
+# hopper_jump arm runs the sparse reward TCE and TOP-ERL report (TCE_RL mprl/config/hopper_jump/tcp/entire/
+# shared.yaml and TOP_ERL's shared_hopper_top_erl.yaml: env_id fancy_ProDMP_TCE/HopperJumpSparse-v0);
+# hopper_jump_dense (fancy/HopperJump-v0) runs only when named: only=[hopper_jump_dense].
 tasks:
   reach:
     task: metaworld
@@ -65,12 +68,19 @@ tasks:
     overrides: [task.env_name=button-press-v3]
     final_eval_variants: {held_out_goals: [task.variants_seed=1]}
   hopper_jump:
-    task: hopper_jump
+    task: hopper_jump_sparse
     num_steps: 250
     mps: [bmp_hopper, prodmp_hopper_reference]
     metric: max_height
     overrides: []
     final_eval_variants: {}     # the hopper's context is its start noise: every evaluation's is held out
+  hopper_jump_dense:
+    task: hopper_jump
+    num_steps: 250
+    mps: [bmp_hopper, prodmp_hopper_reference]
+    metric: max_height
+    overrides: []
+    final_eval_variants: {}
 sizes:
   short:                        # the pipeline end to end: 2 iterations of 4 episodes per run
     iterations: 2
@@ -80,6 +90,7 @@ sizes:
     overrides: [budget=full, algo.num_envs=2, algo.episodes_per_env=2, eval_every=1, num_eval=4,
                 checkpoint_every=1, num_threads=1, progress=false]
   medium:                       # the issue's runs: 2 seeds x 2 MPs x 6 tasks at 2 M interactions
+    only: [reach, push, pick_place, door_open, button_press, hopper_jump]   # not the dense hopper
     interactions: 2.0e6         # Meta-World: 16 episodes x 400 steps per iteration -> 313; hopper: 64 x 250 -> 125
     launcher: local             # 2 runs at once, 1 thread each
     sweep_root: docs/results/task_suite

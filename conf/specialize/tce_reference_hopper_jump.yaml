@@ -3,8 +3,8 @@
 # params.critic, params.projection) and horeka.yaml (params.sampler: the paper's runs), where they differ
 # from conf/algo/tce_reference.yaml. Pair with mp=prodmp_hopper_reference.
 # Not carried over: float64 training (shared.yaml dtype), the orthogonal initialisation, 3000 iterations
-# (set iterations= or budget=), and the reference's sparse hopper reward (fancy/HopperJumpSparse-v0:
-# erl's hopper_jump is the dense HopperJump-v0).
+# (set iterations= or budget=). The reference trains on the sparse reward (fancy/HopperJumpSparse-v0):
+# task=hopper_jump_sparse, which takes these values too; hopper_jump is the dense HopperJump-v0.
 algo:
   num_envs: 32                     # horeka.yaml params.sampler.args.num_env_train
   episodes_per_env: 2              # horeka.yaml params.sampler.args.episodes_per_train_env

@@ -39,6 +39,23 @@ def test_medium_runs_every_task_at_two_million_interactions():
         assert t["overrides"][:1] == ["budget=full"]  # the suite's first, then the task's own
 
 
+def test_hopper_arm_is_the_papers_sparse_task_and_the_dense_one_runs_when_named():
+    """TCE_RL's and TOP-ERL's hopper configs train on fancy_ProDMP_TCE/HopperJumpSparse-v0: the suite's
+    hopper arm is task=hopper_jump_sparse; the dense HopperJump-v0 is an extra arm, left out of medium."""
+    hop = _tasks("medium")["hopper_jump"]
+    assert hop["task"] == "hopper_jump_sparse" and hop["metric"] == "max_height"
+    cmd = " ".join(box_pushing.sweep_command(hop, Path(hop["sweep_dir"])))
+    for part in ("task=hopper_jump_sparse", "mp=bmp_hopper,prodmp_hopper_reference", "iterations=125"):
+        assert part in cmd, part
+    # tce_reference's hopper values reach the sparse task too (conf/specialize/tce_reference_hopper_jump_sparse.yaml)
+    algo = compose_train_config(["algo=tce_reference", "task=hopper_jump_sparse", *hop["overrides"]]).algo
+    assert (algo.num_envs, algo.episodes_per_env, algo.cov_bound, algo.policy_lr) == (32, 2, 0.02, 1e-4)
+    dense = _tasks("medium", only=["hopper_jump_dense"])
+    assert list(dense) == ["hopper_jump_dense"]
+    assert dense["hopper_jump_dense"]["task"] == "hopper_jump" and dense["hopper_jump_dense"]["iterations"] == 125
+    assert dense["hopper_jump_dense"]["sweep_dir"] == "/tmp/suite/hopper_jump_dense/runs"
+
+
 @pytest.mark.parametrize("name", ["reach", "hopper_jump"])
 def test_num_steps_is_the_tasks_own(name):
     from hydra.utils import instantiate
