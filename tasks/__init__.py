@@ -7,11 +7,11 @@ holds each to the protocol).
 
 from importlib import import_module
 
-__all__ = ["BoxPushingEnv", "ViaPointEnv", "HopperJumpEnv", "MetaWorldEnv", "TASKS"]
+__all__ = ["BoxPushingEnv", "ViaPointEnv", "HopperJumpEnv", "HopperJumpSparseEnv", "MetaWorldEnv", "TASKS"]
 
 #: every task class by name, with the module that defines it
 TASKS = {"BoxPushingEnv": "tasks.box_pushing", "ViaPointEnv": "tasks.via_point", "HopperJumpEnv": "tasks.hopper_jump",
-         "MetaWorldEnv": "tasks.metaworld"}
+         "HopperJumpSparseEnv": "tasks.hopper_jump", "MetaWorldEnv": "tasks.metaworld"}
 
 
 def __getattr__(name: str):
