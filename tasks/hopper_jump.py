@@ -347,10 +347,8 @@ class HopperJumpEnv(EnvBase):
         landing = ~self._landed & self._left & contact
         self._landed |= landing
         self._contact_dist = np.where(landing, goal_dist, self._contact_dist)
-        # `contact_dist or 5`: a landing exactly on the goal counts as none there too
-        contact_term = np.where(self._landed & (self._contact_dist != 0.0), self._contact_dist, NO_CONTACT_DIST)
         task = (self.height_weight * (self._max_height if self.sparse else height) - self.dist_weight * goal_dist
-                - self.contact_weight * contact_term + self.healthy_reward * healthy)
+                - self.contact_weight * self._contact_term() + self.healthy_reward * healthy)
         if self.sparse:  # hopper_jump.py: only once self._steps >= MAX_EPISODE_STEPS_HOPPERJUMP
             task = np.where(last, task, 0.0)
         reward = task - self.ctrl_cost_weight * (action**2).sum(axis=1)
@@ -431,8 +429,9 @@ class HopperJumpEnv(EnvBase):
                 "contact_dist": self._tensor(self._contact_term())}
 
     def _contact_term(self) -> np.ndarray:
-        """``[N]`` (m): the landing's foot-to-goal distance, :data:`NO_CONTACT_DIST` where there was none."""
-        return np.where(self._landed, self._contact_dist, NO_CONTACT_DIST)
+        """``[N]`` (m): the reward's ``contact_dist or 5``: the landing's foot-to-goal distance,
+        :data:`NO_CONTACT_DIST` where there was none (or, as ``or`` reads it, where it is exactly 0)."""
+        return np.where(self._landed & (self._contact_dist != 0.0), self._contact_dist, NO_CONTACT_DIST)
 
     # ------------------------------------------------------------------ episodic hot path
     @property
