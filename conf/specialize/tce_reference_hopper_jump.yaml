@@ -15,3 +15,9 @@ algo:
   entropy_schedule: null           # shared.yaml params.projection.args.entropy_schedule: false
   critic:
     hidden: [128, 128]             # shared.yaml params.critic.args.hidden (avg_neuron 128, num_hidden 2)
+  loss:
+    # shared.yaml params.sampler.args.time_pairs_config (num_select 25, fixed_interval true): mprl/util/
+    # util_learning.py select_ctx_pred_pts spaces the 25 points num_all // num_select = 250 // 25 steps
+    # apart from a random first index, so the segments cover the whole episode (box pushing's 4 would
+    # cover 96 of the 250 steps and often miss the sparse reward at the last one)
+    interval: 10

@@ -226,6 +226,9 @@ def test_tce_reference_on_hopper_jump_takes_the_references_hopper_values():
     assert {k: hop[k] for k in reference} == reference and hop["critic"]["hidden"] == [128, 128]
     base.update(reference)
     base["critic"]["hidden"] = [128, 128]
+    # time_pairs_config num_select 25, fixed_interval: num_all // num_select = 250 // 25 steps apart
+    assert (hop["loss"]["num_points"], hop["loss"]["interval"]) == (25, 10)
+    base["loss"]["interval"] = 10
     assert hop == base
     cfg = _compose("algo=tce_reference", "mp=prodmp_hopper_reference", "task=hopper_jump", "budget=full")
     erl.run.config.validate(cfg)

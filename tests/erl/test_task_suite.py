@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from erl.experiments import box_pushing, task_suite
 from erl.experiments.common import compose_train_config, load_config
@@ -50,6 +51,14 @@ def test_hopper_arm_is_the_papers_sparse_task_and_the_dense_one_runs_when_named(
     # tce_reference's hopper values reach the sparse task too (conf/specialize/tce_reference_hopper_jump_sparse.yaml)
     algo = compose_train_config(["algo=tce_reference", "task=hopper_jump_sparse", *hop["overrides"]]).algo
     assert (algo.num_envs, algo.episodes_per_env, algo.cov_bound, algo.policy_lr) == (32, 2, 0.02, 1e-4)
+    # TCE_RL's 25 points num_all // num_select = 250 // 25 steps apart (select_ctx_pred_pts, fixed_interval):
+    # every draw reaches the last 10 steps, where the sparse reward is
+    assert (algo.loss.num_points, algo.loss.interval) == (25, 250 // 25)
+    from erl.algos.tce import segment_times
+
+    for seed in range(20):
+        times = segment_times(250, algo.loss.num_points, algo.loss.interval, torch.Generator().manual_seed(seed))
+        assert times[0] >= 1 and times[-1] > 240, times
     dense = _tasks("medium", only=["hopper_jump_dense"])
     assert list(dense) == ["hopper_jump_dense"]
     assert dense["hopper_jump_dense"]["task"] == "hopper_jump" and dense["hopper_jump_dense"]["iterations"] == 125
