@@ -41,7 +41,8 @@ _SHARED_CACHES = {"test_protocol.py"}
 def pytest_collection_modifyitems(config, items):
     """For ``--dist loadgroup`` (pyproject's addopts): the tests of a file that shares a module- or
     class-scoped fixture (a trained run, a Ray cluster) stay on one worker, so the fixture is built
-    once; every other test goes to whichever worker is free, so no long file holds the suite's end."""
+    once; every other test goes to whichever worker is free, the ``long`` ones first, so no long file
+    or test holds the suite's end."""
     shared = set()
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
@@ -51,3 +52,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path in shared or item.path.name in _SHARED_CACHES:
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    # the tests marked long first (a stable sort: otherwise in collection order): xdist hands out the
+    # groups (largest first) and then single tests in this order, so a long one does not start when
+    # the other worker is nearly done and hold the suite's end alone
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)

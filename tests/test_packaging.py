@@ -47,6 +47,7 @@ def test_wheel_holds_every_module_asset_and_config(wheel):
     assert not [n for n in names if n.endswith((".so", ".pyd", ".c"))], "erl is pure Python: no compiled parts"
 
 
+@pytest.mark.long
 def test_unpacked_wheel_composes_its_own_configs(wheel, tmp_path):
     zipfile.ZipFile(wheel).extractall(tmp_path)
     code = (

@@ -161,32 +161,36 @@ ARGS = ["task=via_point", "algo=tce", "mp=bmp", "progress=false", "eval_every=2"
         "algo.critic.hidden=[16]", "checkpoint_every=1", "seed=3"]
 
 
-def _train(run_dir: Path, *extra: str, timeout: int = 400) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "erl.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=timeout)
+def _train_here(run_dir: Path, *extra: str) -> list[dict]:
+    """The run of ``python -m erl.train`` with :data:`ARGS` and ``extra``, trained in this process (the
+    same ``train`` the command runs after composing, without a Python start-up per run); its metrics rows."""
+    from hydra import compose, initialize_config_dir
+
+    from erl.run.paths import conf_dir
+    from erl.train import train
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+        cfg = compose("config", overrides=[*ARGS, *extra])
+    train(cfg, run_dir)
+    return read_metrics(run_dir / "metrics.csv")
 
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("local")
-    res = _train(run, "iterations=2")
-    assert res.returncode == 0, res.stderr[-3000:]
+    _train_here(run, "iterations=2")
     return run
 
 
 def test_train_on_two_ray_workers_equals_local(tmp_path, local_run):
-    run = tmp_path / "ray"
-    res = _train(run, "iterations=2", "collector=ray", "collector.workers=2")
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(local_run / "metrics.csv"))
+    rows = _train_here(tmp_path / "ray", "iterations=2", "collector=ray", "collector.workers=2")
+    assert without_perf(rows) == without_perf(read_metrics(local_run / "metrics.csv"))
+    assert not ray.is_initialized()  # the local cluster the run started is stopped with it
 
 
 def test_train_on_two_processes_equals_local(tmp_path, local_run):
-    run = tmp_path / "mp"
-    res = _train(run, "iterations=2", "collector=multiprocess", "collector.workers=2")
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(local_run / "metrics.csv"))
+    rows = _train_here(tmp_path / "mp", "iterations=2", "collector=multiprocess", "collector.workers=2")
+    assert without_perf(rows) == without_perf(read_metrics(local_run / "metrics.csv"))
 
 
 def _ray_actor_pids() -> list[int]:
@@ -195,7 +199,7 @@ def _ray_actor_pids() -> list[int]:
 
 
 def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path):
-    run, iterations = tmp_path / "killed", 60
+    run, iterations = tmp_path / "killed", 24
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "erl.train", *ARGS, f"iterations={iterations}", "collector=ray", f"hydra.run.dir={run}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -223,11 +227,8 @@ def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path)
     assert load_checkpoint(run)["iteration"] == len(done)  # every finished iteration is in the checkpoint
     # the same command (here on the local collector, which draws the same batches) finishes the run,
     # and it equals one that was never interrupted
-    res = _train(run, f"iterations={iterations}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    full = _train(tmp_path / "full", f"iterations={iterations}")
-    assert full.returncode == 0, full.stderr[-3000:]
-    assert without_perf(read_metrics(run / "metrics.csv")) == without_perf(read_metrics(tmp_path / "full" / "metrics.csv"))
+    resumed = _train_here(run, f"iterations={iterations}")
+    assert without_perf(resumed) == without_perf(_train_here(tmp_path / "full", f"iterations={iterations}"))
 
 
 def test_hard_velocity_bound_on_two_processes_equals_local(tmp_path):
@@ -235,8 +236,7 @@ def test_hard_velocity_bound_on_two_processes_equals_local(tmp_path):
     hard = ["iterations=2", "algo=bbrl", "algo.kinodynamic=hard", "algo.max_vel=[1.0]"]
     local, split = tmp_path / "local", tmp_path / "mp"
     for run, extra in ((local, []), (split, ["collector=multiprocess"])):
-        res = _train(run, *hard, *extra)
-        assert res.returncode == 0, res.stderr[-3000:]
+        _train_here(run, *hard, *extra)
     rows = read_metrics(split / "metrics.csv")
     assert without_perf(rows) == without_perf(read_metrics(local / "metrics.csv"))
     assert [r["train/vel_violation_rate"] for r in rows] == [0.0, 0.0]

@@ -56,6 +56,7 @@ def _close_within_bound(collector) -> None:
     assert time.monotonic() - t0 < CLOSE_S
 
 
+@pytest.mark.long
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("when", ["before_sync", "during_sync", "during_collection"])
 def test_dead_worker_raises_collector_error_naming_it(when):

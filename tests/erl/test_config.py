@@ -128,6 +128,7 @@ def test_cli_bad_key_fails_before_any_work(tmp_path):
     assert not (tmp_path / "run" / "metrics.csv").exists()
 
 
+@pytest.mark.long
 def test_help_lists_the_yaml_options_of_each_group_and_no_schemas():
     import re
 

@@ -87,6 +87,7 @@ def test_planning_bmp_boundary_conditions_exact_and_velocity_bound(tmp_path):
 
 
 # ---------------------------------------------------------------------- claim 4
+@pytest.mark.long
 def test_imitation_all_mps_train(tmp_path):
     # the short size cut to 3 epochs and no time budget: the same work however busy the machine is
     s = load_config("imitation", "short", epochs=3, time_budget_s=None)
@@ -275,6 +276,7 @@ def test_replanning_report_holds_evaluation_and_training_success_and_can_skip_un
     assert table["replan_25"]["seeds"] == 2
 
 
+@pytest.mark.long
 def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     """Each finished run's checkpoint evaluated again on final_eval_episodes contexts; a mode's row is
     the mean over its seeds; a run whose checkpoint is short of `iterations` is left out."""

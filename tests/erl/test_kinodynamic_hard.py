@@ -4,10 +4,6 @@ References are independent of the map's own formulas: a dense evaluation of the 
 trajectory, autograd's Jacobian, and Monte Carlo for the density of the executed weights."""
 
 import math
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,7 +13,6 @@ from erl.run.metrics import read_metrics
 from mp import BMP, ProDMP
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[2]
 PANDA = [2.175] * 4 + [2.61] * 3
 
 
@@ -121,14 +116,19 @@ ARGS = ["task=via_point", "mp=bmp", "progress=false", "eval_every=0", "num_threa
 
 @pytest.mark.parametrize("algo", ["tce", "bbrl"])
 def test_training_in_hard_mode_never_executes_a_violation(tmp_path, algo):
-    """Both trainers, a few via-point iterations with a bound the unbounded plans exceed."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    """Both trainers, a few via-point iterations with a bound the unbounded plans exceed (trained in
+    this process: the command's own train, without a Python start-up per run)."""
+    from hydra import compose, initialize_config_dir
+
+    from erl.run.paths import conf_dir
+    from erl.train import train
+
     rates = {}
     for mode in ("none", "hard"):
         run = tmp_path / mode
-        res = subprocess.run([sys.executable, "-m", "erl.train", *ARGS, f"algo={algo}", f"algo.kinodynamic={mode}",
-                              f"hydra.run.dir={run}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-        assert res.returncode == 0, res.stderr[-3000:]
+        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
+            cfg = compose("config", overrides=[*ARGS, f"algo={algo}", f"algo.kinodynamic={mode}"])
+        train(cfg, run)
         rates[mode] = [r["train/vel_violation_rate"] for r in read_metrics(run / "metrics.csv")]
     assert rates["hard"] == [0.0] * 3
     assert min(rates["none"]) > 0.5

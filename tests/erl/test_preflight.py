@@ -57,6 +57,7 @@ def test_a_multirun_with_a_bad_job_starts_none(tmp_path):
     assert not sweep.exists()  # not even the BMP job ran
 
 
+@pytest.mark.long
 def test_the_jobs_of_a_checked_sweep_keep_their_name(tmp_path):
     """Composing the jobs for the check must not rename them: Hydra's job log is ``<job name>.log``
     (erl.train's ``train.log``, which erl.train's clean-up of a failed run directory looks for)."""

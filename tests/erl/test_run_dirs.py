@@ -120,6 +120,7 @@ def _snapshot(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("launch", ["run", "joblib sweep"])
 def test_a_refused_job_leaves_the_holders_directory_as_it_was(tmp_path, launch):
     """Hydra writes a job's .hydra/ record and opens its log before the task runs: a refused job

@@ -357,6 +357,7 @@ LEARN = ["algo=top_erl", "mp=bmp", "task.dt=0.1", "task.via_time_range=[0.5,0.5]
          "algo.loss.old_policy_rate=0.3"]
 
 
+@pytest.mark.long
 def test_top_erl_learns_via_point_end_to_end(tmp_path):
     """Collect → replay → critic on N-step targets → policy through the critic, the whole loop:
     the mean policy's return on 64 held-out contexts rises from the initial policy's (the first

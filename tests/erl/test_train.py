@@ -33,6 +33,7 @@ def _cfg(*overrides):
         return compose("config", overrides=FAST + list(overrides))
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("mp", ["bmp", "promp", "prodmp"])
 @pytest.mark.parametrize("algo", ["tce", "bbrl"])
 def test_learns_on_via_point(tmp_path, algo, mp):
@@ -165,6 +166,7 @@ def test_nan_stops_the_run_naming_the_tensor(tmp_path, monkeypatch):
         train(_cfg("iterations=2"), tmp_path)
 
 
+@pytest.mark.long
 def test_multirun_sweep_and_plot(tmp_path):
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "erl.train", "-m", "mp=bmp,prodmp", "seed=0", "iterations=2",

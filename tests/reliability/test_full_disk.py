@@ -48,6 +48,7 @@ def test_a_full_disk_keeps_the_previous_checkpoint(small_disk):
     assert torch.equal(load_checkpoint(small_disk)["policy"]["w"], torch.arange(16_000, dtype=torch.float32))
 
 
+@pytest.mark.long
 def test_a_full_disk_stops_the_rerun_log_and_keeps_what_it_wrote(small_disk):
     episodes, body_names, geoms = synthetic_episodes(4, 100, 7, 4, seed=3)
     logger = RerunLogger(small_disk, log_every=1, num_episodes=4, dt=0.02, follow_latest=False)

@@ -62,6 +62,7 @@ def reference(tmp_path_factory):
     return run, startup, statistics.median(b - a for a, b in zip(wall, wall[1:]))
 
 
+@pytest.mark.long
 def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
     reference, startup, iteration = reference
     rng = random.Random(0)

@@ -168,6 +168,7 @@ def test_rerun_bind_is_checked(tmp_path):
     assert grpc_url("::1", 9) == "rerun+http://[::1]:9/proxy"
 
 
+@pytest.mark.long
 def test_ray_collector_listens_on_loopback_through_weight_syncs():
     """``collector=ray`` with the default ``bind``, over two iterations (two :func:`sync_weights` with
     different weights, two batches): every TCP socket listening in this process and its descendants that
