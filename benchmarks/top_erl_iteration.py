@@ -10,10 +10,11 @@ parts of :func:`erl.run.top_erl_loop.train_top_erl`'s loop:
 - ``policy``: the policy steps (projection, reparameterised segments, critic forward, backward, Adam);
 
 and their floors, on the same sizes: ``physics``: the task's ``run_episodes`` of the batch's
-desired trajectories alone (no policy, no MP); ``critic-floor``: bare forward + backward + AdamW
+desired trajectories alone after a reset (no policy, no MP); ``critic-floor``: bare forward + backward + AdamW
 steps of the same transformer on the same number of segment tokens (executed actions, loss = mean
 of the outputs: no targets, no re-planning); ``policy-floor``: bare policy-network steps on the
-same contexts (loss = sum of its outputs). Each part's time is the fastest over ``--iterations``
+same contexts (loss = sum of its outputs) plus the critic's forward and backward on as many
+segment tokens (the policy's gradient passes through the critic; no MP, re-planning or projection). Each part's time is the fastest over ``--iterations``
 after one warm-up; the ratio part / floor says how much each part costs above its floor.
 
 Run: ``python benchmarks/top_erl_iteration.py [--iterations 3] [--threads 2] [override ...]``, e.g.
@@ -49,6 +50,7 @@ def main() -> None:
 
     from hydra import compose, initialize_config_dir
 
+    import erl.run.config  # noqa: F401  (registers the schemas conf/ extends)
     from erl.algos.loss import loss_total
     from erl.algos.top_erl import REPLAY_KEYS, random_segments
     from erl.run.top_erl_loop import build_top_erl, make_replay_buffer
@@ -96,8 +98,9 @@ def main() -> None:
         collect()
     batch = holder["batch"]
 
-    def physics():
+    def physics():  # a reset, as every collected batch starts with one, and the episodes
         with torch.no_grad():
+            env.reset()
             env.run_episodes(batch["pos_des"], batch["vel_des"])
 
     def critic_floor():
@@ -116,10 +119,20 @@ def main() -> None:
         from tensordict import TensorDict
 
         for _ in range(algo.policy_epochs):
-            ctx = replay.sample()["context"]
+            sample = replay.sample()
+            ctx = sample["context"]
             td = policy(TensorDict({"context": ctx}, batch_size=ctx.shape[:1]))
+            # the critic's forward and backward on as many segment tokens, as the policy's gradient
+            # passes through it (here into the executed actions: no MP, no re-planning, no projection)
+            segments = random_segments(env.num_steps, algo.loss.max_segments, pad=True)
+            steps = segments[:, :-1].clamp(max=env.num_steps - 1)
+            actions = torch.cat([sample["pos_des"], sample["vel_des"]], -1)[:, steps].requires_grad_(True)
+            state = sample["observation"][:, segments[:, 0]]
+            critic.requires_grad_(False)  # as TopErlLoss: the gradient flows through the critic, not into it
+            out = critic(state, actions, segments[:, 0].expand(state.shape[0], -1))
             policy_opt.zero_grad(set_to_none=True)
-            (td["weight_mean"].sum() + td["weight_scale_tril"].sum()).backward()
+            (td["weight_mean"].sum() + td["weight_scale_tril"].sum() + out.mean()).backward()
+            critic.requires_grad_(True)
             policy_opt.step()
 
     rows = [("collect", t_collect, "physics", _fastest(physics, args.iterations)),
