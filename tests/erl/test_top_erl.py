@@ -426,3 +426,24 @@ def test_a_checkpoint_without_the_replay_buffer_is_refused_by_name(tmp_path):
     torch.save(state, path)
     with pytest.raises(ValueError, match=r"holds no replay .*not a checkpoint of this algorithm's loop"):
         train_via_point(tmp_path, *FAST, "iterations=2", "extend=true", "algo.critic_epochs=1", "algo.policy_epochs=1")
+
+
+def test_the_iteration_benchmark_runs_and_prints_each_part_against_its_floor(monkeypatch, capsys):
+    """benchmarks/top_erl_iteration.py on a tiny via-point run: the three parts, each with a floor and a
+    finite positive ratio (the script is not run by CI otherwise, so a change that breaks it shows here)."""
+    import re
+    import runpy
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "top_erl_iteration.py"
+    monkeypatch.setattr(sys, "argv", [str(script), "--iterations", "1", "--threads", "1", "task=via_point", "mp=bmp",
+                                      "algo.num_envs=4", "algo.episodes_per_env=2", "algo.batch_size=8",
+                                      "algo.critic_epochs=1", "algo.policy_epochs=1", "algo.critic.embed_dim=16",
+                                      "algo.critic.num_layers=1", "algo.critic.num_heads=2", "algo.loss.max_segments=3"])
+    runpy.run_path(str(script), run_name="__main__")
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\s+(collect|critic|policy)\s+([\d.]+) s\s+(\S+)\s+([\d.]+) s\s+ratio\s+([\d.]+)$", out, re.M)
+    assert [r[0] for r in rows] == ["collect", "critic", "policy"], out
+    assert [r[2] for r in rows] == ["physics", "critic-floor", "policy-floor"]
+    assert all(float(r[1]) > 0 and float(r[3]) > 0 and math.isfinite(float(r[4])) for r in rows), rows
