@@ -382,8 +382,9 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     iterations: int = 20
-    #: torch intra-op threads per run; null: every core for a lone run, the cores shared out among the
-    #: jobs of a parallel launcher (hydra/launcher=local: one each on 2 cores) (erl.run.devices.torch_threads)
+    #: torch intra-op threads per run; null: OMP_NUM_THREADS where the environment sets it, else every
+    #: core for a lone run, the cores shared out among the jobs of a parallel launcher
+    #: (hydra/launcher=local: one each on 2 cores) (erl.run.devices.torch_threads)
     num_threads: Optional[int] = None
     #: evaluate the mean policy on held-out contexts every N iterations (0: never)
     eval_every: int = 10
@@ -448,7 +449,8 @@ def _one_of(values: tuple[str, ...]) -> str:
 RANGES: dict[str, tuple[str, Any]] = {
     "iterations": (">= 1", lambda v: v >= 1),
     "seed": (">= 0", lambda v: v >= 0),
-    "num_threads": ("null or >= 1 (null: every core, shared out among parallel jobs)", lambda v: v is None or v >= 1),
+    "num_threads": ("null or >= 1 (null: OMP_NUM_THREADS where set, else every core, shared out among parallel jobs)",
+                    lambda v: v is None or v >= 1),
     "eval_every": (">= 0 (0: never)", lambda v: v >= 0),
     "num_eval": (">= 1", lambda v: v >= 1),
     "checkpoint_every": (">= 1", lambda v: v >= 1),
