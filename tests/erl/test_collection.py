@@ -193,9 +193,27 @@ def test_train_on_two_processes_equals_local(tmp_path, local_run):
     assert without_perf(rows) == without_perf(read_metrics(local_run / "metrics.csv"))
 
 
-def _ray_actor_pids() -> list[int]:
-    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
-    return [int(line.split()[0]) for line in out.splitlines() if "ray::Collector" in line or "ray::RemoteCollector" in line]
+def _ray_actor_pids(root: int) -> list[int]:
+    """The Ray collector actors among the descendants of process ``root`` (its local cluster's raylet
+    starts them), not those of another test's cluster on this machine."""
+    out = subprocess.run(["ps", "-eo", "pid=,ppid=,args="], capture_output=True, text=True).stdout
+    parent, actors = {}, []
+    for line in out.splitlines():
+        pid, ppid, *args = line.split(None, 2)
+        parent[int(pid)] = int(ppid)
+        if args and ("ray::Collector" in args[0] or "ray::RemoteCollector" in args[0]):
+            actors.append(int(pid))
+
+    def descends(pid: int) -> bool:
+        seen = set()
+        while pid not in seen and pid > 1:
+            if pid == root:
+                return True
+            seen.add(pid)
+            pid = parent.get(pid, 0)
+        return False
+
+    return [pid for pid in actors if descends(pid)]
 
 
 def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path):
@@ -206,7 +224,7 @@ def test_killed_ray_worker_fails_clearly_and_keeps_finished_iterations(tmp_path)
     try:
         deadline = time.time() + 240
         while time.time() < deadline and proc.poll() is None:
-            pids = _ray_actor_pids()
+            pids = _ray_actor_pids(proc.pid)
             if len(read_metrics(run / "metrics.csv")) >= 3 if (run / "metrics.csv").exists() else False:
                 if pids:
                     os.kill(pids[0], signal.SIGKILL)
