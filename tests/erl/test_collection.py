@@ -163,7 +163,9 @@ ARGS = ["task=via_point", "algo=tce", "mp=bmp", "progress=false", "eval_every=2"
 
 def _train_here(run_dir: Path, *extra: str) -> list[dict]:
     """The run of ``python -m erl.train`` with :data:`ARGS` and ``extra``, trained in this process (the
-    same ``train`` the command runs after composing, without a Python start-up per run); its metrics rows."""
+    same ``train`` the command runs after composing, without a Python start-up per run); its metrics rows.
+    Not :func:`short_runs.train_via_point`: its base overrides would give another config than the
+    command's, and the Ray-kill test resumes a run the command started."""
     from hydra import compose, initialize_config_dir
 
     from erl.run.paths import conf_dir

@@ -117,19 +117,13 @@ ARGS = ["task=via_point", "mp=bmp", "progress=false", "eval_every=0", "num_threa
 @pytest.mark.parametrize("algo", ["tce", "bbrl"])
 def test_training_in_hard_mode_never_executes_a_violation(tmp_path, algo):
     """Both trainers, a few via-point iterations with a bound the unbounded plans exceed (trained in
-    this process: the command's own train, without a Python start-up per run)."""
-    from hydra import compose, initialize_config_dir
-
-    from erl.run.paths import conf_dir
-    from erl.train import train
+    this process, without a Python start-up per run)."""
+    from short_runs import train_via_point
 
     rates = {}
     for mode in ("none", "hard"):
-        run = tmp_path / mode
-        with initialize_config_dir(version_base="1.3", config_dir=str(conf_dir())):
-            cfg = compose("config", overrides=[*ARGS, f"algo={algo}", f"algo.kinodynamic={mode}"])
-        train(cfg, run)
-        rates[mode] = [r["train/vel_violation_rate"] for r in read_metrics(run / "metrics.csv")]
+        rows = train_via_point(tmp_path / mode, *ARGS, f"algo={algo}", f"algo.kinodynamic={mode}")
+        rates[mode] = [r["train/vel_violation_rate"] for r in rows]
     assert rates["hard"] == [0.0] * 3
     assert min(rates["none"]) > 0.5
 

@@ -188,7 +188,12 @@ def test_step_api_matches_run_episodes():
     assert torch.allclose(env.episode_summary()["max_height"], out["max_height"])
 
 
-def test_hydra_task_config():
+@pytest.mark.parametrize("task, target, weights", [
+    ("hopper_jump", "HopperJumpEnv", dict(sparse=False, height_weight=3.0, contact_weight=0.0, healthy_reward=1.0)),
+    ("hopper_jump_sparse", "HopperJumpSparseEnv",
+     dict(sparse=True, height_weight=10.0, contact_weight=2.0, healthy_reward=2.0)),
+])
+def test_hydra_task_config(task, target, weights):
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
@@ -197,10 +202,10 @@ def test_hydra_task_config():
     register_configs()
     conf = Path(__file__).resolve().parents[2] / "conf"
     with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
-        cfg = compose("config", overrides=["task=hopper_jump"])
-    assert cfg.task._target_ == "tasks.hopper_jump.HopperJumpEnv"
+        cfg = compose("config", overrides=[f"task={task}"])
+    assert cfg.task._target_ == f"tasks.hopper_jump.{target}"
     env = instantiate(cfg.task, batch_size=[2], seed=0)
-    assert env.num_steps == T and env.height_weight == 3.0 and env.healthy_reward == 1.0
+    assert env.num_steps == T and {k: getattr(env, k) for k in weights} == weights
 
 
 # ---------------------------------------------------------------------- the sparse variant
@@ -366,18 +371,3 @@ def test_sparse_flag_refuses_non_bools():
         HopperJumpEnv(batch_size=[1], sparse="yes")
     with pytest.raises(ValueError, match="contact_weight must be a finite number, got nan"):
         HopperJumpEnv(batch_size=[1], contact_weight=float("nan"))
-
-
-def test_hydra_sparse_task_config():
-    from hydra import compose, initialize_config_dir
-    from hydra.utils import instantiate
-
-    from erl.run.config import register_configs
-
-    register_configs()
-    conf = Path(__file__).resolve().parents[2] / "conf"
-    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
-        cfg = compose("config", overrides=["task=hopper_jump_sparse"])
-    assert cfg.task._target_ == "tasks.hopper_jump.HopperJumpSparseEnv"
-    env = instantiate(cfg.task, batch_size=[2], seed=0)
-    assert env.sparse and env.height_weight == 10.0 and env.contact_weight == 2.0 and env.healthy_reward == 2.0
