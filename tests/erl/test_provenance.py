@@ -111,3 +111,60 @@ def test_a_recorded_config_names_the_version_that_wrote_it(tmp_path):
     del config["task"]["num_dof"]
     with pytest.raises(UnsafeConfigError, match=r"'task\.num_dof' is missing.*written by erl 0\.0\.9"):
         recorded_config(config, tmp_path / "config.yaml", written_by=OTHER)
+
+
+def _older_than_hold_after(run: Path, tmp_path: Path) -> Path:
+    """A copy of ``run`` (a BMP run) whose checkpoint an erl before ``mp.hold_after`` wrote."""
+    import shutil
+
+    out = tmp_path / "older"
+    shutil.copytree(run, out)
+    state = torch.load(out / CHECKPOINT_NAME, weights_only=True)
+    del state["config"]["mp"]["hold_after"]
+    torch.save({**state, "version": OTHER}, out / CHECKPOINT_NAME)
+    return out
+
+
+def test_a_checkpoint_older_than_an_added_key_reads_and_resumes_with_the_value_it_ran_with(run, tmp_path, caplog):
+    """A key of erl.run.config.ADDED_KEYS that the recorded config lacks is read with its entry's value,
+    the file is left as written, the log names the key, and the run resumes under a command that
+    composes today's config (which holds the key)."""
+    older = _older_than_hold_after(run, tmp_path)
+    written = (older / CHECKPOINT_NAME).read_bytes()
+    with caplog.at_level("INFO", logger="erl.run.checkpoint"):
+        state = load_checkpoint(older)
+    assert state["config"]["mp"]["hold_after"] is None
+    assert "before erl had mp.hold_after=None" in caplog.text and "written by erl 0.0.9" in caplog.text
+    assert (older / CHECKPOINT_NAME).read_bytes() == written
+    done = state["iteration"]
+    train_via_point(older, *TINY[:2], f"iterations={done + 1}", "extend=true", *TINY[3:])
+    assert load_checkpoint(older)["iteration"] == done + 1
+
+
+def test_an_added_key_takes_its_registered_value_not_todays_default(run, tmp_path, monkeypatch):
+    """The value filled in is the one ADDED_KEYS gives (how erl behaved before the key), even where
+    today's default differs from it; a key that ADDED_KEYS does not name is still refused."""
+    import erl.run.config as ec
+    from erl.run.safe_config import recorded_config
+
+    older = _older_than_hold_after(run, tmp_path)
+    monkeypatch.setitem(ec.ADDED_KEYS, (ec.BMPConfig, "hold_after"), 0.25)
+    assert load_checkpoint(older)["config"]["mp"]["hold_after"] == 0.25
+    config = torch.load(older / CHECKPOINT_NAME, weights_only=True)["config"]
+    assert recorded_config(config, "x.yaml").mp.hold_after == 0.25
+    monkeypatch.delitem(ec.ADDED_KEYS, (ec.BMPConfig, "hold_after"))
+    with pytest.raises(CheckpointConfigError, match=r"'mp\.hold_after' is missing"):
+        load_checkpoint(older)
+
+
+def test_every_added_key_is_a_key_of_its_schema_and_its_value_fits():
+    from dataclasses import fields
+
+    from omegaconf import OmegaConf
+
+    from erl.run.config import ADDED_KEYS
+
+    assert ADDED_KEYS
+    for (schema, key), value in ADDED_KEYS.items():
+        assert key in {f.name for f in fields(schema)}, (schema.__name__, key)
+        assert OmegaConf.merge(OmegaConf.structured(schema), {key: value})[key] == value
