@@ -33,6 +33,9 @@ num_times: 201
 num_dof: 7
 profile_source: auto      # auto: final checkpoint's mean policy if present, else prior; checkpoint; prior
 profile_algo: tce
+# which of the sweep's algos and MPs play the parts of the BMP paper's statements (a)-(e)
+# (erl.experiments.statements); a statement whose groups the sweep lacks is left out
+statement_roles: {BBRL: bbrl, TCE: tce, BMP: bmp, ProDMP: prodmp}
 prior_std: 1.0            # the trainer's initial policy std (conf/algo policy init_std)
 init_pos: [0.0, 0.1, 0.0, -1.5, 0.0, 1.6, 0.8]   # rad, prior profile only (a Panda-like start)
 sizes:

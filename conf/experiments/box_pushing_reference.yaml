@@ -14,6 +14,7 @@ arm: fixed_start
 mps: [bmp, prodmp_reference]
 algos: [bbrl_reference, tce_reference]
 profile_algo: tce_reference
+statement_roles: {BBRL: bbrl_reference, TCE: tce_reference, BMP: bmp, ProDMP: prodmp_reference}
 run_name: experiments_box_pushing_reference
 arms:
   fixed_start:            # (a) the comparison with erl's own settings (docs/results/box_pushing_medium)

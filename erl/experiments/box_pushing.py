@@ -25,6 +25,9 @@
    ``profile_source=prior``), it falls back to weights drawn from the trainer's initial policy,
    ``N(0, init_std² I)``, with the trainer's boundary values; the figure then says so. BMP starts
    and ends at exactly zero velocity by construction; ProDMP's end velocity is not zero.
+4. Judges the paper's statements (a)-(e) on these numbers (:mod:`erl.experiments.statements`;
+   ``statement_roles`` names the sweep's BBRL, TCE, BMP and ProDMP), into
+   ``box_pushing_statements.csv``.
 
 References:
     [1] Liao, W., Li, G., Zhou, H., Lioutikov, R. and Neumann, G. (2024). BMP: Bridging the Gap
@@ -48,6 +51,7 @@ import torch
 from erl.experiments.common import CONF_DIR, REPO_ROOT, load_json, report, save_figure, save_json, save_table, settings
 from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 from erl.experiments.published import published_curves, published_value
+from erl.experiments.statements import judge, judge_end_velocity
 from erl.run.paths import conf_dir
 
 __all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "learning_curves", "curve_rows",
@@ -446,6 +450,15 @@ def run(cfg, out_dir) -> dict:
         paths.append(save_profiles(profiles, stored))
     paths.append(_plot_profiles(profiles, int(s["joint"]), out_dir / "box_pushing_joint_velocity.png"))
     results["profiles"] = {k: {kk: vv for kk, vv in v.items() if kk not in ("times", "vel")} for k, v in profiles.items()}
+    if s.get("statement_roles") and "table" in results:  # the paper's statements on this sweep's numbers
+        roles = dict(s["statement_roles"])
+        judged = judge(roles, results["table"], curve_rows(curves[s["success_column"]], s["success_column"]),
+                       results.get("final_evaluation", []))
+        velocity = judge_end_velocity(profiles, roles)
+        judged += [velocity] if velocity else []
+        if judged:
+            paths.append(save_table(out_dir / "box_pushing_statements.csv", judged))
+            results["statements"] = judged
     paths.append(save_json(out_dir / "box_pushing.json", results))
     results["profile_arrays"] = profiles
     results["paths"] = [str(p) for p in paths]
@@ -469,6 +482,14 @@ def main(cfg) -> None:
     for row in out.get("published", []):
         value = "not shown" if row["value"] is None else f"{row['value']:.3f}"
         print(f"[{NAME}] {row['method']} published ({row['source']}) at {row['interactions']:,.0f} interactions: {value}")
+    for row in out.get("statements", []):
+        numbers = f"{row['first_mean']:.3g} vs {row['second_mean']:.3g}"
+        if "first_ci95_low" in row:
+            numbers = (f"{row['first_mean']:.3f} [{row['first_ci95_low']:.3f}, {row['first_ci95_high']:.3f}] vs "
+                       f"{row['second_mean']:.3f} [{row['second_ci95_low']:.3f}, {row['second_ci95_high']:.3f}]")
+        apart = f", CIs apart from {row['apart_from']:,} on" if row.get("apart_from") else ""
+        print(f"[{NAME}] ({row['statement']}) {row['claim']}, {row['where']}: {row['verdict']}; "
+              f"{row['first']} vs {row['second']}: {numbers}{apart}")
     for name, p in out["profiles"].items():
         print(f"[{NAME}] {name} joint {cfg.joint} velocity: start {p['start_vel']:.3g}, end {p['end_vel']:.3g} rad/s "
               f"[{p['source']}]")

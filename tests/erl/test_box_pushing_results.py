@@ -156,3 +156,27 @@ def test_the_reference_random_start_arm_stands_beside_the_top_erl_figure():
     assert arms["random_start"]["published"] == {"csv": "docs/results/published/top_erl_results.csv",
                                                  "panel": "box_pushing_dense", "methods": ["TCE", "BBRL", "TOP-ERL"]}
     assert not arms["fixed_start"].get("published")  # the paper's runs are on the random start only
+
+
+def test_the_papers_statements_are_judged_from_the_sweeps_numbers(tmp_path):
+    """Four groups, two seeds each at a constant success: the exact bootstrap CI of two seeds is their
+    range, so (a), (b) hold with CIs apart, (d) holds with CIs overlapping and (c) is not shown; (e)
+    from the prior's profiles (BMP ends at 0 by construction)."""
+    root = tmp_path / "runs"
+    for (algo, mp), values in {("tce", "bmp"): (0.8, 0.9), ("bbrl", "bmp"): (0.5, 0.6), ("bbrl", "prodmp"): (0.2, 0.3),
+                               ("tce", "prodmp"): (0.7, 0.85)}.items():
+        for seed, v in enumerate(values):
+            _write_run(root, algo, mp, seed, 329, lambda it, v=v: v)
+    out_dir = tmp_path / "out"
+    out = box_pushing.run(_settings(root, out_dir), tmp_path / "unused")
+    stored = list(csv.DictReader(open(out_dir / "box_pushing_statements.csv")))
+    assert [r["verdict"] for r in stored] == [r["verdict"] for r in out["statements"]]
+    got = {(r["statement"], r["first"], r["where"].split(" at ")[-1]): r["verdict"] for r in stored}
+    assert got == {("a", "bbrl+bmp", "5,000,800"): "yes (CIs apart)", ("b", "tce+bmp", "5,000,800"): "yes (CIs apart)",
+                   ("b", "tce+prodmp", "5,000,800"): "yes (CIs apart)",
+                   ("c", "tce+prodmp", "1,064,000"): "not shown: behind, CIs overlap",
+                   ("c", "tce+prodmp", "3,040,000"): "not shown: behind, CIs overlap",
+                   ("d", "tce+bmp", "5,000,800"): "yes (CIs overlap)", ("e", "bmp", "velocity profiles"): "yes"}
+    a = next(r for r in stored if r["statement"] == "a")
+    assert (float(a["first_ci95_low"]), float(a["first_ci95_high"])) == pytest.approx((0.5, 0.6))
+    assert int(a["apart_from"]) == 10 * PER_ITERATION  # apart from the first evaluation on
