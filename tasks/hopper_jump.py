@@ -108,6 +108,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tasks.geoms import render_geoms
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 from tasks.specs import start_spec
@@ -179,9 +180,9 @@ class HopperJumpEnv(EnvBase):
     """
 
     #: what erl may use beyond tasks.protocol.EpisodicTask; no joint limits (the hopper's actuators
-    #: are torque-clipped, not speed-limited) and no rigid bodies drawn
-    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, step_summaries=True,
-                                    reward_event=True)
+    #: are torque-clipped, not speed-limited); the loggers draw its bodies' capsules
+    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, bodies=True,
+                                    step_summaries=True, reward_event=True)
     #: the reward event (tasks.protocol.HasRewardEvent): once the foot has left the floor the reward
     #: is that of the jump so far (TCE_RL's make_mdp_reward reads the same flag for HopperJump tasks)
     reward_event_key = "has_left_floor"
@@ -232,7 +233,9 @@ class HopperJumpEnv(EnvBase):
         self.context_dim, self.obs_dim = (NUM_DOF + 1 if context == "mask" else OBS_DIM), OBS_DIM
         self.num_threads = min(os.cpu_count() or 1, n) if num_threads is None else min(num_threads, n)
         self._batch = Batch(self.model, n, nthread=self.num_threads, persistent=True)
-        self._v = {k: self._batch.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "site_xpos", "ncon")}
+        self._v = {k: self._batch.bind(k) for k in ("qpos", "qvel", "ctrl", "xpos", "xquat", "site_xpos", "ncon")}
+        #: the bodies whose poses run_episodes returns (body_pos / body_quat dim 2; "world" is the identity)
+        self.body_names = [self.model.body(b).name for b in range(self.model.nbody)]
         self._torso = self.model.body("torso").id
         self._foot_site = self.model.site("foot_site").id
         self._floor_foot = np.array([self.model.geom(FLOOR_GEOM).id, self.model.geom(FOOT_GEOM).id])
@@ -478,14 +481,22 @@ class HopperJumpEnv(EnvBase):
     # ------------------------------------------------------------------ episodic hot path
     @property
     def render_spec(self) -> dict:
-        """What the rollout loggers draw (erl.logging's ``render_spec``): torso and foot paths, the goal."""
-        return {"paths": {"torso": "torso_pos", "foot": "foot_pos"}, "points": {"goal": "goal_pos"}}
+        """What the rollout loggers draw (erl.logging's ``render_spec``) beside the bodies: the paths of the
+        torso's origin and of the foot site (whose height and distance the reward reads), the goal."""
+        return {"paths": {"torso_origin": "torso_pos", "foot_site": "foot_pos"}, "points": {"goal": "goal_pos"}}
 
     def render_state(self) -> dict[str, torch.Tensor]:
-        """The torso and foot positions now ``[N, 3]`` (m), for episodes stepped through ``step``."""
+        """The torso and foot positions now ``[N, 3]`` (m) and the bodies' poses, as :meth:`run_episodes`
+        returns them per state: for episodes stepped through ``step``."""
         v = self._v
         return {"torso_pos": self._tensor(v["xpos"][:, self._torso]),
-                "foot_pos": self._tensor(v["site_xpos"][:, self._foot_site])}
+                "foot_pos": self._tensor(v["site_xpos"][:, self._foot_site]),
+                "body_pos": self._tensor(v["xpos"]), "body_quat": self._tensor(v["xquat"])}
+
+    def render_geoms(self) -> list[dict]:
+        """The hopper's capsules (:func:`tasks.geoms.render_geoms`), each in its body's frame; the floor
+        plane is not drawn."""
+        return render_geoms(self.model)
 
     def render_static(self) -> dict[str, torch.Tensor]:
         """The goal ``[N, 1, 3]`` (m): on the floor at the episode's goal x."""
@@ -496,14 +507,14 @@ class HopperJumpEnv(EnvBase):
     def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
         T, D, f, b = NUM_STEPS, NUM_DOF, torch.float32, torch.bool
-        nq, nv = self.model.nq, self.model.nv
+        nq, nv, B = self.model.nq, self.model.nv, self.model.nbody
         return {"observation": ((T + 1, OBS_DIM), f), "reward": ((T,), f), "done": ((T,), b),
                 "pos": ((T + 1, D), f), "vel": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f),
                 "action": ((T, D), f), "episode_return": ((), f), "success": ((), b), "unstable": ((), b),
                 "context": ((self.context_dim,), f), "max_height": ((), f), "qpos": ((T + 1, nq), f),
                 "qvel": ((T + 1, nv), f), "torso_pos": ((T + 1, 3), f), "foot_pos": ((T + 1, 3), f),
                 "goal_pos": ((1, 3), f), "healthy": ((T,), b), "goal_dist": ((), f), "contact_dist": ((), f),
-                "has_left_floor": ((T,), b)}
+                "has_left_floor": ((T,), b), "body_pos": ((T + 1, B, 3), f), "body_quat": ((T + 1, B, 4), f)}
 
     def run_episodes(self, pos_des, vel_des) -> TensorDictBase:
         """Track desired joint trajectories for whole episodes from the reset state, all envs at once.
@@ -523,7 +534,8 @@ class HopperJumpEnv(EnvBase):
             ``goal_dist`` ``[N]`` (m, the foot site's distance to the goal after the last step),
             ``contact_dist`` ``[N]`` (m, at the landing; 5, the reward's value, where the hopper
             never landed after leaving the floor) and ``has_left_floor`` ``[N, T]`` (the
-            reference's flag after each step: what TCE_RL's ``make_mdp_reward`` reads).
+            reference's flag after each step: what TCE_RL's ``make_mdp_reward`` reads), ``body_pos``
+            / ``body_quat`` ``[N, T+1, B, 3 | 4]`` (the poses of :attr:`body_names`, for the loggers).
 
         An episode whose request float32 cannot hold (NaN, inf, beyond 3.4e38) at some step, or whose
         simulation fails there, is ``unstable``: it holds its state from that step on, with zero
@@ -542,10 +554,12 @@ class HopperJumpEnv(EnvBase):
         v = self._v
         qpos, qvel = np.zeros((n, T + 1, self.model.nq)), np.zeros((n, T + 1, self.model.nv))
         torso, foot = np.zeros((n, T + 1, 3)), np.zeros((n, T + 1, 3))
+        body_pos, body_quat = np.zeros((n, T + 1, self.model.nbody, 3)), np.zeros((n, T + 1, self.model.nbody, 4))
         reward, action = np.zeros((n, T)), np.zeros((n, T, D))
         healthy, left = np.zeros((n, T), dtype=bool), np.zeros((n, T), dtype=bool)
         qpos[:, 0], qvel[:, 0] = v["qpos"], v["qvel"]
         torso[:, 0], foot[:, 0] = v["xpos"][:, self._torso], v["site_xpos"][:, self._foot_site]
+        body_pos[:, 0], body_quat[:, 0] = v["xpos"], v["xquat"]
         alive = np.ones(n, dtype=bool)
         for t in range(T):
             alive &= first_lost != t
@@ -557,6 +571,7 @@ class HopperJumpEnv(EnvBase):
             terms = self._advance(a, alive, t == T - 1)
             qpos[:, t + 1], qvel[:, t + 1] = v["qpos"], v["qvel"]
             torso[:, t + 1], foot[:, t + 1] = v["xpos"][:, self._torso], terms["foot"]
+            body_pos[:, t + 1], body_quat[:, t + 1] = v["xpos"], v["xquat"]
             reward[:, t] = np.where(alive, terms["reward"], 0.0)
             action[:, t] = np.where(alive[:, None], a, 0.0)
             healthy[:, t] = terms["healthy"] & alive
@@ -585,7 +600,8 @@ class HopperJumpEnv(EnvBase):
             "max_height": f(self._max_height), "qpos": f(qpos), "qvel": f(qvel), "torso_pos": f(torso),
             "foot_pos": f(foot), "goal_pos": f(goal), "healthy": torch.as_tensor(healthy, device=self.device),
             "goal_dist": f(self._goal_dist), "contact_dist": f(self._contact_term()),
-            "has_left_floor": torch.as_tensor(left, device=self.device),
+            "has_left_floor": torch.as_tensor(left, device=self.device), "body_pos": f(body_pos),
+            "body_quat": f(body_quat),
         }, batch_size=[n], device=self.device)
 
     def _as_array(self, x, name: str) -> np.ndarray:

@@ -218,7 +218,19 @@ class Scene:
                     "rgba": _floats(geom.get("rgba"), [0.6, 0.6, 0.6, 1.0], 4, i, "rgba"),
                 }
             )
-        return cls(body_names=names, geoms=out, render=check_render_spec(render))
+        render = check_render_spec(render)
+        # a path's moving point and a set of points are entities of their own, in world coordinates; named
+        # as a body or frame, they would be drawn in that frame's coordinates (and overwrite each other)
+        taken = {name: "a body" for name in names}
+        taken.update({name: f"a render_spec {section} entry" for section in ("frames", "targets") for name in render[section]})
+        for section in ("paths", "points"):
+            for name in render[section]:
+                if name in taken:
+                    raise ValueError(f"render_spec[{section!r}][{name!r}] has the name of {taken[name]}, whose entity "
+                                     f"would draw it in that frame's coordinates; give it a name of its own (taken: "
+                                     f"{sorted(taken)})")
+                taken[name] = f"a render_spec {section} entry"
+        return cls(body_names=names, geoms=out, render=render)
 
     def to_json(self) -> dict:
         return {"body_names": list(self.body_names), "geoms": [dict(g) for g in self.geoms], "render": self.render}

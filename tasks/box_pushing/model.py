@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 
 from tasks.box_pushing.ik import Q_MAX, Q_MIN, QD_MAX, QDD_MAX, TAU_MAX
+from tasks.geoms import render_geoms as geoms_of
 
 __all__ = [
     "SCENE_PATH", "ROBOT_PATH", "NUM_DOF", "NUM_SUBSTEPS", "NUM_STEPS", "TIMESTEP", "CONTROL_DT",
@@ -77,40 +78,13 @@ def load_model() -> mujoco.MjModel:
     return model
 
 
-_GEOM_TYPES = {
-    int(mujoco.mjtGeom.mjGEOM_BOX): ("box", 3),
-    int(mujoco.mjtGeom.mjGEOM_CAPSULE): ("capsule", 2),
-    int(mujoco.mjtGeom.mjGEOM_CYLINDER): ("cylinder", 2),
-    int(mujoco.mjtGeom.mjGEOM_SPHERE): ("sphere", 1),
-}
-
-
 def render_geoms(model: mujoco.MjModel) -> list[dict]:
-    """Drawable geoms: visual geoms of the robot and goal, the box and the table.
-
-    Returns:
-        list of ``{"name", "body", "type", "size", "pos", "quat", "rgba"}``; ``size`` in MuJoCo's
-        convention (m: box half-extents, capsule/cylinder radius and half-length, sphere radius),
-        ``pos``/``quat`` (w, x, y, z) in the body frame.
-    """
-    out = []
+    """Drawable geoms (:func:`tasks.geoms.render_geoms`): the visual geoms of the robot and goal, the
+    box and the table (not the robot's collision geoms, which double its visual ones)."""
     box = model.body("box").id
-    for g in range(model.ngeom):
-        kind = _GEOM_TYPES.get(int(model.geom_type[g]))
-        if kind is None:
-            continue  # the floor plane
-        body = int(model.geom_bodyid[g])
+
+    def keep(g: int) -> bool:
         visual = model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
-        if not (visual or body == box or model.geom(g).name == "table"):
-            continue
-        name, num = kind
-        out.append({
-            "name": model.geom(g).name,
-            "body": model.body(body).name,
-            "type": name,
-            "size": [float(s) for s in model.geom_size[g, :num]],
-            "pos": [float(p) for p in model.geom_pos[g]],
-            "quat": [float(q) for q in model.geom_quat[g]],
-            "rgba": [float(c) for c in model.geom_rgba[g]],
-        })
-    return out
+        return bool(visual or int(model.geom_bodyid[g]) == box or model.geom(g).name == "table")
+
+    return geoms_of(model, keep)

@@ -75,6 +75,21 @@ def test_bad_render_spec_is_named(spec, match):
         Scene.build([], [], spec)
 
 
+@pytest.mark.parametrize("bodies, spec, match", [
+    (["world", "foot"], {"paths": {"foot": "foot_pos"}}, r"render_spec\['paths'\]\['foot'\] has the name of a body"),
+    ([], {"frames": {"box": {"position": "p"}}, "points": {"box": "b"}},
+     r"render_spec\['points'\]\['box'\] has the name of a render_spec frames entry"),
+    ([], {"paths": {"tip": "t"}, "points": {"tip": "v"}}, r"render_spec\['points'\]\['tip'\] has the name of a render_spec paths"),
+])
+def test_a_path_or_points_named_as_a_body_or_frame_is_refused(bodies, spec, match):
+    """A path's moving point is in world coordinates; under a body's entity rerun would draw it in that
+    body's frame (with its bodies drawn, the hopper's foot-site point would stand at scene/foot, the foot
+    body's frame)."""
+    with pytest.raises(ValueError, match=match):
+        Scene.build(bodies, [], spec)
+    Scene.build(bodies, [], {k: {f"{n}_{k}": e for n, e in v.items()} for k, v in spec.items()})  # renamed: accepted
+
+
 def test_logging_code_names_no_task_key():
     """No module of erl.logging names box pushing's keys."""
     for path in sorted((ROOT / "erl" / "logging").glob("*.py")):

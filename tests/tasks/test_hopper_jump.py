@@ -180,6 +180,34 @@ def test_observation_context_is_the_reset_observation_for_every_shard_and_partia
         HopperJumpEnv(context="obs")
 
 
+def test_body_poses_and_capsules_are_mujocos_kinematics_of_the_recorded_states(episode):
+    """``body_pos`` / ``body_quat`` are the frames MuJoCo's own kinematics give the recorded ``qpos``
+    (a fresh MjData), and each capsule placed by the logged pose of its body lands where MuJoCo puts
+    the geom: what the rerun and MCAP loggers draw is the hopper as simulated. The capsules' radii
+    and half-lengths are those of gymnasium's hopper.xml (its ``fromto`` segments)."""
+    import mujoco
+
+    env, _, _, _, out = episode
+    geoms = env.render_geoms()
+    sizes = {g["name"]: tuple(g["size"]) for g in geoms}
+    expected = {"torso_geom": (0.05, 0.2), "thigh_geom": (0.05, 0.225), "leg_geom": (0.04, 0.25),
+                "foot_geom": (0.06, 0.195)}  # hopper.xml: 0.4, 0.45, 0.5 and 0.39 m long; no floor plane
+    assert sizes.keys() == expected.keys() and all(sizes[k] == pytest.approx(v) for k, v in expected.items())
+    assert {g["body"] for g in geoms} <= set(env.body_names) and env.body_names[0] == "world"
+    data = mujoco.MjData(env.model)
+    rot = np.zeros(9)
+    for i, t in ((0, 0), (1, 100), (2, T)):
+        data.qpos[:] = out["qpos"][i, t].double().numpy()
+        mujoco.mj_kinematics(env.model, data)
+        np.testing.assert_allclose(out["body_pos"][i, t].numpy(), data.xpos, atol=1e-5)
+        np.testing.assert_allclose(out["body_quat"][i, t].numpy(), data.xquat, atol=1e-5)
+        for g in geoms:
+            b = env.body_names.index(g["body"])
+            mujoco.mju_quat2Mat(rot, out["body_quat"][i, t, b].double().numpy())
+            centre = out["body_pos"][i, t, b].double().numpy() + rot.reshape(3, 3) @ np.array(g["pos"])
+            np.testing.assert_allclose(centre, data.geom_xpos[env.model.geom(g["name"]).id], atol=1e-5)
+
+
 def test_nan_request_is_unstable_and_leaves_the_others_alone(episode):
     env, start, pos_des, vel_des, ref = episode
     bad = pos_des.clone()
