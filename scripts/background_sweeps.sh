@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# The long result sweeps (scripts/reference_sweep.sh, scripts/task_suite_sweep.sh) run from git
+# worktrees, so that their code stays fixed while this checkout changes; their results are copied
+# back here and committed between sessions. Resumable at every step: a run resumes from its last
+# checkpoint, a finished one is skipped.
+#
+#   bash scripts/background_sweeps.sh collect   # copy the worktrees' results into this checkout (then commit)
+#   bash scripts/background_sweeps.sh start     # (re)create idle worktrees at HEAD and start what is not running
+#   bash scripts/background_sweeps.sh status    # what runs, and where each run directory stands
+#
+# The reference sweep has the cores first (nice 10); the task suite takes what is left (nice 19), one run
+# at a time, its hopper arms and then its Meta-World tasks. SWEEP_WORKTREE and SUITE_WORKTREE (default:
+# ../sweep and ../suite beside this checkout) move them.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+main=$PWD
+sweep=${SWEEP_WORKTREE:-$(dirname "$main")/sweep}
+suite=${SUITE_WORKTREE:-$(dirname "$main")/suite}
+worktrees=("$sweep" "$suite")
+results=(box_pushing_reference task_suite)  # what each of them writes
+hopper="only=[hopper_jump,hopper_jump_observation,hopper_jump_bmp_hold]"
+metaworld="only=[reach,push,pick_place,door_open,button_press]"
+
+running() {  # the PIDs of sweep processes (the scripts, erl's experiments and trainers) working in worktree $1
+    local pid
+    for pid in $(pgrep -f "_sweep\.sh|erl\.experiments|erl\.train|erl/train\.py" || true); do
+        case "$(readlink "/proc/$pid/cwd" 2>/dev/null)" in "$1" | "$1"/*) echo "$pid" ;; esac
+    done
+}
+
+collect() {  # each worktree's own results into this checkout, without locks and half-written files
+    # (a worktree's copy of the other sweep's results is the commit's, older than the other worktree's)
+    local i
+    for i in 0 1; do
+        [ -d "${worktrees[i]}/docs/results/${results[i]}" ] || continue
+        mkdir -p "$main/docs/results/${results[i]}"
+        tar -C "${worktrees[i]}/docs/results/${results[i]}" --exclude=.lock --exclude='*.tmp' -cf - . \
+            | tar -C "$main/docs/results/${results[i]}" -xf -
+    done
+    git -C "$main" status --short -- docs/results | head -20
+}
+
+fresh_worktree() {  # a worktree at this checkout's HEAD, unless a sweep still runs in it
+    local wt=$1
+    if [ -n "$(running "$wt")" ]; then
+        echo "$wt: a sweep runs there; left as it is"
+        return 1
+    fi
+    if [ -d "$wt" ]; then
+        git -C "$main" worktree remove --force "$wt"
+    fi
+    git -C "$main" worktree add --detach "$wt" HEAD >/dev/null
+    echo "$wt: at $(git -C "$wt" rev-parse --short HEAD)"
+}
+
+start() {
+    if [ -n "$(git -C "$main" status --porcelain -- docs/results)" ]; then
+        echo "docs/results has uncommitted changes: collect and commit them first, so the new worktrees resume from them" >&2
+        exit 1
+    fi
+    if fresh_worktree "$sweep"; then
+        (cd "$sweep" && nohup nice -n 10 bash scripts/reference_sweep.sh > /tmp/reference_sweep.log 2>&1 &)
+        echo "reference sweep started (log /tmp/reference_sweep.log)"
+    fi
+    if fresh_worktree "$suite"; then
+        (cd "$suite" && nohup nice -n 19 bash -c "bash scripts/task_suite_sweep.sh '$hopper' launcher=null final_eval_jobs=1 \
+            && bash scripts/task_suite_sweep.sh '$metaworld' launcher=null final_eval_jobs=1" \
+            > /tmp/task_suite_sweep.log 2>&1 &)
+        echo "task suite started (log /tmp/task_suite_sweep.log)"
+    fi
+}
+
+status() {
+    local i wt
+    for i in 0 1; do
+        wt=${worktrees[i]}
+        echo "== $wt ($(git -C "$wt" rev-parse --short HEAD 2>/dev/null || echo 'no worktree'))"
+        [ -d "$wt/docs/results/${results[i]}" ] || continue
+        find "$wt/docs/results/${results[i]}" -name metrics.csv | sort | while read -r m; do
+            echo "  ${m#"$wt"/docs/results/}: $(($(wc -l < "$m") - 1)) rows"
+        done
+    done
+    pgrep -fa "erl.train -m" | cut -c1-160 || echo "no sweep runs"
+}
+
+case "${1:-}" in
+    collect) collect ;;
+    start) start ;;
+    status) status ;;
+    *) echo "usage: $0 collect|start|status" >&2; exit 2 ;;
+esac
