@@ -21,13 +21,13 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
-__all__ = ["BoundaryValues", "MovementPrimitive", "NonFiniteError", "Trajectory", "check_finite", "shared_factor",
-           "unexpand"]
+__all__ = ["BoundaryValues", "ConvexHullBounded", "MovementPrimitive", "NonFiniteError", "Trajectory", "check_finite",
+           "shared_factor", "unexpand"]
 
 
 @dataclass(frozen=True)
@@ -115,6 +115,27 @@ def check_same_dtype(**tensors: Tensor | None) -> None:
     if len(set(dtypes.values())) > 1:
         listed = ", ".join(f"{k} {str(d).replace('torch.', '')}" for k, d in dtypes.items())
         raise ValueError(f"inputs mix dtypes ({listed}); pass them all as float32 or all as float64")
+
+
+@runtime_checkable
+class ConvexHullBounded(Protocol):
+    """An MP whose position, velocity and acceleration are B-splines of degree ``p``, ``p - 1`` and
+    ``p - 2`` on ``knots`` (phase, over ``span`` s from ``t0``): each derivative lies in the convex hull
+    of its control points, so bounding those bounds it (Liao et al. 2024, BMP, Sec. IV-C). What
+    ``algo.kinodynamic`` needs; :class:`mp.bmp.BMP` is one."""
+
+    degree: int
+    knots: Tensor
+    span: float
+    t0: float
+
+    def velocity_control_points(self, params: Tensor, **values: Tensor | None) -> Tensor:
+        """``[..., n - 1, D]`` in time units (rad/s)."""
+        ...
+
+    def acceleration_control_points(self, params: Tensor, **values: Tensor | None) -> Tensor:
+        """``[..., n - 2, D]`` in time units (rad/s²); needs ``degree >= 2``."""
+        ...
 
 
 class NonFiniteError(ValueError, FloatingPointError):

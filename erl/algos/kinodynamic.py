@@ -65,8 +65,8 @@ import math
 import torch
 from torch import Tensor
 
-from erl.episode import start_state_values
-from erl.episode import decision_rows
+from erl.episode import decision_rows, start_state_values
+from mp.base import ConvexHullBounded
 
 __all__ = ["KINODYNAMIC_MODES", "DEFAULT_KINODYNAMIC", "DEFAULT_PENALTY_SCALE", "VelocityBound", "KinodynamicBound", "make_bound", "DecisionBounds", "check_mode",
            "check_acceleration", "same_noise_weights", "velocity_penalty", "decision_velocity_penalty", "PENALTY_SCALES", "check_scale",
@@ -84,7 +84,7 @@ def check_mode(mode: str, mp, max_vel) -> Tensor | None:
         raise ValueError(f"algo.kinodynamic must be one of {list(KINODYNAMIC_MODES)}, got {mode!r}")
     if mode == DEFAULT_KINODYNAMIC:
         return None
-    if not hasattr(mp, "velocity_control_points"):
+    if not isinstance(mp, ConvexHullBounded):
         raise ValueError(f"algo.kinodynamic={mode!r} bounds BMP's velocity control points; {type(mp).__name__} "
                          "has none (its trajectories have no convex-hull bound): use mp=bmp or algo.kinodynamic=none")
     if max_vel is None:
@@ -97,9 +97,10 @@ def check_acceleration(mode: str, mp, max_acc) -> Tensor | None:
     """Validate acceleration limits (None: no acceleration bound); returns them as a tensor."""
     if max_acc is None or mode == DEFAULT_KINODYNAMIC:
         return None
-    if getattr(mp, "degree", 0) < 2:
-        raise ValueError(f"acceleration limits bound BMP's acceleration control points, which a degree-"
-                         f"{getattr(mp, 'degree', None)} {type(mp).__name__} lacks: use a BMP of degree >= 2")
+    if not isinstance(mp, ConvexHullBounded) or mp.degree < 2:
+        degree = f"degree-{mp.degree} " if isinstance(mp, ConvexHullBounded) else ""
+        raise ValueError(f"acceleration limits bound BMP's acceleration control points, which a {degree}"
+                         f"{type(mp).__name__} lacks: use a BMP of degree >= 2")
     return _limits("algo.max_acc", max_acc, mp.num_dof)
 
 
@@ -183,7 +184,7 @@ def acceleration_violations(mp, weights: Tensor, init_pos: Tensor, init_vel: Ten
     :func:`velocity_violations` plus at the knots (a cubic B-spline's acceleration is piecewise
     linear, so its extremes are there)."""
     times = _check_times(mp, times_per_second, until, weights)
-    if hasattr(mp, "knots"):  # a B-spline's knots (phase) in seconds
+    if isinstance(mp, ConvexHullBounded):  # a B-spline's knots (phase) in seconds
         knots = mp.t0 + mp.knots.to(weights) * mp.span
         times = torch.cat([times, knots[(knots >= times[0]) & (knots <= times[-1])]]).sort().values
     acc = mp.trajectory(weights, times, **start_state_values(mp, init_pos.to(weights), init_vel.to(weights))).acc

@@ -322,3 +322,21 @@ def test_a_held_bmp_replans_its_spline_and_refuses_the_held_part():
 def test_bad_hold_after_is_named(hold_after):
     with pytest.raises(ValueError, match=r"hold_after must be None or a number of seconds in \(0, duration = 2.0\]"):
         BMP(1, 7, 3, duration=2.0, hold_after=hold_after)
+
+
+def test_only_bmp_offers_the_convex_hull_bound():
+    """mp.base.ConvexHullBounded (what algo.kinodynamic needs) holds for BMP, not for the RBF MPs; the
+    bound it promises holds: sampled velocities lie within the velocity control points' range."""
+    from mp.base import ConvexHullBounded
+    from mp.prodmp import ProDMP
+    from mp.promp import ProMP
+
+    bmp = BMP(num_dof=2, num_basis=7, duration=2.0, start="pos", end="none")
+    assert isinstance(bmp, ConvexHullBounded)
+    assert not isinstance(ProDMP(num_dof=2, num_basis=5, duration=2.0), ConvexHullBounded)
+    assert not isinstance(ProMP(num_dof=2, num_basis=5, duration=2.0), ConvexHullBounded)
+    w = torch.randn(3, bmp.num_params, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    y0 = torch.zeros(3, 2, dtype=torch.float64)
+    vel = bmp.velocity(w, torch.linspace(0, 2, 401, dtype=torch.float64), init_pos=y0)
+    cps = bmp.velocity_control_points(w, init_pos=y0)
+    assert (vel <= cps.amax(-2, keepdim=True) + 1e-12).all() and (vel >= cps.amin(-2, keepdim=True) - 1e-12).all()
