@@ -121,6 +121,8 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
         cfg = compose("config", overrides=_overrides(algo, mp_name, threads))
     torch.manual_seed(cfg.seed)
     setup = None if hasattr(erl_train, "build") else _erl("run", "setup")
+    # the checked optimiser step: erl.run.optim's, or erl.train's own in an older checkout (a --baseline)
+    gradient_step = getattr(erl_train, "_gradient_step", None) or _erl("run", "optim").gradient_step
     parts = (setup or erl_train).build(cfg)
     if not isinstance(parts, dict):  # erl.run.setup.RunParts; a --baseline checkout's build returns a dict
         parts = {"env": parts.task, "mp": parts.mp, "loss_fn": parts.loss, "policy": parts.policy,
@@ -186,14 +188,14 @@ def worker(algo: str, mp_name: str, iterations: int, threads: int) -> dict[str, 
                         loss_fn.iteration = it
                     out = loss_fn(batch[idx], iteration=it) if takes_iteration else loss_fn(batch[idx])
                     loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-                erl_train._gradient_step("policy", loss, popt, policy, policy_net, a.max_grad_norm)
+                gradient_step("policy", loss, popt, policy, policy_net, a.max_grad_norm)
         t["policy"] = time.perf_counter() - t0
         rows = loss_fn.critic_batch(batch)
         t0 = time.perf_counter()
         for _ in range(a.critic_epochs):
             for idx in minibatches(rows.shape[0], min(a.critic_minibatches, rows.shape[0]), gen):
                 loss = loss_fn.critic_loss(rows[idx], critic)[0] if legacy else loss_fn.loss_critic(rows[idx])["loss_critic"]
-                erl_train._gradient_step("critic", loss, copt, critic, critic_net, a.max_grad_norm)
+                gradient_step("critic", loss, copt, critic, critic_net, a.max_grad_norm)
         t["critic"] = time.perf_counter() - t0
 
         # floors on the same batch
