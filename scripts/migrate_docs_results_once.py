@@ -15,13 +15,14 @@ older layout:
   made it is unknown and that this script migrated it.
 
 Every other checkpoint entry is written back unchanged, and the script checks that each tensor is
-bit-identical before it replaces a file. docs/results/box_pushing_reference is skipped: an erl that
-records its version wrote its runs, and the keys added since are read through ADDED_KEYS (below).
+bit-identical before it replaces a file. docs/results/box_pushing_reference is skipped: a sweep
+still running writes it from another copy; run this script on it once that sweep's results are
+committed (``python scripts/migrate_docs_results_once.py docs/results/box_pushing_reference``).
 
 Usage: ``python scripts/migrate_docs_results_once.py [DIR]`` (default docs/results, less
-box_pushing_reference); a run already migrated is left as it is. A key a schema gains later (a new
-constructor argument) needs no migration: it goes into :data:`erl.run.config.ADDED_KEYS` with the
-value that behaves as before, and erl reads the committed runs, and users' older runs, as written.
+box_pushing_reference); a run already migrated is left as it is. Run it again when a schema gains a
+key (a new constructor argument): the committed runs get the key with its default, the value they
+ran with, and keep their version record.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ import torch
 from erl.run.metrics import read_metrics
 from erl.run.provenance import describe, provenance
 from erl.run.rundir import clear_previous_run
-from erl.run.safe_config import UnsafeConfigError, recorded_config, with_added_keys
+from erl.run.safe_config import UnsafeConfigError, recorded_config
 
 __all__ = ["save_checkpoint", "load_checkpoint", "clean_stale_files", "config_diff", "CheckpointError",
            "CheckpointConfigError", "CHECKPOINT_NAME", "CHECKPOINT_KEYS", "RESUME_ADVICE", "Progress", "resume_or_start"]
@@ -176,15 +176,9 @@ def load_checkpoint(run_dir: str | Path, advice: str = RESUME_ADVICE) -> dict[st
         raise CheckpointError(f"{path} has no valid version record (its 'version' entry is {written_by!r}); erl "
                               f"writes {{'erl_version', 'commit', 'dirty'}} there; {advice}")
     try:
-        cfg = recorded_config(state["config"], path, written_by=written_by)
+        recorded_config(state["config"], path, written_by=written_by)
     except UnsafeConfigError as err:
         raise CheckpointConfigError(f"{err}; {advice}") from None
-    full = with_added_keys(state["config"], cfg)
-    if full != state["config"]:
-        log.info("%s was written by %s, before erl had %s; read with the values that behave as that erl did "
-                 "(erl.run.config.ADDED_KEYS)", path, describe(written_by),
-                 ", ".join(f"{k}={v!r}" for k, v in sorted(_added(state["config"], full).items())))
-        state["config"] = full
     for net in ("policy", "critic"):
         for name, value in (state[net] or {}).items() if isinstance(state[net], dict) else ():
             if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
@@ -192,17 +186,6 @@ def load_checkpoint(run_dir: str | Path, advice: str = RESUME_ADVICE) -> dict[st
                 raise CheckpointError(f"{path} holds non-finite {net} parameters ({net}.{name}: {bad} of "
                                       f"{value.numel()} values NaN or inf); {advice}")
     return state
-
-
-def _added(old: dict, new: dict, prefix: str = "") -> dict[str, Any]:
-    """``{dotted key: value}`` of what ``new`` holds that ``old`` lacks."""
-    out: dict[str, Any] = {}
-    for key, value in new.items():
-        if key not in old:
-            out[prefix + key] = value
-        elif isinstance(value, dict) and isinstance(old[key], dict):
-            out.update(_added(old[key], value, f"{prefix}{key}."))
-    return out
 
 
 def _check_archive(path: Path, advice: str) -> None:

@@ -143,16 +143,6 @@ HopperJumpSparseTaskConfig = _schema("tasks.hopper_jump.HopperJumpSparseEnv", "t
                                      ":class:`tasks.hopper_jump.HopperJumpSparseEnv`")
 MetaWorldTaskConfig = _schema("tasks.metaworld.MetaWorldEnv", "task", ":class:`tasks.metaworld.MetaWorldEnv`")
 
-#: Keys a schema gained after erl began to record its version in checkpoints, each with the value that
-#: behaves as erl did before the key existed. A recorded config that lacks one of these is read with that
-#: value (:func:`erl.run.safe_config.recorded_config`), so the runs an older erl wrote resume and
-#: evaluate as they ran, with no rewrite of their files; a recorded config that lacks any other key is
-#: refused. A new constructor argument or config key goes here in the commit that adds it
-#: (tests/reliability/test_config_payloads.py checks each entry against its schema).
-ADDED_KEYS: dict[tuple[type, str], Any] = {
-    (BMPConfig, "hold_after"): None,  # the spline spans the whole duration
-}
-
 
 # ---------------------------------------------------------------------- algo
 @dataclass

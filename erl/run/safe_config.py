@@ -11,16 +11,14 @@ config ``erl.train`` composes, where
   target (``mp`` and ``task`` choose their schema by it, among those the schemas declare);
 - no other Hydra key (``_args_``, ``_partial_``, ``_recursive_``, ``_convert_``) and no
   interpolation (``${...}``: a recorded config is resolved) appears;
-- every key is one its schema declares, every key its schema declares is there (or is one that
-  :data:`erl.run.config.ADDED_KEYS` names, which is read with the value that behaves as erl did
-  before the key existed), and every value is in range (:func:`erl.run.config.validate`).
+- every key is one its schema declares, every key its schema declares is there, and every value is
+  in range (:func:`erl.run.config.validate`).
 
 Anything else raises :class:`UnsafeConfigError` naming the file and the key, before any import
 of what the config names, and, where the erl that wrote the config is known (a checkpoint's
 version record), naming it beside the one reading it. erl reads only what today's schemas declare
-(no renamed targets, no key filled in unless ADDED_KEYS names it), so such a run is redone with
-the version that made it (:mod:`erl.run.provenance`), or started over. The values filled in for
-:data:`~erl.run.config.ADDED_KEYS` come from erl's code, never from the file.
+(no renamed targets, no keys filled in for an older config), so such a run is redone with the
+version that made it (:mod:`erl.run.provenance`), or started over.
 """
 
 from __future__ import annotations
@@ -31,7 +29,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-__all__ = ["UnsafeConfigError", "recorded_config", "schema_config", "check_targets", "with_added_keys"]
+__all__ = ["UnsafeConfigError", "recorded_config", "schema_config", "check_targets"]
 
 #: Hydra's instantiate keys other than _target_: each changes how (or whether) a target is called
 _HYDRA_KEYS = ("_args_", "_partial_", "_recursive_", "_convert_")
@@ -117,8 +115,7 @@ def recorded_config(config: Any, source: str | Path, written_by: dict[str, Any] 
     the caller has it) the version an error names beside today's."""
     try:
         cfg = schema_config(config, source)
-        for key, value in _check_complete(config, cfg, str(source)).items():
-            OmegaConf.update(cfg, key, value, merge=False)
+        _check_complete(config, cfg, str(source))
     except UnsafeConfigError as err:
         if written_by is None:
             raise
@@ -179,56 +176,16 @@ def _leaf_keys(value: Any, prefix: str = "") -> set[str]:
     return set().union(*(_leaf_keys(v, f"{prefix}.{k}" if prefix else str(k)) for k, v in value.items()))
 
 
-def _check_complete(config: dict, cfg: DictConfig, source: str) -> dict[str, Any]:
-    """Refuse a recorded config that lacks a key its schema declares, unless
-    :data:`erl.run.config.ADDED_KEYS` names it: erl records every key, so a missing one means another
-    version wrote it, with a default that may not be today's. Returns ``{dotted key: value}`` of the
-    added keys the config lacks, each with the value that behaves as erl did before it."""
-    from erl.run.config import ADDED_KEYS
-
+def _check_complete(config: dict, cfg: DictConfig, source: str) -> None:
+    """Refuse a recorded config that lacks a key its schema declares: erl records every key, so a
+    missing one means another version wrote it, with a default that may not be today's."""
     declared = _leaf_keys(OmegaConf.to_container(cfg, enum_to_str=True))
     recorded = _leaf_keys(config)
     missing = sorted(k for k in declared - recorded if not any(r.startswith(k + ".") for r in recorded))
-    added: dict[str, Any] = {}
-    refused = []
-    for leaf in missing:
-        key = _added_key(cfg, leaf, ADDED_KEYS)
-        if key is None:
-            refused.append(leaf)
-        else:
-            added[key[0]] = key[1]
-    if refused:
-        more = f" (and {len(refused) - 1} more: {', '.join(refused[1:6])}{', ...' if len(refused) > 6 else ''})" \
-            if len(refused) > 1 else ""
-        raise _fail(source, refused[0], f"is missing{more}, though today's schema declares it")
-    return added
-
-
-def _added_key(cfg: DictConfig, leaf: str, added: dict[tuple[type, str], Any]) -> tuple[str, Any] | None:
-    """``(dotted key, value)`` of the entry of ``added`` that ``leaf`` (a missing dotted leaf key) stands
-    in, the key itself or a mapping above it; None where it stands in none."""
-    parts = leaf.split(".")
-    for end in range(len(parts), 0, -1):
-        parent = ".".join(parts[:end - 1])
-        node = OmegaConf.select(cfg, parent) if parent else cfg
-        schema = OmegaConf.get_type(node) if isinstance(node, DictConfig) else None
-        if (schema, parts[end - 1]) in added:
-            return ".".join(parts[:end]), added[(schema, parts[end - 1])]
-    return None
-
-
-def with_added_keys(config: dict, cfg: DictConfig) -> dict:
-    """``config`` (a recorded config as plain data) with the keys it lacks taken from ``cfg``, its
-    :func:`recorded_config`: the :data:`erl.run.config.ADDED_KEYS` that an older erl did not write,
-    each with the value that behaves as that erl did. Everything ``config`` holds is kept as written."""
-    full = OmegaConf.to_container(cfg, enum_to_str=True)
-
-    def fill(old: Any, new: Any) -> Any:
-        if not (isinstance(old, dict) and isinstance(new, dict)):
-            return old
-        return {**{k: fill(v, new.get(k)) for k, v in old.items()}, **{k: v for k, v in new.items() if k not in old}}
-
-    return fill(config, full)
+    if missing:
+        more = f" (and {len(missing) - 1} more: {', '.join(missing[1:6])}{', ...' if len(missing) > 6 else ''})" \
+            if len(missing) > 1 else ""
+        raise _fail(source, missing[0], f"is missing{more}, though today's schema declares it")
 
 
 def check_targets(cfg: DictConfig, source: str | Path) -> None:
