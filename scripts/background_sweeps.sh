@@ -36,6 +36,9 @@ collect() {  # each worktree's own results into this checkout, without locks and
         mkdir -p "$main/docs/results/${results[i]}"
         tar -C "${worktrees[i]}/docs/results/${results[i]}" --exclude=.lock --exclude='*.tmp' -cf - . \
             | tar -C "$main/docs/results/${results[i]}" -xf -
+        # erl refuses a checkpoint whose config lacks a key of today's schemas: runs written by a
+        # worktree's older code get the keys added since, with the values they ran with (idempotent)
+        python3 scripts/migrate_docs_results_once.py "docs/results/${results[i]}" > /dev/null
     done
     git -C "$main" status --short -- docs/results | head -20
 }
