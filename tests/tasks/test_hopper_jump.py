@@ -463,3 +463,15 @@ def test_a_reward_event_that_is_no_per_step_bool_is_refused(key):
 
     with pytest.raises(TypeError, match=f"Bad.reward_event_key is '{key}'.*\\(\\(250,\\), torch.bool\\)"):
         check_task(Bad(batch_size=[1], num_threads=1))
+
+
+def test_the_mp_capacity_benchmark_searches_every_arm():
+    """benchmarks/hopper_mp_capacity.py builds each of its MPs as erl.train does and runs its search
+    (one generation of four episodes here): a height per generation, none below the floor's reach."""
+    import runpy
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "hopper_mp_capacity.py"
+    bench = runpy.run_path(str(script))
+    for _, option, overrides in bench["ARMS"]:
+        r = bench["search"](option, overrides, generations=1, population=4, elite=2, seed=0)
+        assert len(r["elite_mean"]) == 1 and 0.5 < r["elite_mean"][0] <= r["best"] < 5.0, (option, overrides, r)
