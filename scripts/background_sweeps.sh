@@ -34,7 +34,8 @@ collect() {  # each worktree's own results into this checkout, without locks and
     for i in 0 1; do
         [ -d "${worktrees[i]}/docs/results/${results[i]}" ] || continue
         mkdir -p "$main/docs/results/${results[i]}"
-        tar -C "${worktrees[i]}/docs/results/${results[i]}" --exclude=.lock --exclude='*.tmp' -cf - . \
+        # not the pages (README.md, SETTINGS.md): this checkout edits them, the worktree's are its commit's
+        tar -C "${worktrees[i]}/docs/results/${results[i]}" --exclude=.lock --exclude='*.tmp' --exclude='*.md' -cf - . \
             | tar -C "$main/docs/results/${results[i]}" -xf -
         # erl refuses a checkpoint whose config lacks a key of today's schemas: runs written by a
         # worktree's older code get the keys added since, with the values they ran with (idempotent)

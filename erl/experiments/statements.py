@@ -119,7 +119,7 @@ def judge(roles: Mapping[str, str], table: Sequence[Mapping[str, Any]], curves: 
             if a is None or b is None:
                 continue
             row = _row(st, a_key, b_key, a, b, f"training evaluation at {int(_interactions(table, a_key, target)):,}")
-            if st.when == "end" and st.kind == "ahead" and curves:
+            if st.when == "end" and st.kind == "ahead" and curves and min(a.seeds, b.seeds) >= 2:  # one seed: no CI
                 row["apart_from"] = apart_from(*([c for c in curves if (c["algo"], c["mp"]) == k] for k in (a_key, b_key)))
             rows.append(row)
         if st.when == "end":

@@ -76,6 +76,15 @@ def test_judge_reads_each_statement_at_its_points():
         ("tce+bmp", 0.9, "tce+prodmp", 0.82)
 
 
+def test_one_seed_has_no_apart_from():
+    table = [{**r, "num_seeds": 1} for r in _table({("bbrl", "bmp"): {5e6: (0.8, 0.8, 0.8)},
+                                                     ("bbrl", "prodmp"): {5e6: (0.5, 0.5, 0.5)}})]
+    curves = [{"algo": a, "mp": m, "interactions": 5_000_800, "ci95_low": v, "ci95_high": v}
+              for (a, m), v in ((("bbrl", "bmp"), 0.8), (("bbrl", "prodmp"), 0.5))]
+    (row,) = judge(ROLES, table, curves)
+    assert row["verdict"] == "ahead on one seed (no CI)" and "apart_from" not in row
+
+
 def test_a_sweep_without_bbrl_judges_only_tces_statements_and_roles_must_be_mapped():
     table = _table({("tce", "bmp"): {1e6: (0.2, 0.1, 0.3), 5e6: (0.8, 0.7, 0.9)},
                     ("tce", "prodmp"): {1e6: (0.1, 0.0, 0.15), 5e6: (0.75, 0.65, 0.85)}})
