@@ -94,6 +94,14 @@ tasks:
     overrides: [task.num_threads=1, mp.hold_after=0.8]
     final_eval_variants: {}
     published: *hopper_published
+  hopper_jump_bmp_fine:         # sensitivity: the BMP over all 2 s with 13 control points, knots 0.2 s apart as in
+    task: hopper_jump_sparse    # the hold arm (the hopper_jump arm's 7 are 0.5 s apart): which of the two, the finer
+    num_steps: 250              # knots or the held end, makes the hold arm's BMP jump (benchmarks/hopper_mp_capacity.py:
+    mps: [bmp_hopper]           # both jump when the weights are searched directly)
+    metric: max_height
+    overrides: [task.num_threads=1, mp.num_basis=13]
+    final_eval_variants: {}
+    published: *hopper_published
   hopper_jump_dense:
     task: hopper_jump
     num_steps: 250
@@ -109,9 +117,9 @@ sizes:
     final_eval_episodes: 4
     overrides: [budget=full, algo.num_envs=2, algo.episodes_per_env=2, eval_every=1, num_eval=4,
                 checkpoint_every=1, num_threads=1, progress=false]
-  medium:                       # the issue's runs: 2 seeds x 2 MPs x 6 tasks at 2 M interactions, and two sensitivity arms' 2 each
+  medium:                       # the issue's runs: 2 seeds x 2 MPs x 6 tasks at 2 M interactions, and three sensitivity arms' 2 each
     only: [reach, push, pick_place, door_open, button_press, hopper_jump, hopper_jump_observation,
-           hopper_jump_bmp_hold]  # not the dense hopper
+           hopper_jump_bmp_hold, hopper_jump_bmp_fine]  # not the dense hopper
     interactions: 2.0e6         # Meta-World: 16 episodes x 400 steps per iteration -> 313; hopper: 64 x 250 -> 125
     launcher: local             # 2 runs at once, 1 thread each
     sweep_root: docs/results/task_suite

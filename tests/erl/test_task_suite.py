@@ -30,10 +30,10 @@ def _medium() -> dict:  # composing the trainer's config per task is the slow pa
 def test_medium_runs_every_task_at_two_million_interactions():
     tasks = _tasks("medium")
     assert list(tasks) == ["reach", "push", "pick_place", "door_open", "button_press", "hopper_jump",
-                           "hopper_jump_observation", "hopper_jump_bmp_hold"]
+                           "hopper_jump_observation", "hopper_jump_bmp_hold", "hopper_jump_bmp_fine"]
     # TCE_RL's batches (conf/specialize/tce_reference_*.yaml): Meta-World 16 envs x 1 episode of 400
     # steps, hopper jump 32 envs x 2 episodes of 250 steps; the fewest iterations reaching 2 M
-    hopper = ("hopper_jump", "hopper_jump_observation", "hopper_jump_bmp_hold")
+    hopper = ("hopper_jump", "hopper_jump_observation", "hopper_jump_bmp_hold", "hopper_jump_bmp_fine")
     assert {n: t["iterations"] for n, t in tasks.items()} == {**{n: 313 for n in tasks if n not in hopper},
                                                              **{n: 125 for n in hopper}}
     assert 313 * 16 * 400 >= 2e6 > 312 * 16 * 400 and 125 * 64 * 250 == 2e6
@@ -217,7 +217,7 @@ def test_published_curves_are_drawn_and_read_at_the_runs_final_interactions(tmp_
 
 def test_the_hopper_arms_stand_beside_the_top_erl_papers_hopper_panel():
     tasks = _tasks("medium")
-    for name in ("hopper_jump", "hopper_jump_observation", "hopper_jump_bmp_hold"):
+    for name in ("hopper_jump", "hopper_jump_observation", "hopper_jump_bmp_hold", "hopper_jump_bmp_fine"):
         assert tasks[name]["published"] == {"csv": "docs/results/published/top_erl_results.csv",
                                             "panel": "hopper_jump", "methods": ["TCE", "BBRL", "TOP-ERL"]}
     from erl.experiments.published import published_curves
@@ -235,3 +235,16 @@ def test_the_hold_arm_plans_the_bmp_over_the_reference_prodmps_tau():
     tau = compose_train_config(["mp=prodmp_hopper_reference"]).mp.tau
     mp = instantiate(cfg.mp, num_dof=3, duration=2.0)
     assert mp.hold_after == tau == 0.8 and mp.duration == 2.0
+
+
+def test_the_fine_arm_has_the_hold_arms_knot_spacing_over_all_two_seconds():
+    """13 control points over 2 s and 7 over 0.8 s: interior knots 2 / (13 - 3) = 0.8 / (7 - 3) = 0.2 s apart."""
+    from hydra.utils import instantiate
+
+    spacing = {}
+    for name in ("hopper_jump_bmp_fine", "hopper_jump_bmp_hold"):
+        arm = _tasks("medium")[name]
+        cfg = compose_train_config([f"mp={arm['mps'][0]}", f"task={arm['task']}", *arm["overrides"]])
+        mp = instantiate(cfg.mp, num_dof=3, duration=2.0)
+        spacing[name] = float(mp.delta) * mp.span
+    assert spacing == pytest.approx({"hopper_jump_bmp_fine": 0.2, "hopper_jump_bmp_hold": 0.2})
