@@ -24,8 +24,10 @@ naming the worker (index, PID, exit code or signal) instead, within ``worker_tim
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -225,6 +227,22 @@ class _WatchedMultiSyncCollector(MultiSyncCollector):
             raise
 
 
+@contextlib.contextmanager
+def _workers_at_this_priority():
+    """Ray starts its workers 15 nice levels below the process that starts the cluster (the raylet reads
+    ``RAY_worker_niceness`` when it starts), as for background work; erl's workers are the collection
+    the trainer waits on, so they keep its priority. A ``RAY_worker_niceness`` set by the user is kept."""
+    key = "RAY_worker_niceness"
+    if key in os.environ:
+        yield
+        return
+    os.environ[key] = "0"
+    try:
+        yield
+    finally:
+        os.environ.pop(key, None)
+
+
 def _init_local_ray(num_cpus: int, bind: str) -> bool:
     """Start a local Ray cluster whose processes listen on ``bind``: ``127.0.0.1`` or ``0.0.0.0``;
     returns whether it started one (False: this process had already joined a Ray runtime, which
@@ -245,7 +263,8 @@ def _init_local_ray(num_cpus: int, bind: str) -> bool:
     if ray.is_initialized():
         return False
     if bind == "0.0.0.0":
-        ray.init(num_cpus=num_cpus, include_dashboard=False)
+        with _workers_at_this_priority():
+            ray.init(num_cpus=num_cpus, include_dashboard=False)
         return True
     # ray.init replaces a loopback _node_ip_address by this machine's routable IP unless Ray runs as a
     # single-machine cluster (ENABLE_RAY_CLUSTER false, what RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 sets,
@@ -253,7 +272,8 @@ def _init_local_ray(num_cpus: int, bind: str) -> bool:
     enabled = getattr(ray_constants, "ENABLE_RAY_CLUSTER", True)
     ray_constants.ENABLE_RAY_CLUSTER = False
     try:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1")
+        with _workers_at_this_priority():
+            ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1")
     finally:
         ray_constants.ENABLE_RAY_CLUSTER = enabled
     node_ip = ray.util.get_node_ip_address()

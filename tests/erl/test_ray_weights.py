@@ -121,3 +121,32 @@ def test_a_ray_runtime_the_process_had_joined_stays_up_when_its_collectors_close
     assert ray.is_initialized()
     sync_weights(collector, sampler)  # the first collector's actors still answer
     assert next(iter(collector)).numel() == 4  # both shards of 2 episodes
+
+
+def test_the_workers_of_a_cluster_erl_starts_keep_the_trainers_priority(ray_collector):
+    """Ray would start its workers 15 nice levels below the process that starts the cluster; those that
+    erl's cluster starts (a task here, beside the collector's two actors) run at this process's niceness,
+    and the setting is not left in this process's environment."""
+    import os
+
+    @ray.remote(num_cpus=1)
+    def niceness() -> int:
+        return os.nice(0)
+
+    assert ray.get(niceness.remote()) == os.nice(0)
+    assert "RAY_worker_niceness" not in os.environ
+
+
+def test_a_users_ray_worker_niceness_is_kept(monkeypatch):
+    import os
+
+    from erl.collect.collection import _workers_at_this_priority
+
+    monkeypatch.setenv("RAY_worker_niceness", "7")
+    with _workers_at_this_priority():
+        assert os.environ["RAY_worker_niceness"] == "7"
+    assert os.environ["RAY_worker_niceness"] == "7"
+    monkeypatch.delenv("RAY_worker_niceness")
+    with _workers_at_this_priority():
+        assert os.environ["RAY_worker_niceness"] == "0"
+    assert "RAY_worker_niceness" not in os.environ
