@@ -58,8 +58,15 @@ fresh_worktree() {  # a worktree at this checkout's HEAD, unless a sweep still r
 }
 
 start() {
+    # what the worktrees wrote since the last collect (a session that ended with them running) comes
+    # back first: a fresh worktree starts from this checkout's committed results
+    if [ -z "$(running "$sweep")$(running "$suite")" ]; then
+        collect > /dev/null
+    fi
     if [ -n "$(git -C "$main" status --porcelain -- docs/results)" ]; then
-        echo "docs/results has uncommitted changes: collect and commit them first, so the new worktrees resume from them" >&2
+        echo "docs/results has uncommitted changes (the worktrees' newest results, collected now?): commit them," \
+             "then run start again, so that the new worktrees resume from them" >&2
+        git -C "$main" status --short -- docs/results | head -10 >&2
         exit 1
     fi
     if fresh_worktree "$sweep"; then
