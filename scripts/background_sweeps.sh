@@ -4,7 +4,7 @@
 # back here and committed between sessions. Resumable at every step: a run resumes from its last
 # checkpoint, a finished one is skipped.
 #
-#   bash scripts/background_sweeps.sh collect   # copy the worktrees' results into this checkout (then commit)
+#   bash scripts/background_sweeps.sh collect   # the worktrees' runs into this checkout (then redraw, commit)
 #   bash scripts/background_sweeps.sh start     # (re)create idle worktrees at HEAD and start what is not running
 #   bash scripts/background_sweeps.sh status    # what runs, and where each run directory stands
 #
@@ -28,15 +28,18 @@ running() {  # the PIDs of sweep processes (the scripts, erl's experiments and t
     done
 }
 
-collect() {  # each worktree's own results into this checkout, without locks and half-written files
-    # (a worktree's copy of the other sweep's results is the commit's, older than the other worktree's)
-    local i
+collect() {  # each worktree's runs and final evaluations into this checkout, migrated
+    # Only what the sweeps compute: the run directories (without locks and half-written files) and the
+    # final evaluations' CSVs. The figures and tables are redrawn here from them (skip_train=true), and
+    # the pages (README.md, ...) are this checkout's; a worktree's copy of the other sweep's results is
+    # its commit's, older than the other worktree's, so each brings only its own.
+    local i src
     for i in 0 1; do
-        [ -d "${worktrees[i]}/docs/results/${results[i]}" ] || continue
+        src="${worktrees[i]}/docs/results/${results[i]}"
+        [ -d "$src" ] || continue
         mkdir -p "$main/docs/results/${results[i]}"
-        # not the pages (README.md, SETTINGS.md): this checkout edits them, the worktree's are its commit's
-        tar -C "${worktrees[i]}/docs/results/${results[i]}" --exclude=.lock --exclude='*.tmp' --exclude='*.md' -cf - . \
-            | tar -C "$main/docs/results/${results[i]}" -xf -
+        (cd "$src" && find . \( -path '*/runs/*' -o -name '*final_eval*.csv' \) -type f ! -name .lock ! -name '*.tmp' -print0) \
+            | tar -C "$src" --null -T - -cf - | tar -C "$main/docs/results/${results[i]}" -xf -
         # erl refuses a checkpoint whose config lacks a key of today's schemas: runs written by a
         # worktree's older code get the keys added since, with the values they ran with (idempotent)
         python3 scripts/migrate_docs_results_once.py "docs/results/${results[i]}" > /dev/null
