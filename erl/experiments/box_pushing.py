@@ -416,7 +416,8 @@ def run(cfg, out_dir) -> dict:
         published = published_curves(s.get("published"), "published")
         paths.append(plot_curves([(col, curves[col]) for col in columns], out_dir / "box_pushing_success.png", s["task"],
                                  published=published))
-        rows = [r for col in columns for r in curve_rows(curves[col], col)]
+        success_rows = curve_rows(curves[columns[0]], columns[0])  # for the curves CSV and the statements
+        rows = success_rows + [r for col in columns[1:] for r in curve_rows(curves[col], col)]
         rows += curve_rows(learning_curves(runs, s["return_column"]), s["return_column"])
         paths.append(save_table(out_dir / "box_pushing_curves.csv", rows))
         table = success_table(curves[s["success_column"]], [float(x) for x in s.get("table_at", [1e6, 3e6, 5e6])])
@@ -452,8 +453,7 @@ def run(cfg, out_dir) -> dict:
     results["profiles"] = {k: {kk: vv for kk, vv in v.items() if kk not in ("times", "vel")} for k, v in profiles.items()}
     if s.get("statement_roles") and "table" in results:  # the paper's statements on this sweep's numbers
         roles = dict(s["statement_roles"])
-        judged = judge(roles, results["table"], curve_rows(curves[s["success_column"]], s["success_column"]),
-                       results.get("final_evaluation", []))
+        judged = judge(roles, results["table"], success_rows, results.get("final_evaluation", []))
         velocity = judge_end_velocity(profiles, roles)
         judged += [velocity] if velocity else []
         if judged:

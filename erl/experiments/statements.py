@@ -115,18 +115,21 @@ def judge(roles: Mapping[str, str], table: Sequence[Mapping[str, Any]], curves: 
         a_key, b_key = ((roles[algo], roles[mp]) for algo, mp in (st.first, st.second))
         points = targets[:-1] if st.when == "early" else targets[-1:]
         for target in points:
-            a, b = (_from_table(table, key, target) for key in (a_key, b_key))
-            if a is None or b is None:
+            ra, rb = (_table_row(table, key, target) for key in (a_key, b_key))
+            if ra is None or rb is None:
                 continue
-            row = _row(st, a_key, b_key, a, b, f"training evaluation at {int(_interactions(table, a_key, target)):,}")
+            a, b = (Estimate(float(r["mean"]), float(r["ci95_low"]), float(r["ci95_high"]), int(r["num_seeds"]))
+                    for r in (ra, rb))
+            row = _row(st, a_key, b_key, a, b, f"training evaluation at {int(ra['interactions']):,}")
             if st.when == "end" and st.kind == "ahead" and curves and min(a.seeds, b.seeds) >= 2:  # one seed: no CI
                 row["apart_from"] = apart_from(*([c for c in curves if (c["algo"], c["mp"]) == k] for k in (a_key, b_key)))
             rows.append(row)
         if st.when == "end":
-            a, b = (_from_final(final, key) for key in (a_key, b_key))
-            if a is not None and b is not None:
-                episodes = next(int(r["episodes_per_seed"]) for r in final if r["mode"] == f"{a_key[0]}_{a_key[1]}")
-                rows.append(_row(st, a_key, b_key, a, b, f"final checkpoints, {episodes} contexts per seed"))
+            ra, rb = (_final_row(final, key) for key in (a_key, b_key))
+            if ra is not None and rb is not None:
+                a, b = (Estimate(float(r["success_rate"]), float(r["success_ci95_low"]), float(r["success_ci95_high"]),
+                                 int(r["seeds"])) for r in (ra, rb))
+                rows.append(_row(st, a_key, b_key, a, b, f"final checkpoints, {int(ra['episodes_per_seed'])} contexts per seed"))
     return rows
 
 
@@ -150,25 +153,14 @@ def _row(st: Statement, a_key, b_key, a: Estimate, b: Estimate, where: str) -> d
             "verdict": verdict(st.kind, a, b)}
 
 
-def _table_row(table, key, target):
+def _table_row(table, key, target) -> Mapping[str, Any] | None:
+    """The success-table row of group ``key`` at ``target``; None where the group has no value there."""
     for r in table:
         if (r["algo"], r["mp"]) == key and float(r["target"]) == target and r["mean"] is not None:
             return r
     return None
 
 
-def _from_table(table, key, target) -> Estimate | None:
-    r = _table_row(table, key, target)
-    return None if r is None else Estimate(float(r["mean"]), float(r["ci95_low"]), float(r["ci95_high"]), int(r["num_seeds"]))
-
-
-def _interactions(table, key, target) -> int:
-    return int(_table_row(table, key, target)["interactions"])
-
-
-def _from_final(final, key) -> Estimate | None:
-    for r in final:
-        if r["mode"] == f"{key[0]}_{key[1]}":
-            return Estimate(float(r["success_rate"]), float(r["success_ci95_low"]), float(r["success_ci95_high"]),
-                            int(r["seeds"]))
-    return None
+def _final_row(final, key) -> Mapping[str, Any] | None:
+    """The final evaluation's row of group ``key`` (``mode = <algo>_<mp>``); None where it has none."""
+    return next((r for r in final if r["mode"] == f"{key[0]}_{key[1]}"), None)
