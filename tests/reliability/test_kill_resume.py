@@ -72,7 +72,11 @@ def test_random_kills_lose_and_duplicate_nothing(tmp_path, reference):
     while kills < KILLS:
         proc = _launch(run)
         if kills < 2:  # during start-up: before or just after the loggers open
-            time.sleep(rng.uniform(0.2, 1.0) * startup)
+            # at a drawn moment of the reference's start-up, or at this launch's first row if it starts up
+            # faster than the reference did (the reference may have been timed on a busier machine)
+            deadline, before = time.monotonic() + rng.uniform(0.2, 1.0) * startup, _rows(run)
+            while time.monotonic() < deadline and _rows(run) == before and proc.poll() is None:
+                time.sleep(0.005)
         else:  # inside the iterations: after 0-2 more metrics rows, at a random moment of the next
             target = _rows(run) + rng.randint(0, 2)
             while _rows(run) <= target and proc.poll() is None:
