@@ -41,6 +41,12 @@ fancy_gym's MP wrapper steps every episode to its end); ``success_at="any"``: at
 ``success_any`` (any step) comes with every episode.
 Reward: Meta-World's per-step reward (0..10); the episode return is their sum.
 
+Drawn (``capabilities.bodies``): the geoms MuJoCo's viewer shows by default (groups 0-2, not
+transparent): the Sawyer's links and the task's objects, meshes coarsened on
+:data:`MESH_CELL` cells (:func:`tasks.geoms.render_geoms`), in the frames of the bodies that carry
+them, whose poses ``run_episodes`` returns per state as MuJoCo leaves them after each step (the
+stage Meta-World's observation reads too).
+
 Meta-World 3.1.1 writes 11 weld parameters into ``eq_data`` (MuJoCo 3.3's ``mjNEQDATA``); our
 MuJoCo (4.x) has 12, so construction fails there. The envs here override
 ``reset_mocap_welds`` to write the first 11 of the 12 entries with the same values.
@@ -71,6 +77,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tasks.geoms import GEOM_TYPES, body_label, render_geoms, visible_in_viewer
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 from tasks.specs import start_spec
@@ -87,6 +94,10 @@ _VARIES_TOL = 1e-6  # m: below this spread over the variants a position counts a
 #: MuJoCo 3.3's weld parameters as Meta-World writes them: anchor (3), relpose (7: pos 3,
 #: quat -1,0,0,0), torquescale 5
 _WELD_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])
+#: m: the vertex-clustering cell of the drawn meshes. The Sawyer's 12 link meshes have 46 k vertices
+#: (about 1.3 MB per logged episode in rerun, more as MCAP's JSON); on 2 cm cells they keep about 2.7 k
+#: (about 0.1 MB) and the links' outlines, a level of detail meant for seeing what an episode did
+MESH_CELL = 0.02
 
 
 def _env_dict():
@@ -187,8 +198,9 @@ class MetaWorldEnv(EnvBase):
     """
 
     #: what erl may use beyond tasks.protocol.EpisodicTask: no joint limits (the MP plans the mocap
-    #: and the gripper) and no rigid bodies drawn
-    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, step_summaries=True)
+    #: and the gripper); the loggers draw the arm's and the objects' bodies
+    capabilities = TaskCapabilities(shardable=True, replannable=True, renderable=True, bodies=True,
+                                    step_summaries=True)
     #: ``step``'s action is the desired ``[pos, vel]`` of the next control step; the mocap tracks the
     #: position (the reference wrapper's controller has no velocity term)
     action_mode = "pd"
@@ -226,6 +238,15 @@ class MetaWorldEnv(EnvBase):
         self._act_low = first.action_space.low.astype(np.float64)
         self._act_high = first.action_space.high.astype(np.float64)
         self._variant_obs = _variant_observations(env_name, int(variants_seed))  # [50, 39]
+        model = first.model  # every env of the batch is built from the task's one asset
+        kinds = set(GEOM_TYPES)
+        self._visible = visible_in_viewer(model)
+        drawn = sorted({int(model.geom_bodyid[g]) for g in range(model.ngeom)
+                        if int(model.geom_type[g]) in kinds and self._visible(g)})
+        #: the bodies that carry a drawn geom, whose poses run_episodes returns (body_pos / body_quat dim 2)
+        self._body_ids = np.array(drawn, dtype=np.int64)
+        self.body_names = [body_label(model, b) for b in drawn]
+        self._geoms = None  # render_geoms(), built at its first call
         self._context_slices = self._varying_positions() if context == "mask" else ((0, OBS_DIM),)
         self.context_dim = sum(b - a for a, b in self._context_slices)
         self.rng = np.random.default_rng(0 if seed is None else int(seed))
@@ -388,9 +409,11 @@ class MetaWorldEnv(EnvBase):
     # ------------------------------------------------------------------ rendering
     @property
     def render_spec(self) -> dict:
-        """What the rollout loggers draw (erl.logging's ``render_spec``): the hand's and the main
-        object's paths (``obs[0:3]``, ``obs[4:7]``) and the goal (``obs[36:39]``)."""
-        return {"paths": {"hand": "hand_pos", "object": "object_pos"}, "points": {"goal": "goal_points"}}
+        """What the rollout loggers draw (erl.logging's ``render_spec``) beside the bodies: the paths of the
+        fingers' centre (``obs[0:3]``, Meta-World's ``tcp_center``) and of the main object (``obs[4:7]``),
+        and the goal (``obs[36:39]``); named apart from every body of the 50 tasks (``hand``, ``object``
+        and ``obj`` are bodies)."""
+        return {"paths": {"tcp": "hand_pos", "main_object": "object_pos"}, "points": {"goal": "goal_points"}}
 
     @staticmethod
     def _render_keys(obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -398,9 +421,20 @@ class MetaWorldEnv(EnvBase):
         return {"hand_pos": obs[..., 0:3], "object_pos": obs[..., 4:7], "goal_points": obs[:, -1:, 36:39]}
 
     def render_state(self) -> dict[str, torch.Tensor]:
-        """The current state's moving keys of :attr:`render_spec`, ``[N, 3]`` each (replanning)."""
+        """The current state's moving keys of :attr:`render_spec`, ``[N, 3]`` each, and the bodies' poses
+        ``[N, B, 3 | 4]``, as :meth:`run_episodes` returns them per state (replanning)."""
         keys = self._render_keys(self._obs[:, None])
-        return {k: self._tensor(keys[k][:, 0]) for k in ("hand_pos", "object_pos")}
+        ids = self._body_ids
+        return {**{k: self._tensor(keys[k][:, 0]) for k in ("hand_pos", "object_pos")},
+                "body_pos": self._tensor(np.stack([e.data.xpos[ids] for e in self.envs])),
+                "body_quat": self._tensor(np.stack([e.data.xquat[ids] for e in self.envs]))}
+
+    def render_geoms(self) -> list[dict]:
+        """The geoms MuJoCo's viewer shows by default (:func:`tasks.geoms.visible_in_viewer`), each in
+        its body's frame, meshes on :data:`MESH_CELL` cells; built once."""
+        if self._geoms is None:
+            self._geoms = render_geoms(self.envs[0].model, self._visible, mesh_cell=MESH_CELL)
+        return [dict(g) for g in self._geoms]
 
     def render_static(self) -> dict[str, torch.Tensor]:
         """The episode's goal ``[N, 1, 3]`` (:attr:`render_spec`)."""
@@ -409,12 +443,13 @@ class MetaWorldEnv(EnvBase):
     # ------------------------------------------------------------------ episodic API
     def episode_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Shape (per episode) and dtype of every key :meth:`run_episodes` returns, without running one."""
-        T, D, f, b = self.num_steps, NUM_DOF, torch.float32, torch.bool
+        T, D, B, f, b = self.num_steps, NUM_DOF, len(self.body_names), torch.float32, torch.bool
         return {"observation": ((T + 1, OBS_DIM), f), "reward": ((T,), f), "done": ((T,), b),
                 "pos": ((T + 1, D), f), "vel": ((T + 1, D), f), "pos_des": ((T, D), f), "vel_des": ((T, D), f), "action": ((T, D), f),
                 "episode_return": ((), f), "success": ((), b), "unstable": ((), b),
                 "context": ((self.context_dim,), f), "success_any": ((), f), "variant": ((), torch.int64),
-                "hand_pos": ((T + 1, 3), f), "object_pos": ((T + 1, 3), f), "goal_points": ((1, 3), f)}
+                "hand_pos": ((T + 1, 3), f), "object_pos": ((T + 1, 3), f), "goal_points": ((1, 3), f),
+                "body_pos": ((T + 1, B, 3), f), "body_quat": ((T + 1, B, 4), f)}
 
     def run_episodes(self, pos_des: torch.Tensor, vel_des: torch.Tensor) -> TensorDict:
         """Track desired trajectories from the current reset state for a whole episode.
@@ -429,8 +464,9 @@ class MetaWorldEnv(EnvBase):
             ``dt``, r_close's joint velocity), ``pos_des``, ``vel_des``,
             ``action`` ``[N, T, 4]`` (the env actions), ``episode_return``, ``success`` (``success_at``),
             ``success_any`` (any step, float for the summaries), ``unstable``, ``context``,
-            ``variant`` (the goal variant's index) and :attr:`render_spec`'s ``hand_pos``,
-            ``object_pos`` ``[N, T+1, 3]`` and ``goal_points`` ``[N, 1, 3]``.
+            ``variant`` (the goal variant's index), :attr:`render_spec`'s ``hand_pos``,
+            ``object_pos`` ``[N, T+1, 3]`` and ``goal_points`` ``[N, 1, 3]``, and ``body_pos`` /
+            ``body_quat`` ``[N, T+1, B, 3 | 4]`` (the poses of :attr:`body_names`, for the loggers).
 
         An episode with a non-finite desired value or state is ``unstable``: it holds its last
         state from that step on (reward 0, action 0), its ``pos_des`` / ``vel_des`` entries that are
@@ -447,19 +483,28 @@ class MetaWorldEnv(EnvBase):
         reward, action = np.zeros((n, t)), np.zeros((n, t, NUM_DOF))
         context = self._context_of(self._obs)
         grip_vel = np.zeros((n, t + 1))
+        # every body's pose, copied whole per step (a copy of the drawn bodies' rows costs several
+        # times more per step than of the whole array); the drawn ones are picked once, after the loop
+        nbody = self.envs[0].model.nbody
+        body_pos = np.zeros((n, t + 1, nbody, 3), dtype=np.float32)  # float32: what the output holds
+        body_quat = np.zeros((n, t + 1, nbody, 4), dtype=np.float32)
         obs[:, 0], pos[:, 0] = self._obs, self._init_pos
         for i in range(n):
             data = self.envs[i].data
             mocap, r_close = data.mocap_pos, data.joint("r_close")  # views of the env's state, read every step
+            xpos, xquat = data.xpos, data.xquat
+            body_pos[i, 0], body_quat[i, 0] = xpos, xquat
             for k in range(t):
                 if not self._unstable[i]:
                     reward[i, k], action[i, k] = self._step_env(i, des[i, k], bool(des_finite[i, k]))
                 obs[i, k + 1] = self._obs[i]
                 if self._unstable[i]:
                     pos[i, k + 1], action[i, k] = pos[i, k], 0.0
+                    body_pos[i, k + 1], body_quat[i, k + 1] = body_pos[i, k], body_quat[i, k]
                 else:  # _start_of, without its per-step name lookup and concatenation
                     pos[i, k + 1, :3], pos[i, k + 1, 3] = mocap[0], r_close.qpos[0]
                     grip_vel[i, k + 1] = r_close.qvel[0]
+                    body_pos[i, k + 1], body_quat[i, k + 1] = xpos, xquat
             self._t[i] = t
         # the mocap moves by set positions (no velocity of its own): its steps over dt
         vel = np.concatenate([np.zeros((n, 1, 3)), np.diff(pos[..., :3], axis=1) / self.dt], 1)
@@ -481,6 +526,7 @@ class MetaWorldEnv(EnvBase):
             "success_any": f(self._succ_any & ~unstable), "unstable": f(unstable, torch.bool),
             "context": f(context), "variant": f(self._variant, torch.int64),
             **{k: f(v) for k, v in self._render_keys(obs).items()},
+            "body_pos": f(body_pos[:, :, self._body_ids]), "body_quat": f(body_quat[:, :, self._body_ids]),
         }, batch_size=[n], device=self.device)
 
     def close(self, *args, **kwargs):

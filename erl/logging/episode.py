@@ -52,7 +52,9 @@ EPISODE_KEYS = ("episode_return", "success", "unstable", "context", "final_pos_e
                 "jerk")
 #: other per-episode keys (e.g. the policy's ``weight_mean`` in a training batch) are logged up to this size
 MAX_EXTRA_ELEMENTS = 256
-GEOM_TYPES = ("box", "capsule", "cylinder", "sphere", "ellipsoid")
+GEOM_TYPES = ("box", "capsule", "cylinder", "sphere", "ellipsoid", "mesh")
+#: the number of MuJoCo size entries each geom type uses (a mesh is given by its vertices and faces)
+GEOM_SIZES = {"box": 3, "ellipsoid": 3, "capsule": 2, "cylinder": 2, "sphere": 1, "mesh": 0}
 
 _DTYPES = {
     "float32": torch.float32,
@@ -183,7 +185,8 @@ class Scene:
     Args:
         body_names (list[str]): ``B`` names matching dim 2 of ``body_pos`` / ``body_quat``.
         geoms (list[dict]): ``{"name", "body", "type", "size", "pos", "quat" (w, x, y, z), "rgba"}`` in the body
-            frame, MuJoCo size convention (m). Missing ``pos``/``quat``/``rgba`` get defaults.
+            frame, MuJoCo size convention (m); a ``"mesh"`` has ``vertices`` ``[V, 3]`` (m, in the geom's frame)
+            and ``faces`` ``[F, 3]`` instead of sizes. Missing ``pos``/``quat``/``rgba`` get defaults.
         render (dict): the task's ``render_spec`` (see :data:`RENDER_SECTIONS`), normalised.
     """
 
@@ -204,20 +207,21 @@ class Scene:
             if kind not in GEOM_TYPES:
                 raise ValueError(f"geoms[{i}] ({geom.get('name')!r}) has type {kind!r}; expected one of {GEOM_TYPES}")
             size = [float(s) for s in np.asarray(geom.get("size", []), dtype=np.float64).reshape(-1)]
-            need = {"box": 3, "ellipsoid": 3, "capsule": 2, "cylinder": 2, "sphere": 1}[kind]
+            need = GEOM_SIZES[kind]
             if len(size) < need:
                 raise ValueError(f"geoms[{i}] ({geom.get('name')!r}) of type {kind} needs {need} sizes, got {size}")
-            out.append(
-                {
-                    "name": str(geom.get("name") or f"geom_{i}"),
-                    "body": str(geom.get("body", "world")),
-                    "type": kind,
-                    "size": size[:need],
-                    "pos": _floats(geom.get("pos"), [0.0, 0.0, 0.0], 3, i, "pos"),
-                    "quat": _floats(geom.get("quat"), [1.0, 0.0, 0.0, 0.0], 4, i, "quat"),
-                    "rgba": _floats(geom.get("rgba"), [0.6, 0.6, 0.6, 1.0], 4, i, "rgba"),
-                }
-            )
+            entry = {
+                "name": str(geom.get("name") or f"geom_{i}"),
+                "body": str(geom.get("body", "world")),
+                "type": kind,
+                "size": size[:need],
+                "pos": _floats(geom.get("pos"), [0.0, 0.0, 0.0], 3, i, "pos"),
+                "quat": _floats(geom.get("quat"), [1.0, 0.0, 0.0, 0.0], 4, i, "quat"),
+                "rgba": _floats(geom.get("rgba"), [0.6, 0.6, 0.6, 1.0], 4, i, "rgba"),
+            }
+            if kind == "mesh":
+                entry["vertices"], entry["faces"] = _mesh_arrays(geom, i)
+            out.append(entry)
         render = check_render_spec(render)
         # a path's moving point and a set of points are entities of their own, in world coordinates; named
         # as a body or frame, they would be drawn in that frame's coordinates (and overwrite each other)
@@ -241,6 +245,26 @@ class Scene:
 
     def __bool__(self) -> bool:
         return bool(self.body_names or self.geoms or any(self.render.values()))
+
+
+def _mesh_arrays(geom: Mapping, i: int) -> tuple[list, list]:
+    """A mesh geom's ``vertices`` ``[V, 3]`` (finite, m) and ``faces`` ``[F, 3]`` (indices < V), as lists."""
+    label = f"geoms[{i}] ({geom.get('name')!r}, a mesh)"
+    try:
+        vertices = np.asarray(geom.get("vertices", []), dtype=np.float64)
+        faces = np.asarray(geom.get("faces", []), dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{label}: vertices and faces must be numeric arrays [V, 3] and [F, 3] ({exc})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] < 3:
+        raise ValueError(f"{label}: vertices must have shape [V, 3] with V >= 3, got {list(vertices.shape)}")
+    if not np.isfinite(vertices).all():
+        raise ValueError(f"{label}: vertices must be finite")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] < 1:
+        raise ValueError(f"{label}: faces must have shape [F, 3] with F >= 1, got {list(faces.shape)}")
+    if (faces != np.round(faces)).any() or faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise ValueError(f"{label}: faces must be integer indices in [0, {vertices.shape[0]}) (its vertices), "
+                         f"got values in [{faces.min():g}, {faces.max():g}]")
+    return vertices.tolist(), faces.astype(np.int64).tolist()
 
 
 def _floats(value, default, n, i, what) -> list[float]:

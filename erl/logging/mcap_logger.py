@@ -20,8 +20,9 @@ topic                        schema                     one message per
 ``/tf``                      ``foxglove.FrameTransform`` state step and body: ``world -> ep{k} -> ep{k}/{body}``; also
                                                         the task's ``render_spec`` frames, paths and targets
                                                         (``ep{k}/{name}``) that are not bodies
-``/scene``                   ``foxglove.SceneUpdate``   episode: ``render_geoms()`` as frame-locked cubes, spheres and
-                                                        cylinders in the body frames (capsule = cylinder + 2 spheres)
+``/scene``                   ``foxglove.SceneUpdate``   episode: ``render_geoms()`` as frame-locked cubes, spheres,
+                                                        cylinders (capsule = cylinder + 2 spheres) and triangle
+                                                        lists (meshes) in the body frames
 ===========================  =========================  ==============================================================
 
 Timing: each call of ``log_episodes`` gets a base time ``max(now, end of the previous batch)``; a message at
@@ -555,7 +556,8 @@ def _scene_update(t_ns: int, frame: str, scene: Scene, frames: set[str]) -> dict
     """A ``foxglove.SceneUpdate`` drawing ``render_geoms()`` in the body frames of episode ``frame``.
 
     One frame-locked entity per body (id ``{frame}/{body}``), so the geometry follows ``/tf``. MuJoCo sizes
-    (half-extents, radius and half-length) become Foxglove's full sizes; a capsule is a cylinder and two spheres.
+    (half-extents, radius and half-length) become Foxglove's full sizes; a capsule is a cylinder and two spheres,
+    a mesh an indexed triangle list.
     """
     stamp = {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
     entities: dict[str, dict] = {}
@@ -572,7 +574,10 @@ def _scene_update(t_ns: int, frame: str, scene: Scene, frames: set[str]) -> dict
         pose = {"position": _vec3(pos), "orientation": _quat_wxyz(quat)}
         size = geom["size"]
         kind = geom["type"]
-        if kind == "box":
+        if kind == "mesh":  # an indexed triangle list in the geom's frame
+            ent["triangles"].append({"pose": pose, "points": [_vec3(v) for v in geom["vertices"]], "color": color,
+                                     "colors": [], "indices": [i for face in geom["faces"] for i in face]})
+        elif kind == "box":
             ent["cubes"].append({"pose": pose, "size": _vec3([2 * x for x in size]), "color": color})
         elif kind in ("sphere", "ellipsoid"):
             full = [2 * size[0]] * 3 if kind == "sphere" else [2 * x for x in size]

@@ -15,7 +15,8 @@ Entity layout (``{i}`` = iteration, zero-padded to 6 digits; ``{k}`` = logged-ep
     /rollouts/iter_{i}/ep_{k}                       static Transform3D: episode k offset by k * episode_spacing in y
         scene/<body>                                Transform3D per state step (body_pos, body_quat)
         scene/<body>/<geom>                         static Transform3D (geom pose in the body) + Boxes3D /
-                                                    Capsules3D / Cylinders3D / Ellipsoids3D (render_geoms())
+                                                    Capsules3D / Cylinders3D / Ellipsoids3D / Mesh3D
+                                                    (render_geoms())
         scene/<frame>                               Transform3D per state step of a render_spec frame that is not
                                                     a body (box pushing: the box); its geoms below it
         scene/<target>                              static Transform3D of a render_spec target + wireframe marker
@@ -279,9 +280,25 @@ def _log_change(rec, base: str, record: EpisodeRecord, k: int, actual, d: int) -
     rec.send_columns(f"{base}/change", indexes=idx, columns=rr.Scalars.columns(scalars=actual[step:step + 1]))
 
 
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit normals ``[V, 3]``: the area-weighted sum of each vertex's face normals (rerun shades a mesh
+    by its vertex normals; MuJoCo's own normals belong to the full meshes, not the coarsened ones)."""
+    corners = vertices[faces]
+    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # length: 2 x area
+    normals = np.zeros_like(vertices)
+    for c in range(3):
+        np.add.at(normals, faces[:, c], face_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
+
+
 def _shape(geom: dict, color: list[int]):
     kind, size = geom["type"], geom["size"]
     label = [geom["name"]]
+    if kind == "mesh":
+        vertices, faces = np.asarray(geom["vertices"], dtype=np.float64), np.asarray(geom["faces"], dtype=np.int64)
+        return rr.Mesh3D(vertex_positions=vertices.astype(np.float32), triangle_indices=faces.astype(np.uint32),
+                         vertex_normals=_vertex_normals(vertices, faces).astype(np.float32), albedo_factor=color)
     if kind == "box":
         return rr.Boxes3D(half_sizes=[size], colors=[color], fill_mode="solid", labels=label, show_labels=False)
     if kind == "capsule":  # MuJoCo: radius, half-length along z, centred; rerun: one end at the origin
