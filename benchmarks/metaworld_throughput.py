@@ -14,9 +14,13 @@ Three ways to run the same ``N`` episodes of an MT1 task, each in this one proce
 
 Reported: episodes per CPU second of each (this process's CPU time, ``time.process_time``: the
 paths run on one thread, and on a shared host CPU time is far steadier than wall time, which
-counts the time other processes hold the core) and the per-core ratios ``erl / bare`` and
-``task / bare``, each against the bare replay of its own episodes (the issue's goal: ``erl / bare``
-≥ 0.9). Resets are excluded from all.
+counts the time other processes hold the core), best of the repeats, and the per-core ratios
+``erl / bare`` and ``task / bare``, each against the bare replay of its own episodes (the issue's
+goal: ``erl / bare`` ≥ 0.9): the median over the repeats of each repeat's pair, run one right after
+the other, with the smallest and largest pair. The same bare replay of the same episodes varies
+by tens of per cent between runs on a shared host; a pair's two runs see the same host, so the
+median of the pairs is the steadier ratio, the ratio of the best runs the more exposed to one
+lucky run. Resets are excluded from all.
 
 Run: ``python3 benchmarks/metaworld_throughput.py [--tasks reach-v3 push-v3] [--episodes 8] [--repeats 3]``
 """
@@ -98,26 +102,34 @@ def bare_run(task: MetaWorldEnv, variants: np.ndarray, actions: np.ndarray) -> f
 
 
 def measure(name: str, episodes: int, repeats: int, seed: int) -> dict[str, float]:
-    """Best-of-``repeats`` episodes per second of the three paths for task ``name``."""
+    """Best-of-``repeats`` episodes per second of the three paths for task ``name``, and the median,
+    smallest and largest of the repeats' paired ratios (``erl_ratio``, ``task_ratio``: ``[median,
+    min, max]``)."""
     task = MetaWorldEnv(name, batch_size=[episodes], seed=seed)
     mp = reference_mp(task)
     env = EpisodicEnv(task, mp)
     gen = torch.Generator().manual_seed(seed)
     weights = 0.5 * torch.randn(episodes, mp.num_params, generator=gen)
     best = {"erl": np.inf, "task": np.inf, "bare": np.inf, "bare_erl": np.inf}
+    pairs: dict[str, list[float]] = {"erl": [], "task": []}
     for _ in range(repeats):
         secs, variants, actions = erl_run(env, weights)
-        best["erl"] = min(best["erl"], secs)
-        best["bare_erl"] = min(best["bare_erl"], bare_run(task, variants, actions))
+        bare = bare_run(task, variants, actions)
+        best["erl"], best["bare_erl"] = min(best["erl"], secs), min(best["bare_erl"], bare)
+        pairs["erl"].append(bare / secs)
         # the same kind of desired trajectories for the task and bare paths: the MP's from this reset
         start = task.reset()
         values = {k: start[k] for k in mp.required_values}  # ProDMP: init_pos, init_vel
         traj = mp.trajectory(weights, task.control_times, **values)
         secs, variants, actions = task_run(task, traj.pos.detach(), traj.vel.detach())
-        best["task"] = min(best["task"], secs)
-        best["bare"] = min(best["bare"], bare_run(task, variants, actions))
+        bare = bare_run(task, variants, actions)
+        best["task"], best["bare"] = min(best["task"], secs), min(best["bare"], bare)
+        pairs["task"].append(bare / secs)
     env.close()
-    return {k: episodes / v for k, v in best.items()}
+    out = {k: episodes / v for k, v in best.items()}
+    for path, ratios in pairs.items():
+        out[f"{path}_ratio"] = [float(np.median(ratios)), min(ratios), max(ratios)]
+    return out
 
 
 def main() -> None:
@@ -128,12 +140,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    print(f"{'task':<18} {'erl ep/s':>9} {'its bare':>9} {'erl/bare':>8} {'task ep/s':>9} {'its bare':>9} "
-          f"{'task/bare':>9}")
+    print(f"{'task':<18} {'erl ep/s':>9} {'its bare':>9} {'erl/bare':>8} {'paired erl/bare':>22} {'task ep/s':>9} "
+          f"{'its bare':>9} {'task/bare':>9} {'paired task/bare':>22}")
     for name in args.tasks:
         r = measure(name, args.episodes, args.repeats, args.seed)
-        print(f"{name:<18} {r['erl']:>9.2f} {r['bare_erl']:>9.2f} {r['erl'] / r['bare_erl']:>8.2f} "
-              f"{r['task']:>9.2f} {r['bare']:>9.2f} {r['task'] / r['bare']:>9.2f}", flush=True)
+        paired = {k: "{:.2f} [{:.2f}, {:.2f}]".format(*r[f"{k}_ratio"]) for k in ("erl", "task")}
+        print(f"{name:<18} {r['erl']:>9.2f} {r['bare_erl']:>9.2f} {r['erl'] / r['bare_erl']:>8.2f} {paired['erl']:>22} "
+              f"{r['task']:>9.2f} {r['bare']:>9.2f} {r['task'] / r['bare']:>9.2f} {paired['task']:>22}", flush=True)
 
 
 if __name__ == "__main__":
