@@ -20,9 +20,10 @@ torch.set_num_threads(1)
 N = 2
 
 
-@pytest.fixture(scope="module", params=["door-open-v3", "pick-place-v3"])
+@pytest.fixture(scope="module", params=["door-open-v3"])
 def episode(request):
-    """Two short episodes of a random walk of the hand, so the arm and (door-open) the door move."""
+    """Two short episodes of a random walk of the hand (door open: the most drawn geoms of the five suite
+    tasks, meshes of the arm, the door and its lock)."""
     env = MetaWorldEnv(request.param, batch_size=[N], duration=0.5, seed=3)
     start = env.reset()["init_pos"]
     g = torch.Generator().manual_seed(0)
