@@ -5,6 +5,7 @@
 # checkpoint, a finished one is skipped.
 #
 #   bash scripts/background_sweeps.sh collect   # the worktrees' runs into this checkout (then redraw, commit)
+#   bash scripts/background_sweeps.sh redraw    # the figures, tables and statements of what this checkout holds
 #   bash scripts/background_sweeps.sh start     # (re)create idle worktrees at HEAD and start what is not running
 #   bash scripts/background_sweeps.sh status    # what runs, and where each run directory stands
 #
@@ -60,6 +61,35 @@ fresh_worktree() {  # a worktree at this checkout's HEAD, unless a sweep still r
     echo "$wt: at $(git -C "$wt" rev-parse --short HEAD)"
 }
 
+report() {  # run report command "$@" named $1; a failure (e.g. no finished run yet) is said, not fatal
+    local name=$1 out
+    shift
+    if out=$("$@" 2>&1); then
+        echo "redrew $name"
+        grep "not reported" <<< "$out" || true
+    else
+        echo "$name: not redrawn: $(grep -E "Error|nothing to report" <<< "$out" | tail -1)"
+    fi
+}
+
+redraw() {  # every report from the runs in this checkout, finished runs only (the sweeps may still run)
+    # the final evaluations are the sweeps' own (collected with the runs); a report only reads them
+    local arm dir tasks=()
+    for arm in ${ARMS:-random_start fixed_start bmp_weights_scale_1 bbrl_prodmp_tau_1_5}; do  # reference_sweep.sh's
+        [ -d "$main/docs/results/box_pushing_reference/$arm/runs" ] || continue
+        report "box_pushing_reference/$arm" python3 -m erl.experiments.box_pushing --config-name box_pushing_reference \
+            size=medium arm="$arm" skip_train=true finished_only=true
+    done
+    for dir in "$main"/docs/results/task_suite/*/runs; do
+        [ -d "$dir" ] && tasks+=("$(basename "$(dirname "$dir")")")
+    done
+    if [ ${#tasks[@]} -gt 0 ]; then
+        report "task_suite (${tasks[*]})" python3 -m erl.experiments.task_suite size=medium skip_train=true \
+            finished_only=true final_eval=false "only=[$(IFS=,; echo "${tasks[*]}")]"
+    fi
+    git -C "$main" status --short -- docs/results | head -20
+}
+
 start() {
     # what the worktrees wrote since the last collect (a session that ended with them running) comes
     # back first: a fresh worktree starts from this checkout's committed results
@@ -99,7 +129,8 @@ status() {
 
 case "${1:-}" in
     collect) collect ;;
+    redraw) redraw ;;
     start) start ;;
     status) status ;;
-    *) echo "usage: $0 collect|start|status" >&2; exit 2 ;;
+    *) echo "usage: $0 collect|redraw|start|status" >&2; exit 2 ;;
 esac

@@ -54,7 +54,8 @@ from erl.experiments.published import published_curves, published_value
 from erl.experiments.statements import judge, judge_end_velocity
 from erl.run.paths import conf_dir
 
-__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "learning_curves", "curve_rows",
+__all__ = ["run", "check_trainer", "sweep_command", "launch_sweep", "find_runs", "finished_runs", "select_runs",
+           "NoFinishedRuns", "learning_curves", "curve_rows",
            "success_table", "plot_curves", "velocity_profiles", "save_profiles", "load_profiles", "make_train_mp", "main"]
 
 NAME = "box_pushing"
@@ -129,6 +130,23 @@ def finished_runs(runs: dict, iterations: int) -> dict:
         if done:
             out[key] = done
     return out
+
+
+class NoFinishedRuns(RuntimeError):
+    """``finished_only=true`` and runs exist, but none has reached its iterations yet."""
+
+
+def select_runs(runs: dict, iterations: int, finished_only: bool, where: Path | str) -> dict:
+    """``runs`` (:func:`find_runs`), or only the finished ones; raises :class:`NoFinishedRuns` where runs
+    exist but none has finished, ``RuntimeError`` where there are none."""
+    chosen = finished_runs(runs, iterations) if finished_only else runs
+    if chosen:
+        return chosen
+    if runs:
+        count = sum(len(seeds) for seeds in runs.values())
+        raise NoFinishedRuns(f"none of the {count} runs under {where} has reached its {iterations} iterations "
+                             "(finished_only=true): nothing to report yet")
+    raise RuntimeError(f"no runs with metrics.csv under {where}; run without skip_train=true first")
 
 
 def learning_curves(runs, column: str, x_column: str = "train/interactions") -> dict:
@@ -405,12 +423,11 @@ def run(cfg, out_dir) -> dict:
             results["sweep_seconds"] = launch_sweep(s, sweep_dir)
         else:
             check_trainer()
-        runs = find_runs(sweep_dir, s["mps"], s["algos"])
-        if s.get("finished_only", False):  # an interim look at a sweep still running
-            runs = finished_runs(runs, int(s["iterations"]))
+        # finished_only: an interim look at a sweep still running
+        runs = select_runs(find_runs(sweep_dir, s["mps"], s["algos"]), int(s["iterations"]),
+                           bool(s.get("finished_only", False)), sweep_dir)
+        if s.get("finished_only", False):
             results["finished_only"] = True
-        if not runs:
-            raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
         columns = list(dict.fromkeys([s["success_column"], "train/success_rate"]))
         curves = {col: learning_curves(runs, col) for col in columns}
         published = published_curves(s.get("published"), "published")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import hydra
 
-from erl.experiments.box_pushing import finished_runs, launch_sweep, learning_curves
+from erl.experiments.box_pushing import launch_sweep, learning_curves, select_runs
 from erl.experiments.common import CONF_DIR, load_json, report, save_figure, save_json, save_table, settings
 from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 
@@ -118,12 +118,10 @@ def sweep_modes(s: dict, out_dir, command, name: str, modes) -> tuple[Path, dict
     results: dict = {}
     if not s.get("skip_train", False):
         results["sweep_seconds"] = launch_sweep(s, sweep_dir, command=command, name=name)
-    runs = find_runs(sweep_dir, modes)
-    if s.get("finished_only", False):  # an interim look at a sweep still running
-        runs = finished_runs(runs, int(s["iterations"]))
+    # finished_only: an interim look at a sweep still running
+    runs = select_runs(find_runs(sweep_dir, modes), int(s["iterations"]), bool(s.get("finished_only", False)), sweep_dir)
+    if s.get("finished_only", False):
         results["finished_only"] = True
-    if not runs:
-        raise RuntimeError(f"no runs with metrics.csv under {sweep_dir}; run without skip_train=true first")
     return out_dir, runs, results
 
 

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import hydra
 
-from erl.experiments.box_pushing import curve_rows, finished_runs, find_runs, launch_sweep, learning_curves, plot_curves
+from erl.experiments.box_pushing import (NoFinishedRuns, curve_rows, find_runs, launch_sweep, learning_curves, plot_curves,
+                                         select_runs)
 from erl.experiments.common import (CONF_DIR, compose_train_config, load_json, report, save_json, save_table,
                                     settings)
 from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
@@ -107,11 +108,8 @@ def _task_report(t: dict, out_dir: Path, evaluate: bool) -> tuple[dict, list[Pat
 
     column = f"{t['metric_source']}/{t['metric']}"
     sweep_dir = Path(t["sweep_dir"]) if t.get("sweep_dir") else out_dir / "sweep"
-    runs = find_runs(sweep_dir, t["mps"], t["algos"])
-    if t.get("finished_only", False):
-        runs = finished_runs(runs, int(t["iterations"]))
-    if not runs:
-        raise RuntimeError(f"no runs of {t['name']} with metrics.csv under {sweep_dir}; run without skip_train=true first")
+    runs = select_runs(find_runs(sweep_dir, t["mps"], t["algos"]), int(t["iterations"]),
+                       bool(t.get("finished_only", False)), f"{sweep_dir} ({t['name']})")
     curves = learning_curves(runs, column)
     published = published_curves(t.get("published"), f"tasks.{t['name']}.published")
     env_names = [o.split("=", 1)[1] for o in t["overrides"] if str(o).startswith("task.env_name=")]
@@ -178,15 +176,22 @@ def run(cfg, out_dir) -> dict:
     if s.get("sweep_root") is None:
         s["sweep_root"] = str(out_dir / "sweeps")
     tasks = task_settings(s)  # every task checked (and its iterations found) before the first sweep
-    results, paths = {}, []
+    results, paths, not_yet = {}, [], []
     for name, t in tasks.items():
         if not s.get("skip_train", False):
             launch_sweep(t, Path(t["sweep_dir"]), name=f"{NAME}/{name}")
         task_out = out_dir / name
-        results[name], task_paths = _task_report(t, task_out, evaluate)
+        try:
+            results[name], task_paths = _task_report(t, task_out, evaluate)
+        except NoFinishedRuns as exc:  # finished_only on a task whose runs are all still running
+            print(f"{NAME}: {name} not reported: {exc}")
+            not_yet.append(name)
+            continue
         paths += task_paths
+    if not_yet and not results:
+        raise NoFinishedRuns(f"no task of {sorted(not_yet)} has a finished run yet (finished_only=true)")
     previous = load_json(out_dir / f"{NAME}.json")
-    if s.get("only") is not None:  # a subset: the other tasks' results stay as they were
+    if s.get("only") is not None or not_yet:  # a subset: the other tasks' results stay as they were
         results = {**{k: v for k, v in previous.get("tasks", {}).items() if k not in results}, **results}
     paths.append(save_table(out_dir / f"{NAME}.csv", summary_rows(results)))
     paths.append(save_json(out_dir / f"{NAME}.json", {"tasks": results}))

@@ -168,6 +168,26 @@ def test_redraw_from_metrics_and_a_subset_keeps_the_other_tasks(tmp_path):
     assert stored["tasks"]["reach"]["groups"]["tce_reference_bmp_metaworld"]["final"] == pytest.approx(0.55)
 
 
+def test_finished_only_reports_the_tasks_with_a_finished_run_and_keeps_the_others(tmp_path, capsys):
+    """A look at a running suite: a task whose runs are all unfinished is said and left as it was, the
+    others are redrawn; with no finished run anywhere there is nothing to report, which is said."""
+    root = tmp_path / "suite"
+    _write_runs(root / "reach" / "runs", ["bmp_metaworld"], "train/success_rate", {"bmp_metaworld": 0.5})
+    _write_runs(root / "hopper_jump" / "runs", ["bmp_hopper"], "train/max_height", {"bmp_hopper": 1.7}, iterations=1)
+    s = load_config("task_suite", "short", skip_train=True, finished_only=True, sweep_root=str(root),
+                    results_dir=str(tmp_path / "out"), final_eval_episodes=0, only=["reach", "hopper_jump"])
+    assert _tasks("short")["hopper_jump"]["iterations"] > 1  # so one row is an unfinished run
+    out = task_suite.run(s, tmp_path / "out")
+    assert set(out["tasks"]) == {"reach"}
+    assert "hopper_jump not reported: none of the 2 runs under" in capsys.readouterr().out
+    with pytest.raises(box_pushing.NoFinishedRuns, match=r"no task of \['hopper_jump'\] has a finished run yet"):
+        task_suite.run({**s, "only": ["hopper_jump"]}, tmp_path / "out")
+    stored = json.loads((tmp_path / "out" / "task_suite.json").read_text())
+    assert set(stored["tasks"]) == {"reach"}  # the failed redraw wrote nothing
+    with pytest.raises(RuntimeError, match="no runs with metrics.csv under"):
+        box_pushing.select_runs({}, 4, True, root)
+
+
 def test_final_evaluation_reports_the_hopper_height_with_its_interval(tmp_path, monkeypatch):
     """The per-mode row of a metric other than success: the mean over seeds with a bootstrap interval
     that holds it (scipy-free check: the seeds' min and max bound the interval)."""
