@@ -13,7 +13,8 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-__all__ = ["GEOM_TYPES", "body_label", "cluster_vertices", "geom_rgba", "render_geoms", "visible_in_viewer"]
+__all__ = ["GEOM_TYPES", "body_label", "cluster_vertices", "drawable_geoms", "geom_rgba", "render_geoms",
+           "visible_in_viewer"]
 
 #: MuJoCo geom type -> (the loggers' name for it, the number of ``geom_size`` entries it uses)
 GEOM_TYPES = {
@@ -24,7 +25,6 @@ GEOM_TYPES = {
     int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): ("ellipsoid", 3),
     int(mujoco.mjtGeom.mjGEOM_MESH): ("mesh", 0),
 }
-_MESH = int(mujoco.mjtGeom.mjGEOM_MESH)
 #: the geom groups MuJoCo's visualiser shows by default (``mjvOption.geomgroup``: groups 0, 1 and 2)
 VIEWER_GROUPS = (0, 1, 2)
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
@@ -82,6 +82,14 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tu
     return merged[used], renumber[tri]
 
 
+def drawable_geoms(model: mujoco.MjModel, keep: Callable[[int], bool] = lambda geom: True,
+                   meshes: bool = False) -> list[int]:
+    """The ids of the geoms :func:`render_geoms` gives: of a type the loggers draw (meshes only where
+    ``meshes``) and for which ``keep`` holds."""
+    return [g for g in range(model.ngeom)
+            if (kind := GEOM_TYPES.get(int(model.geom_type[g]))) is not None and (meshes or kind[0] != "mesh") and keep(g)]
+
+
 def _mesh(model: mujoco.MjModel, g: int, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """Geom ``g``'s mesh in the geom's frame: vertices ``[V, 3]`` (m) and triangles ``[F, 3]``."""
     m = int(model.geom_dataid[g])
@@ -112,11 +120,8 @@ def render_geoms(model: mujoco.MjModel, keep: Callable[[int], bool] = lambda geo
     if mesh_cell is not None and not mesh_cell >= 0:
         raise ValueError(f"mesh_cell must be None or a length >= 0 in m, got {mesh_cell!r}")
     out = []
-    for g in range(model.ngeom):
-        kind = GEOM_TYPES.get(int(model.geom_type[g]))
-        if kind is None or (kind[0] == "mesh" and mesh_cell is None) or not keep(g):
-            continue
-        name, num = kind
+    for g in drawable_geoms(model, keep, meshes=mesh_cell is not None):
+        name, num = GEOM_TYPES[int(model.geom_type[g])]
         geom = {
             "name": model.geom(g).name,
             "body": body_label(model, int(model.geom_bodyid[g])),
@@ -126,7 +131,7 @@ def render_geoms(model: mujoco.MjModel, keep: Callable[[int], bool] = lambda geo
             "quat": [float(q) for q in model.geom_quat[g]],
             "rgba": [float(c) for c in geom_rgba(model, g)],
         }
-        if int(model.geom_type[g]) == _MESH:
+        if name == "mesh":
             vertices, faces = _mesh(model, g, float(mesh_cell))
             geom["vertices"], geom["faces"] = vertices.tolist(), faces.tolist()
         out.append(geom)

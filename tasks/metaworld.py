@@ -77,7 +77,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from tasks.geoms import GEOM_TYPES, body_label, render_geoms, visible_in_viewer
+from tasks.geoms import body_label, drawable_geoms, render_geoms, visible_in_viewer
 from tasks.protocol import TaskCapabilities
 from tasks.sharding import check_shard
 from tasks.specs import start_spec
@@ -239,10 +239,8 @@ class MetaWorldEnv(EnvBase):
         self._act_high = first.action_space.high.astype(np.float64)
         self._variant_obs = _variant_observations(env_name, int(variants_seed))  # [50, 39]
         model = first.model  # every env of the batch is built from the task's one asset
-        kinds = set(GEOM_TYPES)
         self._visible = visible_in_viewer(model)
-        drawn = sorted({int(model.geom_bodyid[g]) for g in range(model.ngeom)
-                        if int(model.geom_type[g]) in kinds and self._visible(g)})
+        drawn = sorted({int(model.geom_bodyid[g]) for g in drawable_geoms(model, self._visible, meshes=True)})
         #: the bodies that carry a drawn geom, whose poses run_episodes returns (body_pos / body_quat dim 2)
         self._body_ids = np.array(drawn, dtype=np.int64)
         self.body_names = [body_label(model, b) for b in drawn]
