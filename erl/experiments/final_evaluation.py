@@ -56,12 +56,15 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
     checkpoint is short of ``iterations`` are left out (still training). ``overrides`` (``{mode:
     [key=value, ...]}``) evaluates a mode's runs on a changed task throughout (a baseline trained
     elsewhere, e.g. on the task without the change). ``final_eval_jobs`` > 1 runs that many
-    evaluations at once, in processes of one thread each (the same reports as one at a time)."""
+    evaluations at once, in processes of one thread each (the same reports as one at a time).
+    Each evaluation is stored in its run directory and read from there while the checkpoint is the
+    same (:mod:`erl.experiments.evaluation_store`): a relaunched sweep evaluates only new runs."""
     from collections.abc import Mapping, Sequence
 
     import numpy as np
 
     from erl.evaluate import check_run, evaluate_runs
+    from erl.experiments.evaluation_store import evaluation_key, load_evaluation, store_evaluation
     from erl.run.checkpoint import load_checkpoint
     from erl.run.curves import mean_ci
 
@@ -90,8 +93,16 @@ def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tupl
                 finished.append((mode, seed, run_dir, list((overrides or {}).get(mode, ()))))
     calls = [(run_dir, base + list(variant)) for _, _, run_dir, base in finished
              for variant in [[], *variants.values()]]
-    reports = iter(list(evaluate_runs([(d, dict(episodes=episodes, overrides=o, num_threads=1)) for d, o in calls],
-                                      jobs)))
+    # an evaluation stored beside its checkpoint is read, not computed again (erl.experiments.evaluation_store)
+    keys = [evaluation_key(d, episodes, o) for d, o in calls]
+    stored = [load_evaluation(d, key) for (d, _), key in zip(calls, keys)]
+    todo = [i for i, report in enumerate(stored) if report is None]
+    computed = evaluate_runs([(calls[i][0], dict(episodes=episodes, overrides=calls[i][1], num_threads=1))
+                              for i in todo], jobs) if todo else ()
+    for i, report in zip(todo, computed):
+        store_evaluation(calls[i][0], keys[i], report)  # each as it is ready: an interrupted report keeps them
+        stored[i] = report
+    reports = iter(stored)
     per_seed, per_mode = [], []
     for mode in sorted(runs):
         rows = []

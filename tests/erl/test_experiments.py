@@ -6,6 +6,7 @@ subprocess); settings come from ``conf/experiments/<name>.yaml`` via ``load_conf
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -305,7 +306,9 @@ def test_replanning_final_evaluation_of_the_finished_checkpoints(tmp_path):
     # the variant: every episode succeeds within 10 m and 100 m/s
     assert all(r["success_rate_loose"] == 1.0 for r in per_seed) and modes["replan_25"]["success_rate_loose"] == 1.0
     assert modes["replan_None"]["success_loose_ci95_low"] == 1.0
-    # two evaluations at once, in processes: the same rows
+    # two evaluations at once, in processes: the same rows (computed again: the stored ones removed)
+    for stored in sweep.glob("*/seed_*/final_eval"):
+        shutil.rmtree(stored)
     assert final_evaluation(find_runs(sweep, ["replan_None", "replan_25"]), {**s, "final_eval_jobs": 2}) == (per_seed,
                                                                                                         per_mode)
     # a baseline evaluated on a changed task throughout (final_eval_baselines' overrides)

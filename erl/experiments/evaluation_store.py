@@ -1,0 +1,110 @@
+"""Final evaluations stored beside the checkpoint they evaluated, so that a report evaluates a
+finished run once: ``<run_dir>/final_eval/<key digest>.json`` holds :func:`erl.evaluate.evaluate_run`'s
+report, the key it answers (the checkpoint's SHA-256, the episodes, the overrides and
+:data:`REPORT_VERSION`) and what computed it (erl's commit, torch, MuJoCo, the platform).
+
+A sweep relaunched each session would otherwise evaluate every finished run again, and a stored
+number would move with the machine: the same evaluation agrees exactly on one machine but can
+differ by float rounding between machines (``docs/results/box_pushing_reference/README.md``).
+Delete a run's ``final_eval/`` to evaluate it again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any, Sequence
+
+__all__ = ["REPORT_VERSION", "STORE_DIR", "evaluation_key", "load_evaluation", "store_evaluation"]
+
+#: what :func:`erl.evaluate.evaluate_run`'s report holds and how it is computed; raise it when that
+#: changes (a key added, a metric defined otherwise): stored evaluations of another version are
+#: computed again rather than mixed into a table with the new ones
+REPORT_VERSION = 1
+#: the folder of a run directory that holds its stored evaluations
+STORE_DIR = "final_eval"
+#: what a stored report must hold for a final evaluation's row (erl.experiments.final_evaluation)
+_NEEDED = ("iteration", "interactions", "episodes", "eval/success_rate", "eval/success_rate_ci95")
+
+
+def _checkpoint_digest(run_dir: Path) -> str:
+    from erl.run.checkpoint import CHECKPOINT_NAME
+
+    digest = hashlib.sha256()
+    with open(run_dir / CHECKPOINT_NAME, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def evaluation_key(run_dir: str | Path, episodes: int, overrides: Sequence[str]) -> dict[str, Any]:
+    """What an evaluation of ``run_dir``'s checkpoint on ``episodes`` contexts with ``overrides``
+    answers to: equal keys, equal reports (on one machine)."""
+    return {"report_version": REPORT_VERSION, "checkpoint_sha256": _checkpoint_digest(Path(run_dir)),
+            "episodes": int(episodes), "overrides": [str(o) for o in overrides]}
+
+
+def _cpu() -> str:
+    """The CPU's model name (Linux), else what :mod:`platform` says: float rounding can differ by CPU."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _path(run_dir: Path, key: dict) -> Path:
+    name = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return run_dir / STORE_DIR / f"{name}.json"
+
+
+def load_evaluation(run_dir: str | Path, key: dict) -> dict[str, Any] | None:
+    """The report stored for ``key`` in ``run_dir`` (its ``run_dir`` entry set to ``run_dir``), or
+    None where there is none.
+
+    Raises:
+        ValueError: naming the file, if it is not a stored evaluation of this key (corrupt, or
+            written by something else): delete it to evaluate again.
+    """
+    run_dir = Path(run_dir)
+    path = _path(run_dir, key)
+    if not path.exists():
+        return None
+    fix = f"delete {path} to evaluate the checkpoint again"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path} is not a stored final evaluation ({type(exc).__name__}: {exc}); {fix}") from exc
+    report = data.get("report") if isinstance(data, dict) else None
+    if not isinstance(data, dict) or data.get("key") != key or not isinstance(report, dict):
+        raise ValueError(f"{path} does not hold the report of the evaluation it is named for ({key}); {fix}")
+    missing = [k for k in _NEEDED if k not in report]
+    if missing:
+        raise ValueError(f"{path}'s report lacks {missing} (it must hold {list(_NEEDED)}); {fix}")
+    return {**report, "run_dir": str(run_dir)}
+
+
+def store_evaluation(run_dir: str | Path, key: dict, report: dict[str, Any]) -> Path:
+    """Store ``report`` (:func:`erl.evaluate.evaluate_run`'s, for ``key``) in ``run_dir``, written
+    whole or not at all (a temp file renamed); returns its path."""
+    import mujoco
+    import torch
+
+    from erl.run.provenance import provenance
+
+    run_dir = Path(run_dir)
+    path = _path(run_dir, key)
+    path.parent.mkdir(exist_ok=True)
+    # the run directory is the reader's: an absolute path of the machine that computed it says nothing
+    kept = {k: v for k, v in report.items() if k != "run_dir"}
+    computed = {**provenance(), "torch": torch.__version__, "mujoco": mujoco.__version__,
+                "platform": platform.platform(), "cpu": _cpu()}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"key": key, "report": kept, "computed_with": computed}, indent=2) + "\n")
+    os.replace(tmp, path)
+    return path

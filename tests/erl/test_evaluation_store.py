@@ -1,0 +1,121 @@
+"""Final evaluations stored beside their checkpoint: read back while the checkpoint, the episodes,
+the overrides and the report version are the same, computed again otherwise, refused when corrupt."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from erl.experiments import evaluation_store
+from erl.experiments.common import load_config
+from erl.experiments.final_evaluation import final_evaluation
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    from short_runs import train_via_point
+
+    run_dir = tmp_path_factory.mktemp("store") / "seed_0"
+    train_via_point(run_dir, "algo=bbrl", "mp=bmp", "iterations=2", "eval_every=0", "seed=0")
+    return run_dir
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """How many evaluations :func:`final_evaluation` computes (not reads), call by call."""
+    import erl.evaluate
+
+    calls, real = [], erl.evaluate.evaluate_runs
+
+    def counting(todo, jobs=1):
+        calls.append(len(todo))
+        return real(todo, jobs)
+
+    monkeypatch.setattr(erl.evaluate, "evaluate_runs", counting)
+    return calls
+
+
+def _settings(**extra):
+    return load_config("replanning", "short", **{"iterations": 2, "final_eval_episodes": 8,
+                                                 "final_eval_variants": {}, **extra})
+
+
+def test_a_stored_evaluation_is_read_back_not_computed_again(finished_run, counted):
+    from erl.evaluate import evaluate_run
+
+    runs = {"bmp": {0: finished_run}}
+    store = finished_run / evaluation_store.STORE_DIR
+    for old in store.glob("*.json"):
+        old.unlink()
+    first = final_evaluation(runs, _settings())
+    assert counted == [1] and len(list(store.glob("*.json"))) == 1
+    again = final_evaluation(runs, _settings())
+    assert counted == [1] and again == first  # nothing left to evaluate
+    # the stored report is the evaluation's own, and says what computed it
+    (path,) = store.glob("*.json")
+    data = json.loads(path.read_text())
+    direct = evaluate_run(finished_run, episodes=8)
+    assert data["report"]["eval/success_rate"] == direct["eval/success_rate"] == first[0][0]["success_rate"]
+    assert data["report"]["eval/return"] == pytest.approx(direct["eval/return"], rel=0, abs=0)
+    assert "run_dir" not in data["report"]  # no absolute path of the machine that computed it
+    assert {"commit", "torch", "mujoco", "cpu"} <= set(data["computed_with"])
+    # other episodes, a variant, another report version: each its own evaluation
+    final_evaluation(runs, _settings(final_eval_episodes=4))
+    final_evaluation(runs, _settings(final_eval_variants={"loose": ["task.via_tol=10.0"]}))
+    assert counted == [1, 1, 1]  # the variant's base evaluation is the stored one
+    assert len(list(store.glob("*.json"))) == 3
+
+
+def test_a_changed_checkpoint_or_report_version_is_evaluated_again(finished_run, counted, monkeypatch):
+    from erl.run.checkpoint import load_checkpoint, save_checkpoint
+
+    runs = {"bmp": {0: finished_run}}
+    final_evaluation(runs, _settings())
+    monkeypatch.setattr(evaluation_store, "REPORT_VERSION", evaluation_store.REPORT_VERSION + 1)
+    final_evaluation(runs, _settings())
+    assert counted[-1] == 1
+    monkeypatch.undo()
+    ckpt = load_checkpoint(finished_run)
+    state = {k: v for k, v in ckpt.items() if k != "version"}
+    state["interactions"] = int(ckpt["interactions"]) + 1  # other bytes, the same policy
+    save_checkpoint(finished_run, state)
+    try:
+        (per_seed, _) = final_evaluation(runs, _settings())
+        assert per_seed[0]["interactions"] == int(ckpt["interactions"]) + 1
+    finally:
+        save_checkpoint(finished_run, {k: v for k, v in ckpt.items() if k != "version"})
+    assert counted[-1] == 1
+
+
+def test_a_corrupt_or_foreign_stored_evaluation_is_refused_by_name(finished_run):
+    runs = {"bmp": {0: finished_run}}
+    final_evaluation(runs, _settings())
+    key = evaluation_store.evaluation_key(finished_run, 8, [])
+    path = evaluation_store._path(finished_run, key)
+    good = path.read_text()
+    try:
+        path.write_text(good[: len(good) // 2])
+        with pytest.raises(ValueError, match=f"{path}.*delete it|{path} is not a stored final evaluation"):
+            final_evaluation(runs, _settings())
+        other = json.loads(good)
+        other["key"]["episodes"] = 4  # another evaluation's report under this one's name
+        path.write_text(json.dumps(other))
+        with pytest.raises(ValueError, match="does not hold the report of the evaluation it is named for"):
+            final_evaluation(runs, _settings())
+        del other["report"]["eval/success_rate"]
+        other["key"]["episodes"] = 8
+        path.write_text(json.dumps(other))
+        with pytest.raises(ValueError, match=r"lacks \['eval/success_rate'\]"):
+            final_evaluation(runs, _settings())
+    finally:
+        path.write_text(good)
