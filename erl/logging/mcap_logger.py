@@ -17,9 +17,10 @@ topic                        schema                     one message per
 ``/erl/train``               ``erl.TrainScalar``        ``log_scalar`` call: ``{iteration, name, value}``
 ``/erl/histogram``           ``erl.Histogram``          ``log_histogram`` call: counts and bin edges
 ``/erl/hparams``             ``erl.HParams``            ``log_hparams`` call (also an MCAP metadata record ``hparams``)
-``/tf``                      ``foxglove.FrameTransform`` state step and body: ``world -> ep{k} -> ep{k}/{body}``; also
-                                                        the task's ``render_spec`` frames, paths and targets
-                                                        (``ep{k}/{name}``) that are not bodies
+``/tf``                      ``foxglove.FrameTransform`` state step and body: ``world -> ep{k} -> ep{k}/{body}``, but
+                                                        for a step where the body rests (same pose before and after);
+                                                        also the task's ``render_spec`` frames, paths and
+                                                        targets (``ep{k}/{name}``) that are not bodies
 ``/scene``                   ``foxglove.SceneUpdate``   episode: ``render_geoms()`` as frame-locked cubes, spheres,
                                                         cylinders (capsule = cylinder + 2 spheres) and triangle
                                                         lists (meshes) in the body frames
@@ -437,6 +438,12 @@ class McapLogger(RolloutLogger):
                 pstr = [[[repr(x) for x in p] for p in step] for step in lists["body_pos"]]  # [T+1][B][3]
                 qstr = [[[repr(x) for x in q] for q in step] for step in lists["body_quat"]]  # [T+1][B][4]
 
+                def held(b: int, s: int) -> bool:
+                    """Whether body ``b`` rests at step ``s`` (the pose of the steps before and after): its /tf
+                    there is left out, as Foxglove interpolates between the transforms around it (the
+                    bodies welded to the world, resting objects); /erl/body_poses keeps every step."""
+                    return pstr[s - 1][b] == pstr[s][b] == pstr[s + 1][b] and qstr[s - 1][b] == qstr[s][b] == qstr[s + 1][b]
+
             def head(s: int) -> dict:
                 return {"iteration": it, "episode": k, "step": s, "sim_time": sim_time[s]}
 
@@ -473,6 +480,8 @@ class McapLogger(RolloutLogger):
                     sink.write_raw("body_poses", t_ns, data.encode())
                     sec, nsec = t_ns // 1_000_000_000, t_ns % 1_000_000_000
                     for b, (p, q) in enumerate(zip(ps, qs)):
+                        if 0 < s < T and held(b, s):
+                            continue
                         name = body_names[b] if b < len(body_names) else f"body_{b}"
                         parent_json, child_json = self._frames(frame_json, frame, name)
                         sink.write_raw("tf", t_ns, (_TF_TEMPLATE_STR % (

@@ -251,6 +251,50 @@ def test_torchrl_logger_interface_and_foxglove_layout(tmp_path, scene_episodes):
     shutil.rmtree(tmp_path)
 
 
+def test_a_resting_body_has_its_tf_only_where_a_viewer_needs_it(tmp_path, scene_episodes):
+    """A body's /tf is left out at the steps where it rests (the same pose before and after), and
+    kept at its first and last step and around each move: a lookup of the transforms written, the
+    latest at or before a step (exactly) or Foxglove's interpolation between the two around it (to
+    rounding), gives the logged pose at every step; /erl/body_poses keeps all steps."""
+    episodes, body_names, geoms, pos_std, vel_std = scene_episodes
+    episodes = episodes.clone()
+    bpos, bquat = episodes["body_pos"], episodes["body_quat"]
+    bpos[:, :, 1], bquat[:, :, 1] = bpos[:, :1, 1], bquat[:, :1, 1]  # welded to the world
+    bpos[:, :41, 2], bquat[:, :41, 2] = bpos[:, :1, 2], bquat[:, :1, 2]  # rests, then moves from step 41
+    bpos[:, 60:71, 3], bquat[:, 60:71, 3] = bpos[:, 60:61, 3], bquat[:, 60:61, 3]  # stops at steps 60-70
+    with McapLogger(tmp_path, log_every=1, num_episodes=N, dt=DT) as logger:
+        logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
+    with open(logger.path, "rb") as f:
+        reader = mcap.reader.make_reader(f)
+        tfs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/tf"])]
+    start = min(t["timestamp"]["sec"] * 10**9 + t["timestamp"]["nsec"] for t in tfs)
+
+    def steps(frame):
+        out = {}
+        for t in tfs:
+            if t["child_frame_id"] == frame:
+                ns = t["timestamp"]["sec"] * 10**9 + t["timestamp"]["nsec"] - start
+                out[round(ns / (DT * 1e9))] = [t["translation"][c] for c in "xyz"] + [t["rotation"][c] for c in "wxyz"]
+        return out
+
+    expected_steps = {1: {0, T}, 2: {0, 40, *range(41, T + 1)}, 3: set(range(T + 1)) - set(range(61, 70))}
+    for k in range(N):
+        for b in range(B):
+            written = steps(f"ep{k}/{body_names[b]}")
+            assert set(written) == expected_steps.get(b, set(range(T + 1))), (k, b)
+            truth = torch.cat([bpos[k, :, b], bquat[k, :, b]], -1).double()
+            keys = sorted(written)
+            for s in range(T + 1):
+                before = max(x for x in keys if x <= s)
+                after = min(x for x in keys if x >= s)
+                w = 0.0 if after == before else (s - before) / (after - before)
+                lo, hi = (torch.tensor(written[x], dtype=torch.float64) for x in (before, after))
+                assert torch.equal(lo, truth[s]), (k, b, s)  # exact: the pose written last
+                torch.testing.assert_close((1 - w) * lo + w * hi, truth[s], rtol=1e-15, atol=1e-15)
+    (it,) = read_mcap(tmp_path).iterations()
+    _assert_equal_td(episodes, it.data)
+
+
 def test_real_box_pushing_episodes_round_trip(tmp_path):
     box_pushing = pytest.importorskip("tasks.box_pushing")
     env = box_pushing.BoxPushingEnv(batch_size=[2])
