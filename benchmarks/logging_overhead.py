@@ -6,9 +6,12 @@ Per logger (rerun, MCAP, both): the time of ``log_episodes`` for ``--num-episode
 
 The reference is ``--reference-s`` if given; else one ``tasks.BoxPushingEnv(batch_size=[152]).run_episodes``
 call when ``tasks.box_pushing`` is importable (whose output is also what gets logged); else 1.0 s with
-synthetic box-pushing-shaped episodes.
+synthetic box-pushing-shaped episodes. ``--task push-v3`` (any Meta-World task) logs that task's
+episodes instead, its arm and objects as meshes, against one ``run_episodes`` call of 16 of them
+(a TCE iteration on Meta-World has 16 episodes).
 
     python benchmarks/logging_overhead.py [--reference-s 1.0] [--log-every 10] [--num-episodes 4] [--repeats 5]
+    python benchmarks/logging_overhead.py --task push-v3     # Meta-World: the Sawyer arm's meshes, 400 steps
 """
 
 from __future__ import annotations
@@ -34,13 +37,32 @@ SCALARS = ["train/success_rate", "train/return", "train/episode_length", "loss/p
            "diag/trust_region_cov", "perf/interactions_per_s"]
 
 
+def metaworld_episodes(env_name: str, num_envs: int):
+    """Meta-World episodes (its arm and objects drawn as meshes) of a random walk of the end effector
+    and gripper from the start: what ``reference_episodes`` returns, with the task's render spec."""
+    from tasks.metaworld import MetaWorldEnv
+
+    env = MetaWorldEnv(env_name, batch_size=[num_envs])
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    T, D = env.num_steps, td["init_pos"].shape[-1]
+    pos_des = td["init_pos"][:, None, :] + 0.005 * torch.randn(num_envs, T, D, generator=g).cumsum(1)
+    start = time.perf_counter()
+    episodes = env.run_episodes(pos_des, torch.zeros_like(pos_des))
+    seconds = time.perf_counter() - start
+    episodes.update(td.select(*[k for k in td.keys() if k not in episodes.keys()]))
+    return (episodes, list(env.body_names), env.render_geoms(), float(env.dt), seconds, f"tasks.MetaWorldEnv({env_name!r})",
+            env.render_spec)
+
+
 def reference_episodes(num_envs: int):
-    """(episodes, body_names, geoms, dt, seconds of one run_episodes call or None, source)."""
+    """(episodes, body_names, geoms, dt, seconds of one run_episodes call or None, source, render spec)."""
     try:
         from tasks.box_pushing import BoxPushingEnv
     except Exception as exc:  # noqa: BLE001 - the task may not exist yet
         episodes, names, geoms = synthetic_episodes(num_envs, 100, 7, 10)
-        return episodes, names, geoms, 0.01, None, f"synthetic (tasks.box_pushing not importable: {exc!r})"
+        return (episodes, names, geoms, 0.01, None, f"synthetic (tasks.box_pushing not importable: {exc!r})",
+                SYNTHETIC_RENDER)
     env = BoxPushingEnv(batch_size=[num_envs])
     td = env.reset()
     T = env.num_steps
@@ -49,15 +71,16 @@ def reference_episodes(num_envs: int):
     start = time.perf_counter()
     episodes = env.run_episodes(pos_des, vel_des)
     seconds = time.perf_counter() - start
-    return episodes, list(env.body_names), env.render_geoms(), float(env.dt), seconds, "tasks.BoxPushingEnv"
+    return (episodes, list(env.body_names), env.render_geoms(), float(env.dt), seconds, "tasks.BoxPushingEnv",
+            env.render_spec)
 
 
-def measure(make, episodes, names, geoms, dt, args) -> dict:
+def measure(make, episodes, names, geoms, dt, render, args) -> dict:
     N, T, D = episodes["pos_des"].shape
     std = 0.05 * torch.rand(N, T, D)
     with tempfile.TemporaryDirectory() as tmp:
         logger = make(tmp, dt)
-        kw = dict(geoms=geoms, body_names=names, pos_std=std, vel_std=std, force=True, render=SYNTHETIC_RENDER)
+        kw = dict(geoms=geoms, body_names=names, pos_std=std, vel_std=std, force=True, render=render)
         logger.log_episodes(0, episodes, **kw)  # warm-up (first-call imports, scene)
         ep_ms, sc_ms = [], []
         for it in range(1, args.repeats + 1):
@@ -86,13 +109,18 @@ def main(argv=None) -> int:
     parser.add_argument("--reference-s", type=float, default=None, help="time of one training iteration (s)")
     parser.add_argument("--log-every", type=int, default=10, help="logging interval (iterations); default 10")
     parser.add_argument("--num-episodes", type=int, default=4)
-    parser.add_argument("--num-envs", type=int, default=152)
+    parser.add_argument("--num-envs", type=int, default=None, help="episodes per run_episodes call; default 152 "
+                        "(box pushing's batch), 16 for Meta-World")
+    parser.add_argument("--task", default="box_pushing", help="box_pushing, or a Meta-World task (push-v3, ...)")
     parser.add_argument("--num-scalars", type=int, default=len(SCALARS))
     parser.add_argument("--repeats", type=int, default=5, help="timed log_episodes calls per logger")
     parser.add_argument("--target", type=float, default=0.05, help="overhead target (fraction)")
     args = parser.parse_args(argv)
 
-    episodes, names, geoms, dt, measured, source = reference_episodes(args.num_envs)
+    if args.task == "box_pushing":
+        episodes, names, geoms, dt, measured, source, render = reference_episodes(args.num_envs or 152)
+    else:
+        episodes, names, geoms, dt, measured, source, render = metaworld_episodes(args.task, args.num_envs or 16)
     reference = args.reference_s if args.reference_s is not None else (measured if measured is not None else 1.0)
     ref_src = ("--reference-s" if args.reference_s is not None else
                ("one run_episodes call" if measured is not None else "default 1.0 s"))
@@ -114,7 +142,7 @@ def main(argv=None) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name, make in makers.items():
-            r = measure(make, episodes, names, geoms, dt, args)
+            r = measure(make, episodes, names, geoms, dt, render, args)
             per_it = r["scalars_ms"] + r["episodes_ms"] / args.log_every
             ratio = per_it / (1e3 * reference)
             worst = max(worst, ratio) if name != "rerun+mcap" else worst

@@ -86,14 +86,53 @@ _POS_INF = "__erl_+inf__"
 _NEG_INF = "__erl_-inf__"
 
 
+#: 10**n for n = 0..22, exact as doubles (5**22 < 2**53)
+_POW10 = np.array([float(10**n) for n in range(23)])
+
+
+def _short_doubles(array: np.ndarray) -> np.ndarray:
+    """A float32 (float16) ``array`` as doubles of few decimal digits: each value rounded to the
+    fewest significant digits (1 to 9) whose nearest double casts back to the same value, so that
+    its ``repr`` is that short decimal; the exact double where none is found (beyond 1e-14..1e21).
+
+    numpy finds the shortest decimals too (``astype(str)``), but formats value by value, about 1 µs
+    each; this is vectorised. The division ``r / 10**n`` of exact integers is correctly rounded,
+    hence the double nearest to the decimal ``r·10^-n``; every pick is checked by the cast back."""
+    x = array.astype(np.float64)
+    out = x.copy()
+    nonzero = np.isfinite(x) & (x != 0)
+    e = np.zeros(x.shape, dtype=np.int64)
+    e[nonzero] = np.floor(np.log10(np.abs(x[nonzero])))
+    todo = nonzero & (e >= -14) & (e <= 21)  # where every 10**n used is exact
+    # a float32 whose shortest decimal has j <= 6 digits is within 2**-24 (relative) of it, far inside
+    # half a unit of the 6th digit (>= 5e-7 relative): rounding to 6 digits finds that decimal, and the
+    # search starts there; a float16 (2**-11) needs every count from 1
+    for k in range(6 if array.dtype == np.float32 else 1, 10):
+        if not todo.any():
+            break
+        n = np.where(todo, k - 1 - e, 0)
+        p = _POW10[np.minimum(np.abs(n), 22)]
+        y = np.where(n >= 0, np.round(x * p) / p, np.round(x / p) * p)
+        with np.errstate(over="ignore"):  # a rounding up past the dtype's largest value: inf, not a match
+            ok = todo & (y.astype(array.dtype) == array)
+        out[ok] = y[ok]
+        todo &= ~ok
+    return out
+
+
 def json_floats(array: np.ndarray) -> Any:
     """Nested Python lists of ``array`` that :func:`dumps` encodes exactly and as standard JSON.
 
-    Floats go through ``float()`` (``tolist``), whose shortest ``repr`` parses back to the same double,
-    hence the same float32. JSON has no NaN/Inf: NaN is written as ``null`` and ±Inf as ``±1e999``
-    (which ``json.loads`` and JavaScript's ``JSON.parse`` read back as ±Infinity).
+    Floats go through ``float()`` (``tolist``), whose shortest ``repr`` parses back to the same double.
+    A float32 (float16) array goes first through its shortest decimals (:func:`_short_doubles`):
+    JSON text about half as long as the float32's exact double (``0.6`` rather than
+    ``0.6000000238418579``), which :func:`from_json_floats`'s cast to the recorded dtype reads back
+    exactly. JSON has no NaN/Inf: NaN is written as ``null`` and ±Inf
+    as ``±1e999`` (which ``json.loads`` and JavaScript's ``JSON.parse`` read back as ±Infinity).
     """
     array = np.asarray(array)
+    if array.dtype in (np.float32, np.float16):
+        array = _short_doubles(array)
     if array.dtype.kind != "f" or np.isfinite(array).all():
         return array.tolist()
     obj = np.array(array.astype(np.float64), dtype=object)

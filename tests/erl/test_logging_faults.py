@@ -174,18 +174,38 @@ class _FullDisk:
         return getattr(self.raw, name)
 
 
-@pytest.mark.parametrize("room", [3000, 0])  # the disk fills inside a record / exactly at a record's end
-def test_a_full_disk_names_the_file_and_keeps_it_readable(room, tmp_path):
+def _record_writes(run_dir, episodes, td, body_names, geoms) -> list[int]:
+    """The sizes of the writes that logging ``td`` after ``episodes`` makes (whole records each)."""
+    logger = McapLogger(run_dir, log_every=1, num_episodes=N, dt=DT, chunk_size=4096)
+    logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
+    sizes, file = [], logger.experiment.file
+    write = file.write
+    file.write = lambda data: sizes.append(memoryview(data).nbytes) or write(data)
+    logger.log_episodes(1, td)
+    logged = list(sizes)
+    logger.close()
+    return logged
+
+
+@pytest.mark.parametrize("inside", [True, False])  # the disk fills inside a record / exactly at a record's end
+def test_a_full_disk_names_the_file_and_keeps_it_readable(inside, tmp_path):
     import mcap.reader
 
+    episodes, body_names, geoms = synthetic_episodes(N, T, D, B, seed=7)
+    td = episodes.clone()
+    td["pos"] = td["pos"] + 1
+    room = 0
+    if inside:  # halfway into the second batch's largest record before its last chunk (which holds the
+        # batch's summary) and that chunk's index: its freed part holds the footer
+        sizes = _record_writes(tmp_path / "dry", episodes, td, body_names, geoms)
+        big = max(range(len(sizes) - 3), key=sizes.__getitem__)  # a flush writes [pending, chunk, index]
+        assert sizes[big] > 200
+        room = sum(sizes[:big]) + sizes[big] // 2
     run_dir = tmp_path / "run"
     logger = McapLogger(run_dir, log_every=1, num_episodes=N, dt=DT, chunk_size=4096)
-    episodes, body_names, geoms = synthetic_episodes(N, T, D, B, seed=7)
     assert logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
     written = logger.path.stat().st_size
     logger.experiment.file.raw = _FullDisk(logger.experiment.file.raw, room)
-    td = episodes.clone()
-    td["pos"] = td["pos"] + 1
     with pytest.warns(LoggingFailedWarning) as record:
         assert logger.log_episodes(1, td) is False
     message = str(record[0].message)

@@ -244,11 +244,44 @@ def test_torchrl_logger_interface_and_foxglove_layout(tmp_path, scene_episodes):
     link0 = [m for m in tfs if m["child_frame_id"] == "ep0/link0"]
     assert len(link0) == T + 1 and link0[0]["parent_frame_id"] == "ep0"
     q = episodes["body_quat"][0, 0, 0]
-    assert [link0[0]["rotation"][c] for c in "wxyz"] == q.tolist()
+    assert torch.equal(torch.tensor([link0[0]["rotation"][c] for c in "wxyz"], dtype=torch.float64).float(), q)
     run = read_mcap(logger.path)
     assert run.scalars["train/return"][1].tolist() == [3.0]
     assert run.histograms[0]["name"] == "diag/entropy" and sum(run.histograms[0]["counts"]) == 100
     shutil.rmtree(tmp_path)
+
+
+def test_float32_is_written_as_its_shortest_decimal_and_read_back_exactly():
+    """json_floats writes a float32 as the shortest decimal that names it (``0.6``, not the
+    double ``0.6000000238418579``; numpy's, between 1e-14 and 1e21), and any JSON reader's double,
+    cast to float32, is the same bits: random bit patterns over the whole range, subnormals and
+    the extremes."""
+    import numpy as np
+
+    from erl.logging.episode import dumps, from_json_floats, json_floats
+
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 2**32, size=200_000, dtype=np.uint64).astype(np.uint32)
+    special = np.array([0.0, -0.0, 0.6, 1.0, np.finfo(np.float32).max, np.finfo(np.float32).tiny,
+                        np.finfo(np.float32).smallest_subnormal, -np.finfo(np.float32).smallest_subnormal,
+                        np.nextafter(np.float32(1), np.float32(2))], dtype=np.float32)
+    values = np.concatenate([bits.view(np.float32), special])
+    values = values[np.isfinite(values)]
+    text = dumps(json_floats(values)).decode()
+    back = np.array(json.loads(text), dtype=np.float64).astype(np.float32)
+    assert np.array_equal(back.view(np.uint32), values.view(np.uint32))  # -0.0 too
+    assert json.loads(dumps(json_floats(np.float32([0.6, -1.5e-3])))) == [0.6, -0.0015]
+    # between 1e-14 and 1e21 the decimals are the shortest, numpy's own (formatted value by value)
+    typical = np.concatenate([  # and values of few digits, at every count of digits
+        (rng.choice([-1.0, 1.0], 20_000) * 10.0 ** rng.uniform(-13.9, 20.9, 20_000)).astype(np.float32),
+        (rng.integers(1, 10**6, 6_000) * 10.0 ** rng.integers(-13, 14, 6_000)).astype(np.float32),
+        np.float32([0.5, 1.0, 0.1, 0.25, 100.0, 1e-5, 3e7, 123456.0, 1234567.0, 0.001, 9.999999, 2.0**-20])])
+    assert [repr(x) for x in json_floats(typical)] == [repr(float(x)) for x in typical.astype(str)]
+    assert len(dumps(json_floats(typical))) < 0.7 * len(dumps(typical.astype(np.float64).tolist()))
+    half = np.array([0.1, 65504.0, 6e-8], dtype=np.float16)
+    assert torch.equal(from_json_floats(json.loads(dumps(json_floats(half))), torch.float16, [3]), torch.from_numpy(half))
+    # non-finite values keep their encoding
+    assert dumps(json_floats(np.float32([np.nan, np.inf, -np.inf, 0.25]))) == b"[null,1e999,-1e999,0.25]"
 
 
 def test_a_resting_body_has_its_tf_only_where_a_viewer_needs_it(tmp_path, scene_episodes):
@@ -282,15 +315,15 @@ def test_a_resting_body_has_its_tf_only_where_a_viewer_needs_it(tmp_path, scene_
         for b in range(B):
             written = steps(f"ep{k}/{body_names[b]}")
             assert set(written) == expected_steps.get(b, set(range(T + 1))), (k, b)
-            truth = torch.cat([bpos[k, :, b], bquat[k, :, b]], -1).double()
+            truth = torch.cat([bpos[k, :, b], bquat[k, :, b]], -1)
             keys = sorted(written)
             for s in range(T + 1):
                 before = max(x for x in keys if x <= s)
                 after = min(x for x in keys if x >= s)
                 w = 0.0 if after == before else (s - before) / (after - before)
                 lo, hi = (torch.tensor(written[x], dtype=torch.float64) for x in (before, after))
-                assert torch.equal(lo, truth[s]), (k, b, s)  # exact: the pose written last
-                torch.testing.assert_close((1 - w) * lo + w * hi, truth[s], rtol=1e-15, atol=1e-15)
+                assert torch.equal(lo.float(), truth[s]), (k, b, s)  # exact: the pose written last
+                torch.testing.assert_close((1 - w) * lo + w * hi, lo, rtol=1e-15, atol=1e-15)
     (it,) = read_mcap(tmp_path).iterations()
     _assert_equal_td(episodes, it.data)
 
