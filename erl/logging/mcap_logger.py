@@ -17,10 +17,11 @@ topic                        schema                     one message per
 ``/erl/train``               ``erl.TrainScalar``        ``log_scalar`` call: ``{iteration, name, value}``
 ``/erl/histogram``           ``erl.Histogram``          ``log_histogram`` call: counts and bin edges
 ``/erl/hparams``             ``erl.HParams``            ``log_hparams`` call (also an MCAP metadata record ``hparams``)
-``/tf``                      ``foxglove.FrameTransform`` state step and body: ``world -> ep{k} -> ep{k}/{body}``, but
-                                                        for a step where the body rests (same pose before and after);
-                                                        also the task's ``render_spec`` frames, paths and
-                                                        targets (``ep{k}/{name}``) that are not bodies
+``/tf``                      ``foxglove.FrameTransforms`` state step: ``ep{k} -> ep{k}/{body}`` of the bodies but
+                                                        those that rest there (same pose before and after) and
+                                                        of the task's ``render_spec`` frames and paths that are
+                                                        not bodies; at the start ``world -> ep{k}`` and the
+                                                        targets (``ep{k}/{name}``)
 ``/scene``                   ``foxglove.SceneUpdate``   episode: ``render_geoms()`` as frame-locked cubes, spheres,
                                                         cylinders (capsule = cylinder + 2 spheres) and triangle
                                                         lists (meshes) in the body frames
@@ -151,17 +152,22 @@ SCHEMAS: dict[str, tuple[str, dict]] = {
             }},
         },
     }),
-    "tf": ("foxglove.FrameTransform", {
-        "title": "foxglove.FrameTransform",
-        "description": "A transform between two reference frames in 3D space",
+    "tf": ("foxglove.FrameTransforms", {
+        "title": "foxglove.FrameTransforms",
+        "description": "An array of FrameTransform messages",
         "type": "object",
-        "properties": {
-            "timestamp": {**_TIME, "description": "Timestamp of transform"},
-            "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-            "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-            "translation": {**_VEC3, "description": "Translation component of the transform"},
-            "rotation": {**_QUAT, "description": "Rotation component of the transform"},
-        },
+        "properties": {"transforms": {"type": "array", "description": "Array of transforms", "items": {
+            "title": "foxglove.FrameTransform",
+            "description": "A transform between two reference frames in 3D space",
+            "type": "object",
+            "properties": {
+                "timestamp": {**_TIME, "description": "Timestamp of transform"},
+                "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+                "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+                "translation": {**_VEC3, "description": "Translation component of the transform"},
+                "rotation": {**_QUAT, "description": "Rotation component of the transform"},
+            },
+        }}},
     }),
 }
 
@@ -448,12 +454,12 @@ class McapLogger(RolloutLogger):
                 return {"iteration": it, "episode": k, "step": s, "sim_time": sim_time[s]}
 
             frame = f"ep{k}"
-            sink.write("tf", base, self._tf(base, "world", frame, [0.0, k * self.episode_spacing, 0.0],
-                                            [1.0, 0.0, 0.0, 0.0]))
+            fixed = [self._tf(base, "world", frame, [0.0, k * self.episode_spacing, 0.0], [1.0, 0.0, 0.0, 0.0])]
             for name, entry in targets.items():
                 quat = record.get(entry["orientation"] or "", k)
-                sink.write("tf", base, self._tf(base, frame, f"{frame}/{name}", json_floats(record.get(entry["position"], k)),
-                                                _IDENTITY if quat is None else json_floats(quat)))
+                fixed.append(self._tf(base, frame, f"{frame}/{name}", json_floats(record.get(entry["position"], k)),
+                                      _IDENTITY if quat is None else json_floats(quat)))
+            sink.write("tf", base, {"transforms": fixed})
             if scene.geoms:
                 sink.write("scene_update", base, _scene_update(base, frame, scene,
                                                                set(body_names) | set(moving) | set(targets)))
@@ -469,9 +475,10 @@ class McapLogger(RolloutLogger):
                             msg[fld] = lists[key][s - 1] if s >= 1 else None
                 sink.write("joint_state", t_ns, msg)
 
+                tfs = []  # the step's transforms, one /tf message
                 for name, (pos_key, quat_key) in moving.items():
                     q = lists[quat_key][s] if quat_key in lists else _IDENTITY
-                    self._write_tf(t_ns, *self._frames(frame_json, frame, name), lists[pos_key][s], q, finite)
+                    tfs.append(self._tf_json(t_ns, *self._frames(frame_json, frame, name), lists[pos_key][s], q, finite))
 
                 if fast_bodies:  # format each float once, for /erl/body_poses and /tf
                     ps, qs = pstr[s], qstr[s]
@@ -484,8 +491,8 @@ class McapLogger(RolloutLogger):
                             continue
                         name = body_names[b] if b < len(body_names) else f"body_{b}"
                         parent_json, child_json = self._frames(frame_json, frame, name)
-                        sink.write_raw("tf", t_ns, (_TF_TEMPLATE_STR % (
-                            sec, nsec, parent_json, child_json, p[0], p[1], p[2], q[1], q[2], q[3], q[0])).encode())
+                        tfs.append(_TF_TEMPLATE_STR % (sec, nsec, parent_json, child_json, p[0], p[1], p[2], q[1], q[2],
+                                                       q[3], q[0]))
                 elif "body_pos" in lists:
                     bpos = lists["body_pos"][s]
                     bquat = lists["body_quat"][s] if "body_quat" in lists else None
@@ -493,7 +500,9 @@ class McapLogger(RolloutLogger):
                     for b, p in enumerate(bpos):
                         name = body_names[b] if b < len(body_names) else f"body_{b}"
                         q = bquat[b] if bquat is not None else _IDENTITY
-                        self._write_tf(t_ns, *self._frames(frame_json, frame, name), p, q, finite)
+                        tfs.append(self._tf_json(t_ns, *self._frames(frame_json, frame, name), p, q, finite))
+                if tfs:
+                    sink.write_raw("tf", t_ns, ('{"transforms":[' + ",".join(tfs) + "]}").encode())
 
                 if s >= 1:
                     sink.write("reward", t_ns, {**head(s), **{fld: lists[key][s - 1]
@@ -519,14 +528,12 @@ class McapLogger(RolloutLogger):
             "rotation": _quat_wxyz(q_wxyz),
         }
 
-    def _write_tf(self, t_ns: int, parent_json: str, child_json: str, p, q_wxyz, finite: bool) -> None:
-        """A ``foxglove.FrameTransform``; formatted directly when finite (json.dumps is the hot spot)."""
+    def _tf_json(self, t_ns: int, parent_json: str, child_json: str, p, q_wxyz, finite: bool) -> str:
+        """A ``foxglove.FrameTransform`` as JSON; formatted directly when finite (json.dumps is the hot spot)."""
         if finite:  # %r of a finite float is exactly what json.dumps writes
-            data = _TF_TEMPLATE % (t_ns // 1_000_000_000, t_ns % 1_000_000_000, parent_json, child_json,
+            return _TF_TEMPLATE % (t_ns // 1_000_000_000, t_ns % 1_000_000_000, parent_json, child_json,
                                    p[0], p[1], p[2], q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0])
-            self._sink.write_raw("tf", t_ns, data.encode())
-        else:
-            self._sink.write("tf", t_ns, self._tf(t_ns, json.loads(parent_json), json.loads(child_json), p, q_wxyz))
+        return dumps(self._tf(t_ns, json.loads(parent_json), json.loads(child_json), p, q_wxyz)).decode()
 
     @staticmethod
     def _frames(cache: dict, frame: str, name: str) -> tuple[str, str]:

@@ -228,17 +228,23 @@ def test_torchrl_logger_interface_and_foxglove_layout(tmp_path, scene_episodes):
         assert all(c.message_encoding == "json" for c in channels.values())
         assert all(s.encoding == "jsonschema" for s in schemas.values())
         tf_schema = schemas[channels["/tf"].schema_id]
-        assert tf_schema.name == "foxglove.FrameTransform"
-        assert set(json.loads(tf_schema.data)["properties"]) == {
+        assert tf_schema.name == "foxglove.FrameTransforms"  # a step's transforms in one message
+        assert set(json.loads(tf_schema.data)["properties"]["transforms"]["items"]["properties"]) == {
             "timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
         assert schemas[channels["/scene"].schema_id].name == "foxglove.SceneUpdate"
-        tfs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/tf"])]
+        messages = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=["/tf"])]
         (scene,) = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/scene"])]
     entities = {e["frame_id"]: e for e in scene["entities"]}
     assert all(e["frame_locked"] for e in entities.values())
     assert len(entities["ep0/link0"]["cylinders"]) == 1 and len(entities["ep0/link0"]["spheres"]) == 2  # capsule
     assert entities["ep0/box"]["cubes"][0]["size"] == {"x": 0.1, "y": 0.1, "z": 0.02}  # 2 * MuJoCo half sizes
     assert "ep0" in entities  # the world-fixed table
+    assert all(set(m) == {"transforms"} for _, m in messages)
+    # one message per step (T + 1 of them) of the logged episode and one at its start, each transform at its time
+    assert len(messages) == T + 2
+    assert all(t["timestamp"]["sec"] * 10**9 + t["timestamp"]["nsec"] == time for time, m in messages
+               for t in m["transforms"])
+    tfs = [t for _, m in messages for t in m["transforms"]]
     assert set(tfs[0]) == {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
     assert set(tfs[0]["timestamp"]) == {"sec", "nsec"} and set(tfs[0]["rotation"]) == set("xyzw")
     link0 = [m for m in tfs if m["child_frame_id"] == "ep0/link0"]
@@ -299,7 +305,7 @@ def test_a_resting_body_has_its_tf_only_where_a_viewer_needs_it(tmp_path, scene_
         logger.log_episodes(0, episodes, geoms=geoms, body_names=body_names, render=SYNTHETIC_RENDER)
     with open(logger.path, "rb") as f:
         reader = mcap.reader.make_reader(f)
-        tfs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/tf"])]
+        tfs = [t for _, _, m in reader.iter_messages(topics=["/tf"]) for t in json.loads(m.data)["transforms"]]
     start = min(t["timestamp"]["sec"] * 10**9 + t["timestamp"]["nsec"] for t in tfs)
 
     def steps(frame):
