@@ -1,16 +1,20 @@
 """Final evaluations stored beside the checkpoint they evaluated, so that a report evaluates a
 finished run once: ``<run_dir>/final_eval/<key digest>.json`` holds :func:`erl.evaluate.evaluate_run`'s
-report, the key it answers (the checkpoint's SHA-256, the episodes, the overrides and
-:data:`REPORT_VERSION`) and what computed it (erl's commit, torch, MuJoCo, the platform).
+report, the key it answers (the checkpoint's SHA-256, the evaluated code's, the versions of the
+libraries it runs on, the episodes, the overrides and :data:`REPORT_VERSION`) and what computed it (erl's commit, torch, MuJoCo, the CPU).
 
 A sweep relaunched each session would otherwise evaluate every finished run again, and a stored
 number would move with the machine: the same evaluation agrees exactly on one machine but can
 differ by float rounding between machines (``docs/results/box_pushing_reference/README.md``).
-Delete a run's ``final_eval/`` to evaluate it again.
+The key also holds a digest of the code an evaluation runs (:data:`EVALUATION_CODE`: the tasks,
+the MPs, the policy, the episodic environments, erl's evaluation and the config it builds from),
+so that a change there (a task's reward, an MP's basis) evaluates again rather than reading a
+number the code no longer gives. Delete a run's ``final_eval/`` to evaluate it again.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -18,7 +22,8 @@ import platform
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["REPORT_VERSION", "STORE_DIR", "evaluation_key", "load_evaluation", "store_evaluation"]
+__all__ = ["REPORT_VERSION", "STORE_DIR", "EVALUATION_CODE", "LIBRARIES", "code_digest", "libraries",
+           "evaluation_key", "load_evaluation", "store_evaluation"]
 
 #: what :func:`erl.evaluate.evaluate_run`'s report holds and how it is computed; raise it when that
 #: changes (a key added, a metric defined otherwise): stored evaluations of another version are
@@ -26,6 +31,13 @@ __all__ = ["REPORT_VERSION", "STORE_DIR", "evaluation_key", "load_evaluation", "
 REPORT_VERSION = 1
 #: the folder of a run directory that holds its stored evaluations
 STORE_DIR = "final_eval"
+#: the code a final evaluation runs, by package and path inside it (a folder: every file below it);
+#: wider than needed rather than narrower, since a file left out would let a stale number through
+EVALUATION_CODE = {
+    "tasks": [""], "mp": [""],
+    "erl": ["collect", "nets", "evaluate.py", "episode.py", "algos/kinodynamic.py", "run/config.py", "run/setup.py",
+            "run/safe_config.py", "run/devices.py", "run/checkpoint.py", "run/signatures.py"],
+}
 #: what a stored report must hold for a final evaluation's row (erl.experiments.final_evaluation)
 _NEEDED = ("iteration", "interactions", "episodes", "eval/success_rate", "eval/success_rate_ci95")
 
@@ -40,11 +52,50 @@ def _checkpoint_digest(run_dir: Path) -> str:
     return digest.hexdigest()
 
 
+@functools.cache
+def code_digest() -> str:
+    """SHA-256 over the files of :data:`EVALUATION_CODE` as this process imports them (their paths
+    inside their packages and their bytes; compiled caches left out)."""
+    import importlib
+
+    digest = hashlib.sha256()
+    for package, parts in sorted(EVALUATION_CODE.items()):
+        root = Path(importlib.import_module(package).__file__).parent
+        for part in parts:
+            target = root / part
+            files = sorted(f for f in target.rglob("*") if f.is_file()) if target.is_dir() else [target]
+            for f in files:
+                if "__pycache__" in f.parts or f.suffix in (".pyc", ".pyo"):
+                    continue
+                digest.update(f"{package}/{f.relative_to(root).as_posix()}\0".encode())
+                digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
 def evaluation_key(run_dir: str | Path, episodes: int, overrides: Sequence[str]) -> dict[str, Any]:
     """What an evaluation of ``run_dir``'s checkpoint on ``episodes`` contexts with ``overrides``
     answers to: equal keys, equal reports (on one machine)."""
     return {"report_version": REPORT_VERSION, "checkpoint_sha256": _checkpoint_digest(Path(run_dir)),
-            "episodes": int(episodes), "overrides": [str(o) for o in overrides]}
+            "code_sha256": code_digest(), "libraries": libraries(), "episodes": int(episodes),
+            "overrides": [str(o) for o in overrides]}
+
+
+#: the libraries whose versions an evaluation's numbers depend on (the physics, its assets, the policy)
+LIBRARIES = ("mujoco", "torch", "numpy", "gymnasium", "metaworld")
+
+
+@functools.cache
+def libraries() -> dict[str, str | None]:
+    """The installed versions of :data:`LIBRARIES` (None where one is not installed)."""
+    from importlib import metadata
+
+    versions = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
 
 
 def _cpu() -> str:

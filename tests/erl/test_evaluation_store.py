@@ -97,6 +97,45 @@ def test_a_changed_checkpoint_or_report_version_is_evaluated_again(finished_run,
     assert counted[-1] == 1
 
 
+def test_other_code_or_libraries_are_evaluated_again(finished_run, counted, monkeypatch):
+    runs = {"bmp": {0: finished_run}}
+    final_evaluation(runs, _settings())
+    monkeypatch.setattr(evaluation_store, "code_digest", lambda: "0" * 64)  # a task or MP file changed
+    final_evaluation(runs, _settings())
+    assert counted[-1] == 1
+    monkeypatch.setattr(evaluation_store, "libraries", lambda: {"mujoco": "9.9.9"})
+    final_evaluation(runs, _settings())
+    assert counted[-1] == 1
+
+
+def test_the_code_digest_covers_every_named_file_and_follows_their_bytes(tmp_path, monkeypatch):
+    evaluation_store.code_digest.cache_clear()
+    real = evaluation_store.code_digest()  # every part of EVALUATION_CODE exists (a missing one raises)
+    assert len(real) == 64
+    package = tmp_path / "fake_tasks"
+    (package / "assets").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "env.py").write_text("REWARD = 1.0\n")
+    (package / "assets" / "scene.xml").write_text("<mujoco/>\n")
+    (package / "__pycache__").mkdir()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(evaluation_store, "EVALUATION_CODE", {"fake_tasks": [""]})
+    digests = []
+    for change in (None, ("__pycache__/env.cpython-311.pyc", b"\0"), ("env.py", b"REWARD = 2.0\n"),
+                   ("assets/scene.xml", b"<mujoco model='b'/>\n")):
+        if change:
+            (package / change[0]).write_bytes(change[1])
+        evaluation_store.code_digest.cache_clear()
+        digests.append(evaluation_store.code_digest())
+    evaluation_store.code_digest.cache_clear()
+    assert digests[0] == digests[1]  # a compiled cache is not code
+    assert len(set(digests[1:])) == 3  # a changed module, a changed asset
+    monkeypatch.setattr(evaluation_store, "EVALUATION_CODE", {"fake_tasks": ["missing.py"]})
+    with pytest.raises(FileNotFoundError):
+        evaluation_store.code_digest()
+    evaluation_store.code_digest.cache_clear()
+
+
 def test_a_corrupt_or_foreign_stored_evaluation_is_refused_by_name(finished_run):
     runs = {"bmp": {0: finished_run}}
     final_evaluation(runs, _settings())
