@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import platform
+import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -140,9 +141,11 @@ def load_evaluation(run_dir: str | Path, key: dict) -> dict[str, Any] | None:
     return {**report, "run_dir": str(run_dir)}
 
 
-def store_evaluation(run_dir: str | Path, key: dict, report: dict[str, Any]) -> Path:
+def store_evaluation(run_dir: str | Path, key: dict, report: dict[str, Any]) -> Path | None:
     """Store ``report`` (:func:`erl.evaluate.evaluate_run`'s, for ``key``) in ``run_dir``, written
-    whole or not at all (a temp file renamed); returns its path."""
+    whole or not at all (a temp file renamed); returns its path, or None with a warning where the
+    run directory cannot be written (read-only results: the report goes on, evaluated again next
+    time)."""
     import mujoco
     import torch
 
@@ -150,12 +153,18 @@ def store_evaluation(run_dir: str | Path, key: dict, report: dict[str, Any]) -> 
 
     run_dir = Path(run_dir)
     path = _path(run_dir, key)
-    path.parent.mkdir(exist_ok=True)
     # the run directory is the reader's: an absolute path of the machine that computed it says nothing
     kept = {k: v for k, v in report.items() if k != "run_dir"}
     computed = {**provenance(), "torch": torch.__version__, "mujoco": mujoco.__version__,
                 "platform": platform.platform(), "cpu": _cpu()}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"key": key, "report": kept, "computed_with": computed}, indent=2) + "\n")
-    os.replace(tmp, path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # per process: two storing one key do not collide
+    try:
+        path.parent.mkdir(exist_ok=True)
+        tmp.write_text(json.dumps({"key": key, "report": kept, "computed_with": computed}, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        warnings.warn(f"could not store the final evaluation of {run_dir} in {path} ({type(exc).__name__}: {exc}); "
+                      "it is used now and computed again next time", RuntimeWarning, stacklevel=2)
+        return None
     return path

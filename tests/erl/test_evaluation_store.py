@@ -158,3 +158,19 @@ def test_a_corrupt_or_foreign_stored_evaluation_is_refused_by_name(finished_run)
             final_evaluation(runs, _settings())
     finally:
         path.write_text(good)
+
+
+def test_a_run_directory_that_cannot_be_written_costs_a_warning_not_the_report(finished_run, counted, monkeypatch):
+    runs = {"bmp": {0: finished_run}}
+    expected = final_evaluation(runs, _settings(final_eval_episodes=3))
+    for stored in (finished_run / evaluation_store.STORE_DIR).glob("*.json"):
+        stored.unlink()
+
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(type(finished_run), "write_text", refuse)
+    with pytest.warns(RuntimeWarning, match=f"could not store the final evaluation of {finished_run}.*Permission denied"):
+        assert final_evaluation(runs, _settings(final_eval_episodes=3)) == expected
+    monkeypatch.undo()
+    assert not list((finished_run / evaluation_store.STORE_DIR).glob("*"))  # no temp file left
