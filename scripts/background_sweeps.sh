@@ -7,7 +7,7 @@
 #   bash scripts/background_sweeps.sh collect   # the worktrees' runs into this checkout (then redraw, commit)
 #   bash scripts/background_sweeps.sh redraw    # the figures, tables and statements of what this checkout holds
 #   bash scripts/background_sweeps.sh start     # (re)create idle worktrees at HEAD and start what is not running
-#   bash scripts/background_sweeps.sh status    # what runs, and where each run directory stands
+#   bash scripts/background_sweeps.sh status    # what runs, and where each run stands (iterations, pace, time left)
 #
 # The reference sweep has the cores first (nice 10); the task suite takes what is left (nice 19), one run
 # at a time, its hopper arms and then its Meta-World tasks. SWEEP_WORKTREE and SUITE_WORKTREE (default:
@@ -114,6 +114,26 @@ start() {
     fi
 }
 
+progress() {  # "<rows> of <iterations> iterations" of metrics.csv $1, and for an unfinished run its pace and time left
+    python3 - "$1" <<'PY'
+import csv, statistics, sys
+from pathlib import Path
+
+import yaml
+
+metrics = Path(sys.argv[1])
+rows = list(csv.DictReader(metrics.open()))
+config = metrics.parent / "config.yaml"
+total = int(yaml.safe_load(config.read_text()).get("iterations", 0)) if config.exists() else 0
+line = f"{len(rows)} of {total or '?'} iterations"
+recent = [float(r["perf/iteration_s"]) for r in rows[-10:] if r.get("perf/iteration_s")]
+if recent and total and len(rows) < total:
+    pace = statistics.median(recent)
+    line += f", {pace:.0f} s per iteration at its last pace, about {(total - len(rows)) * pace / 3600:.1f} h of it left"
+print(line)
+PY
+}
+
 status() {
     local i wt
     for i in 0 1; do
@@ -121,7 +141,7 @@ status() {
         echo "== $wt ($(git -C "$wt" rev-parse --short HEAD 2>/dev/null || echo 'no worktree'))"
         [ -d "$wt/docs/results/${results[i]}" ] || continue
         find "$wt/docs/results/${results[i]}" -name metrics.csv | sort | while read -r m; do
-            echo "  ${m#"$wt"/docs/results/}: $(($(wc -l < "$m") - 1)) rows"
+            echo "  ${m#"$wt"/docs/results/}: $(progress "$m")"
         done
     done
     pgrep -fa "erl.train -m" | cut -c1-160 || echo "no sweep runs"
