@@ -1,7 +1,8 @@
 """Final evaluations stored beside the checkpoint they evaluated, so that a report evaluates a
 finished run once: ``<run_dir>/final_eval/<key digest>.json`` holds :func:`erl.evaluate.evaluate_run`'s
 report, the key it answers (the checkpoint's SHA-256, the evaluated code's, the versions of the
-libraries it runs on, the episodes, the overrides and :data:`REPORT_VERSION`) and what computed it (erl's commit, torch, MuJoCo, the CPU).
+libraries it runs on, the episodes, the overrides and :data:`REPORT_VERSION`) and what computed it
+(erl's commit, torch, MuJoCo, the CPU).
 
 A sweep relaunched each session would otherwise evaluate every finished run again, and a stored
 number would move with the machine: the same evaluation agrees exactly on one machine but can
