@@ -114,35 +114,37 @@ start() {
     fi
 }
 
-progress() {  # "<rows> of <iterations> iterations" of metrics.csv $1, and for an unfinished run its pace and time left
-    python3 - "$1" <<'PY'
-import csv, statistics, sys
+progress() {  # per metrics.csv path given: "<path>: <rows> of <iterations> iterations", and for an unfinished run its pace and time left
+    python3 - "$@" <<'PY'
+import math, statistics, sys
 from pathlib import Path
 
 import yaml
 
-metrics = Path(sys.argv[1])
-rows = list(csv.DictReader(metrics.open()))
-config = metrics.parent / "config.yaml"
-total = int(yaml.safe_load(config.read_text()).get("iterations", 0)) if config.exists() else 0
-line = f"{len(rows)} of {total or '?'} iterations"
-recent = [float(r["perf/iteration_s"]) for r in rows[-10:] if r.get("perf/iteration_s")]
-if recent and total and len(rows) < total:
-    pace = statistics.median(recent)
-    line += f", {pace:.0f} s per iteration at its last pace, about {(total - len(rows)) * pace / 3600:.1f} h of it left"
-print(line)
+from erl.run.metrics import read_metrics
+
+for arg in sys.argv[1:]:
+    metrics = Path(arg)
+    rows = read_metrics(metrics)
+    config = metrics.parent / "config.yaml"
+    total = int(yaml.safe_load(config.read_text()).get("iterations", 0)) if config.exists() else 0
+    line = f"{len(rows)} of {total or '?'} iterations"
+    recent = [r["perf/iteration_s"] for r in rows[-10:] if not math.isnan(r.get("perf/iteration_s", math.nan))]
+    if recent and total and len(rows) < total:
+        pace = statistics.median(recent)
+        line += f", {pace:.0f} s per iteration at its last pace, about {(total - len(rows)) * pace / 3600:.1f} h of it left"
+    print(f"{arg}: {line}")
 PY
 }
 
 status() {
-    local i wt
+    local i wt files
     for i in 0 1; do
         wt=${worktrees[i]}
         echo "== $wt ($(git -C "$wt" rev-parse --short HEAD 2>/dev/null || echo 'no worktree'))"
         [ -d "$wt/docs/results/${results[i]}" ] || continue
-        find "$wt/docs/results/${results[i]}" -name metrics.csv | sort | while read -r m; do
-            echo "  ${m#"$wt"/docs/results/}: $(progress "$m")"
-        done
+        mapfile -t files < <(cd "$wt/docs/results" && find "${results[i]}" -name metrics.csv | sort)
+        [ ${#files[@]} -gt 0 ] && (cd "$wt/docs/results" && progress "${files[@]}") | sed 's/^/  /'
     done
     pgrep -fa "erl.train -m" | cut -c1-160 || echo "no sweep runs"
 }
