@@ -10,8 +10,12 @@
 #   bash scripts/background_sweeps.sh status    # what runs, and where each run stands (iterations, pace, time left)
 #
 # The reference sweep has the cores first (nice 10); the task suite takes what is left (nice 19), one run
-# at a time, its hopper arms and then its Meta-World tasks. SWEEP_WORKTREE and SUITE_WORKTREE (default:
-# ../sweep and ../suite beside this checkout) move them, SWEEP_LOG_DIR (default /tmp) their logs.
+# at a time, its hopper arms and then its Meta-World tasks. Once the reference sweep is done, its core
+# goes to the suite too: a second suite process in the suite's worktree, its Meta-World runs in reverse
+# order (task_suite reverse=true), until it meets the first at a run the other holds (the run lock
+# gives that run to one of them; the other stops, its log naming the run). SWEEP_WORKTREE and
+# SUITE_WORKTREE (default: ../sweep and ../suite beside this checkout) move them, SWEEP_LOG_DIR
+# (default /tmp) their logs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 main=$PWD
@@ -136,11 +140,17 @@ start() {
         git -C "$main" status --short -- docs/results | head -10 >&2
         exit 1
     fi
-    if fresh_worktree "$sweep"; then
-        (cd "$sweep" && nohup nice -n 10 bash scripts/reference_sweep.sh > "$log_dir/reference_sweep.log" 2>&1 &)
-        echo "reference sweep started (log $log_dir/reference_sweep.log)"
+    local sweep_idle=false suite_idle=false
+    fresh_worktree "$sweep" && sweep_idle=true
+    fresh_worktree "$suite" && suite_idle=true  # before the reference sweep starts: it ends in there
+    if $sweep_idle; then
+        (cd "$sweep" && nohup nice -n 10 bash -c "bash scripts/reference_sweep.sh > '$log_dir/reference_sweep.log' 2>&1 \
+            && cd '$suite' && nice -n 9 bash scripts/task_suite_sweep.sh '$metaworld' reverse=true launcher=null \
+            final_eval_jobs=1 > '$log_dir/task_suite_sweep_reverse.log' 2>&1" > /dev/null 2>&1 &)
+        echo "reference sweep started (log $log_dir/reference_sweep.log), then the task suite's Meta-World" \
+             "runs from their other end (log $log_dir/task_suite_sweep_reverse.log)"
     fi
-    if fresh_worktree "$suite"; then
+    if $suite_idle; then
         (cd "$suite" && nohup nice -n 19 bash -c "bash scripts/task_suite_sweep.sh '$hopper' launcher=null final_eval_jobs=1 \
             && bash scripts/task_suite_sweep.sh '$metaworld' launcher=null final_eval_jobs=1" \
             > "$log_dir/task_suite_sweep.log" 2>&1 &)

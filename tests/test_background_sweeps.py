@@ -96,3 +96,29 @@ def test_start_collects_an_idle_worktree_while_the_other_sweep_runs(repo):
     assert "commit them" in out.stderr
     assert (main / RESULT / "runs/tce_bmp/seed_1/metrics.csv").read_text() == "iteration\n0\n"
     assert new_run.exists()
+
+
+@pytest.mark.parametrize("reference_rc", [0, 1])
+def test_start_gives_the_suite_the_reference_sweeps_core_once_that_sweep_is_done(repo, reference_rc):
+    """After the reference sweep exits 0 (and only then), a second suite process runs the Meta-World tasks
+    in reverse order in the suite's worktree, beside the first (hopper, then Meta-World forward)."""
+    main, sweep, suite, env = repo
+    calls = sweep.parent / "calls.txt"
+    (main / "scripts/reference_sweep.sh").write_text(f'echo "reference $PWD" >> {calls}\nexit {reference_rc}\n')
+    (main / "scripts/task_suite_sweep.sh").write_text(f'echo "suite $PWD $*" >> {calls}\n')
+    _git(main, "commit", "-q", "-am", "stub sweeps that say where they ran")
+    out = _script(main, env, "start")
+    assert out.returncode == 0, out.stdout + out.stderr
+    expected = 4 if reference_rc == 0 else 3
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (not calls.exists() or len(calls.read_text().splitlines()) < expected):
+        time.sleep(0.05)
+    time.sleep(0.5)  # a fifth line, were there one, would be here by now
+    metaworld = "only=[reach,push,pick_place,door_open,button_press]"
+    lines = sorted(calls.read_text().splitlines())
+    assert f"reference {sweep}" in lines
+    assert f"suite {suite} {metaworld} launcher=null final_eval_jobs=1" in lines
+    assert sum(line.startswith(f"suite {suite} only=[hopper_jump,") for line in lines) == 1
+    reverse = f"suite {suite} {metaworld} reverse=true launcher=null final_eval_jobs=1"
+    assert (reverse in lines) == (reference_rc == 0)
+    assert len(lines) == expected, lines

@@ -15,6 +15,7 @@ launcher: null                  # e.g. local (joblib, 2 jobs) or slurm
 skip_train: false               # only redraw from disk: the runs' metrics and the final-eval CSVs
 finished_only: false            # report only runs that reached their iterations (a running sweep)
 only: null                      # a subset of `tasks` by name; null: all
+reverse: false                  # the tasks, seeds and MPs last first: a second process sharing the suite's runs from its other end
 interactions: null              # per run; the iterations follow from each task's batch (null: `iterations`)
 iterations: null
 metric_source: train            # train (the sampled plans) or eval (the mean policy, every eval_every)

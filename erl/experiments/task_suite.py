@@ -78,8 +78,16 @@ def iterations_for(s: dict) -> int:
 def task_settings(s: dict) -> dict[str, dict]:
     """``{task name: settings}``, each the suite's settings with the task's entry over them: its
     ``task``, ``mps``, ``metric``, ``final_eval_variants``, the suite's overrides then its own, its
-    sweep directory and its iterations (:func:`iterations_for`)."""
+    sweep directory and its iterations (:func:`iterations_for`).
+
+    ``reverse=true`` gives the tasks last first, each with its seeds, MPs and algorithms reversed, so
+    that its sweep's runs come in the reverse of their usual order: a second process started so works
+    through the suite from its other end and meets the first at one run: the run lock gives it to one of
+    them, and the other's sweep fails, naming the run, once its other runs are done (found finished)."""
     tasks = s["tasks"]
+    reverse = s.get("reverse", False)
+    if not isinstance(reverse, bool):
+        raise ValueError(f"reverse must be true or false, got {reverse!r}")
     only = s.get("only")
     if only is not None:
         unknown = [t for t in only if t not in tasks]
@@ -97,8 +105,10 @@ def task_settings(s: dict) -> dict[str, dict]:
         t["final_eval_variants"] = dict(entry.get("final_eval_variants") or {})
         t["sweep_dir"] = str(root / name / "runs") if root else None
         t["iterations"] = iterations_for(t)
+        if reverse:
+            t.update({k: list(reversed(t[k])) for k in ("seeds", "mps", "algos")})
         out[name] = t
-    return out
+    return dict(reversed(out.items())) if reverse else out
 
 
 def _task_report(t: dict, out_dir: Path, evaluate: bool) -> tuple[dict, list[Path]]:

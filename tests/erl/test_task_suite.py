@@ -295,3 +295,28 @@ def test_the_reference_schedules_arm_decays_the_rates_as_tce_rl_does():
     expected = [1e-4 * (1 - 0.99 * i / 10000) for i in range(1, 126)]
     assert rates("hopper_jump_reference_schedules") == pytest.approx(expected, rel=1e-9)
     assert rates("hopper_jump")[-1] == pytest.approx(0.0, abs=1e-12)
+
+
+def _job_order(t: dict) -> list[tuple[str, ...]]:
+    """The (seed, mp, algo) of each run in the order Hydra's basic sweeper launches them."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    cmd = box_pushing.sweep_command(t, Path(t["sweep_dir"]))
+    swept = [a for a in cmd[cmd.index("-m", cmd.index("erl.train")) + 1:] if a.split("=", 1)[0] in ("seed", "mp", "algo")]
+    (jobs,) = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(swept), None)
+    return [tuple(job) for job in jobs]
+
+
+def test_reverse_runs_the_tasks_and_each_sweeps_runs_in_the_opposite_order():
+    forward = _tasks("medium")
+    backward = task_suite.task_settings(load_config("task_suite", "medium", sweep_root="/tmp/suite", reverse=True))
+    assert list(backward) == list(reversed(forward))
+    for name in ("reach", "hopper_jump"):
+        jobs = _job_order(forward[name])
+        assert len(jobs) == 4 and len(set(jobs)) == 4  # 2 seeds x 2 MPs x 1 algorithm
+        assert _job_order(backward[name]) == jobs[::-1]
+        assert {k: v for k, v in backward[name].items() if k not in ("seeds", "mps", "algos", "reverse")} == \
+            {k: v for k, v in forward[name].items() if k not in ("seeds", "mps", "algos", "reverse")}
+    with pytest.raises(ValueError, match="reverse must be true or false, got 'yes'"):
+        task_suite.task_settings(load_config("task_suite", "short", sweep_root="/tmp/suite", reverse="yes"))
