@@ -25,7 +25,7 @@ worktrees=("$sweep" "$suite")
 log_dir=${SWEEP_LOG_DIR:-/tmp}  # where the started sweeps write their logs
 results=(box_pushing_reference task_suite)  # what each of them writes
 hopper="only=[hopper_jump,hopper_jump_observation,hopper_jump_bmp_hold,hopper_jump_bmp_fine,hopper_jump_reference_schedules]"
-metaworld="only=[reach,push,pick_place,door_open,button_press]"
+metaworld="only=[reach,push,pick_place,door_open,button_press,reach_uniform_goals]"
 
 running() {  # the PIDs of sweep processes (the scripts, erl's experiments and trainers) working in worktree $1
     local pid

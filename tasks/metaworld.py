@@ -2,9 +2,17 @@
 
 Each of the ``N`` episodes is one ``metaworld`` Sawyer env, stepped in a loop in this process
 (Meta-World computes rewards and contact tests in Python under the GIL, most of a step's cost, so
-threads would gain little; ``collector=multiprocess`` splits a batch over processes). A full
-reset draws, per episode and seeded, one of the 50 goal variants of MT1 (``metaworld.MT1``'s
-``train_tasks``: object and goal positions) and resets that env to it.
+threads would gain little; ``collector=multiprocess`` splits a batch over processes).
+
+Goals (``goals=``): with ``"variants"`` (the default) a full reset draws, per episode and seeded,
+one of the 50 goal variants of MT1 (``metaworld.MT1``'s ``train_tasks``: object and goal positions)
+and resets that env to it. With ``"uniform"`` every reset draws its positions afresh, uniformly over
+the task's reset space, as the papers' Meta-World envs do: fancy_gym's ``make_metaworld``
+(``fancy_gym/meta/metaworld_adapter.py``) builds the goal-observable env with
+``_freeze_rand_vec = False`` and ``seeded_rand_vec = True``, so that each ``reset`` samples a new
+``rand_vec`` from the env's own generator (with the task's own rejection of too-close positions).
+Here each episode's generator is seeded per reset from this task's seed, so that a batch's draw is
+reproducible and the same however it is sharded.
 
 The MP plans ``D = 4`` DoFs: the mocap (end-effector) position ``xyz`` in m and the gripper
 command. Tracking, per control step ``t``:
@@ -88,6 +96,8 @@ NUM_DOF = 4  # mocap xyz + gripper
 OBS_DIM = 39
 #: the policy inputs the task may give as its context (``context=``; see the module docstring)
 CONTEXTS = ("mask", "observation")
+#: how resets pick the object and goal positions (``goals=``; see the module docstring)
+GOALS = ("variants", "uniform")
 #: observation slices of the positions a goal variant may change (hand, object 1, object 2, goal)
 _CONTEXT_CANDIDATES = ((0, 3), (4, 7), (11, 14), (36, 39))
 _VARIES_TOL = 1e-6  # m: below this spread over the variants a position counts as fixed
@@ -188,6 +198,8 @@ class MetaWorldEnv(EnvBase):
         batch_size: ``[N]`` number of parallel episodes.
         duration: episode length in s, a multiple of ``dt`` of at most 500 steps (Meta-World's horizon).
         variants_seed: seed of ``metaworld.MT1``'s 50 goal variants (the same for every episode drawn).
+        goals: :data:`GOALS`: ``"variants"``, each episode one of the 50 variants; ``"uniform"``, fresh
+            positions every reset (fancy_gym's sampling).
         success_at: ``"last"``: an episode succeeds when its last step does; ``"any"``: when any step does.
         seed: seed of the draw of a variant per episode.
         device: torch device of the outputs.
@@ -207,11 +219,13 @@ class MetaWorldEnv(EnvBase):
 
     def __init__(self, env_name: str = "reach-v3", batch_size=(1,), duration: float = 5.0,
                  variants_seed: int = 0, success_at: str = "last", seed: int | None = 0, device="cpu",
-                 shard: tuple[int, int] | None = None, context: str = "mask"):
+                 shard: tuple[int, int] | None = None, context: str = "mask", goals: str = "variants"):
         _check_name(env_name)
         if context not in CONTEXTS:
             raise ValueError(f"context must be one of {list(CONTEXTS)}, got {context!r}")
-        self.context = context
+        if goals not in GOALS:
+            raise ValueError(f"goals must be one of {list(GOALS)}, got {goals!r}")
+        self.context, self.goals = context, goals
         if success_at not in ("last", "any"):
             raise ValueError(f"success_at must be 'last' or 'any', got {success_at!r}")
         self.success_at = success_at
@@ -225,6 +239,10 @@ class MetaWorldEnv(EnvBase):
         self.variants = _mt1_tasks(env_name, int(variants_seed))
         cls = weld_fixed_class(env_name)
         self.envs = [cls() for _ in range(n)]
+        if goals == "uniform":  # MT1's task data (full observability, a task's own settings), then fresh draws
+            for env in self.envs:
+                env.set_task(self.variants[0])
+        self._probe = None  # a sharded uniform reset's env for the other shards' contexts (built on first use)
         first = self.envs[0]
         self.dt = float(first.dt)  # MuJoCo timestep x frame_skip: 0.0125 s
         self.action_scale = float(first.action_scale)
@@ -286,6 +304,28 @@ class MetaWorldEnv(EnvBase):
         obs, _ = env.reset()
         return obs
 
+    @staticmethod
+    def _reset_fresh(env, seed: int) -> np.ndarray:
+        """``env`` reset to positions its own generator draws, seeded with ``seed`` (``goals="uniform"``)."""
+        env.seed(int(seed))
+        env._freeze_rand_vec, env.seeded_rand_vec = False, True
+        obs, _ = env.reset()
+        return obs
+
+    def _other_rows_obs(self, seeds: np.ndarray) -> np.ndarray:
+        """``[total, 39]``: the reset observations of the whole batch's fresh draws ``seeds``, this
+        shard's rows from its envs, the others' from a probe env reset to them."""
+        obs = np.empty((self.episodes_total, OBS_DIM))
+        lo, hi = self.episode_offset, self.episode_offset + self.num_envs
+        obs[lo:hi] = self._obs
+        others = [r for r in range(self.episodes_total) if not lo <= r < hi]
+        if others and self._probe is None:
+            self._probe = weld_fixed_class(self.env_name)()
+            self._probe.set_task(self.variants[0])
+        for r in others:
+            obs[r] = self._reset_fresh(self._probe, seeds[r])
+        return obs
+
     def _start_of(self, env) -> np.ndarray:
         return np.concatenate([env.data.mocap_pos[0], env.data.joint("r_close").qpos])
 
@@ -308,18 +348,32 @@ class MetaWorldEnv(EnvBase):
         if self.episodes_total != self.num_envs and k not in (0, self.num_envs):
             raise ValueError(f"a shard (episodes {self.episode_offset}.. of {self.episodes_total}) resets all its "
                              f"{self.num_envs} episodes at once, got a mask of {k}")
-        if k == self.num_envs:  # a full reset draws the whole batch's variants, keeps this shard's rows
-            drawn = self.rng.integers(len(self.variants), size=self.episodes_total)
-            self._variant = drawn[self.episode_offset:self.episode_offset + k].copy()
-        elif k:
-            self._variant[mask] = self.rng.integers(len(self.variants), size=k)
+        # a full reset draws the whole batch (variants, or the seeds of fresh draws) and keeps this shard's rows
+        if self.goals == "variants":
+            if k == self.num_envs:
+                drawn = self.rng.integers(len(self.variants), size=self.episodes_total)
+                self._variant = drawn[self.episode_offset:self.episode_offset + k].copy()
+            elif k:
+                self._variant[mask] = self.rng.integers(len(self.variants), size=k)
+        else:
+            self._variant[mask] = -1  # no variant: each episode's own draw
+            if k == self.num_envs:
+                seeds = self.rng.integers(2**63 - 1, size=self.episodes_total)
+                own = seeds[self.episode_offset:self.episode_offset + k]
+            else:
+                own = np.zeros(self.num_envs, dtype=np.int64)
+                own[mask] = self.rng.integers(2**63 - 1, size=k)
         for i in np.flatnonzero(mask):
-            self._obs[i] = self._reset_one(self.envs[i], self.variants[self._variant[i]])
+            if self.goals == "variants":
+                self._obs[i] = self._reset_one(self.envs[i], self.variants[self._variant[i]])
+            else:
+                self._obs[i] = self._reset_fresh(self.envs[i], own[i])
             self._init_pos[i] = self._start_of(self.envs[i])
         self._t[mask] = 0
         self._succ_last[mask] = self._succ_any[mask] = self._unstable[mask] = False
-        if k == self.num_envs:  # the whole batch's contexts: those of its variants' reset observations
-            self.batch_contexts = self._tensor(self._context_of(self._variant_obs[drawn]))
+        if k == self.num_envs:  # the whole batch's contexts: those of its draws' reset observations
+            whole = self._variant_obs[drawn] if self.goals == "variants" else self._other_rows_obs(seeds)
+            self.batch_contexts = self._tensor(self._context_of(whole))
         n = self.num_envs
         return TensorDict({
             "observation": self._tensor(self._obs), "context": self._tensor(self._context_of(self._obs)),
@@ -528,6 +582,6 @@ class MetaWorldEnv(EnvBase):
         }, batch_size=[n], device=self.device)
 
     def close(self, *args, **kwargs):
-        for env in self.envs:
+        for env in [*self.envs, *([self._probe] if self._probe is not None else [])]:
             env.close()
         super().close(*args, **kwargs)

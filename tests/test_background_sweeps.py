@@ -114,7 +114,7 @@ def test_start_gives_the_suite_the_reference_sweeps_core_once_that_sweep_is_done
     while time.monotonic() < deadline and (not calls.exists() or len(calls.read_text().splitlines()) < expected):
         time.sleep(0.05)
     time.sleep(0.5)  # a fifth line, were there one, would be here by now
-    metaworld = "only=[reach,push,pick_place,door_open,button_press]"
+    metaworld = "only=[reach,push,pick_place,door_open,button_press,reach_uniform_goals]"
     lines = sorted(calls.read_text().splitlines())
     assert f"reference {sweep}" in lines
     assert f"suite {suite} {metaworld} launcher=null final_eval_jobs=1" in lines

@@ -2,7 +2,7 @@
 # BMP and ProDMP, on five Meta-World MT1 tasks and hopper jump, 2 seeds, 2 M interactions per run.
 # Each task is its own erl.train sweep (its own directory); its report, then the suite's table.
 #   python -m erl.experiments.task_suite size=short                 # 2 iterations per run: the pipeline
-#   python -m erl.experiments.task_suite size=medium                # the 28 runs (rerun to resume)
+#   python -m erl.experiments.task_suite size=medium                # every run (rerun to resume)
 #   python -m erl.experiments.task_suite size=medium only=[reach,hopper_jump]   # some tasks only
 #   python -m erl.experiments.task_suite size=medium skip_train=true     # redraw from disk
 # scripts/task_suite_sweep.sh runs size=medium (resumable).
@@ -68,6 +68,13 @@ tasks:
     metric: success_rate
     overrides: [task.env_name=button-press-v3]
     final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+  reach_uniform_goals:          # sensitivity: the goals as the papers' envs draw them, afresh every reset over the
+    task: metaworld             # task's reset space (fancy_gym/meta/metaworld_adapter.py make_metaworld:
+    num_steps: 400              # _freeze_rand_vec = False), where the issue's MT1 arms draw one of 50 variants;
+    mps: [bmp_metaworld, prodmp_metaworld_reference]   # every evaluation's goals are then held out
+    metric: success_rate
+    overrides: [task.env_name=reach-v3, task.goals=uniform]
+    final_eval_variants: {}
   hopper_jump:
     task: hopper_jump_sparse
     num_steps: 250
@@ -126,8 +133,8 @@ sizes:
     final_eval_episodes: 4
     overrides: [budget=full, algo.num_envs=2, algo.episodes_per_env=2, eval_every=1, num_eval=4,
                 checkpoint_every=1, num_threads=1, progress=false]
-  medium:                       # the issue's runs: 2 seeds x 2 MPs x 6 tasks at 2 M interactions, and four sensitivity arms' 2 each
-    only: [reach, push, pick_place, door_open, button_press, hopper_jump, hopper_jump_observation,
+  medium:                       # the issue's runs: 2 seeds x 2 MPs x 6 tasks at 2 M interactions, and the sensitivity arms'
+    only: [reach, push, pick_place, door_open, button_press, reach_uniform_goals, hopper_jump, hopper_jump_observation,
            hopper_jump_bmp_hold, hopper_jump_bmp_fine, hopper_jump_reference_schedules]  # not the dense hopper
     interactions: 2.0e6         # Meta-World: 16 episodes x 400 steps per iteration -> 313; hopper: 64 x 250 -> 125
     launcher: local             # 2 runs at once, 1 thread each

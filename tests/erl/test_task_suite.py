@@ -29,7 +29,7 @@ def _medium() -> dict:  # composing the trainer's config per task is the slow pa
 
 def test_medium_runs_every_task_at_two_million_interactions():
     tasks = _tasks("medium")
-    assert list(tasks) == ["reach", "push", "pick_place", "door_open", "button_press", "hopper_jump",
+    assert list(tasks) == ["reach", "push", "pick_place", "door_open", "button_press", "reach_uniform_goals", "hopper_jump",
                            "hopper_jump_observation", "hopper_jump_bmp_hold", "hopper_jump_bmp_fine",
                            "hopper_jump_reference_schedules"]
     # TCE_RL's batches (conf/specialize/tce_reference_*.yaml): Meta-World 16 envs x 1 episode of 400

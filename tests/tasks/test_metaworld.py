@@ -100,6 +100,46 @@ def test_variants_are_seeded():
     assert not torch.equal(a.reset()["context"], ca)
 
 
+def test_uniform_goals_are_fresh_draws_over_the_tasks_reset_space():
+    """goals="uniform" (fancy_gym's sampling): reach's goals, read from the reset observations, lie in
+    the env's own reset space (Meta-World's ``_random_reset_space``), are what the env drew
+    (``_last_rand_vec``), all differ, none is one of MT1's 50 variants, and spread as uniform draws do."""
+    env = MetaWorldEnv("reach-v3", batch_size=[64], seed=0, goals="uniform")
+    goal = env.reset()["observation"][:, 36:39].double().numpy()
+    space = env.envs[0]._random_reset_space  # reach: [object xyz, goal xyz]
+    lo, hi = space.low[3:], space.high[3:]
+    assert ((goal >= lo - 1e-6) & (goal <= hi + 1e-6)).all()
+    for i, e in enumerate(env.envs):
+        assert np.allclose(e._last_rand_vec[3:], goal[i], atol=1e-6)
+    assert len(np.unique(goal.round(6), axis=0)) == 64
+    variants = env._variant_obs[:, 36:39]
+    assert np.linalg.norm(goal[:, None] - variants[None], axis=-1).min() > 1e-4
+    # each coordinate's mean within 4 standard errors of the midpoint (uniform: sd = width / sqrt(12))
+    assert (np.abs(goal.mean(0) - (lo + hi) / 2) < 4 * (hi - lo) / np.sqrt(12) / np.sqrt(64)).all()
+    assert (goal.std(0) > 0.2 * (hi - lo)).all()
+
+
+def test_uniform_goals_are_seeded_and_the_same_however_the_batch_is_sharded():
+    from tensordict import TensorDict
+
+    whole = MetaWorldEnv("push-v3", batch_size=[4], seed=5, goals="uniform")
+    td = whole.reset()
+    shard = MetaWorldEnv("push-v3", batch_size=[2], seed=5, shard=(2, 4), goals="uniform")
+    part = shard.reset()
+    assert torch.equal(part["context"], td["context"][2:]) and torch.equal(shard.batch_contexts, td["context"])
+    assert torch.equal(whole.batch_contexts, td["context"])
+    assert torch.equal(MetaWorldEnv("push-v3", batch_size=[4], seed=5, goals="uniform").reset()["context"],
+                       td["context"])
+    after = whole.reset()
+    assert not torch.equal(after["context"], td["context"])  # every reset draws afresh
+    mask = torch.tensor([[True], [False], [False], [True]])
+    partial = whole._reset(TensorDict({"_reset": mask}, batch_size=[4]))["context"]  # the task's own rows, all
+    assert torch.equal(partial[1:3], after["context"][1:3])
+    assert (partial[[0, 3], 3:] != after["context"][[0, 3], 3:]).any(-1).all()
+    with pytest.raises(ValueError, match=r"goals must be one of \['variants', 'uniform'\], got 'mt50'"):
+        MetaWorldEnv("push-v3", goals="mt50")
+
+
 def test_shards_reset_the_rows_of_the_whole_batch():
     whole = MetaWorldEnv("reach-v3", batch_size=[4], seed=5).reset()["context"]
     shard = MetaWorldEnv("reach-v3", batch_size=[2], seed=5, shard=(2, 4))
@@ -178,12 +218,13 @@ def test_non_finite_requests_end_only_their_episode():
     assert torch.equal(out["observation"][1, 11:], out["observation"][1, 10:11].expand(env.num_steps - 10, 39))
 
 
+@pytest.mark.parametrize("goals", ["variants", "uniform"])
 @pytest.mark.parametrize("name", ["reach-v3", "push-v3"])
-def test_scripted_policies_succeed_through_the_adapter(name):
-    """Meta-World's bundled scripted policy on the adapter's envs (weld fix included), 3 variants."""
+def test_scripted_policies_succeed_through_the_adapter(name, goals):
+    """Meta-World's bundled scripted policy on the adapter's envs (weld fix included), 3 episodes."""
     from metaworld.policies import ENV_POLICY_MAP
 
-    env = MetaWorldEnv(name, batch_size=[3], seed=2)
+    env = MetaWorldEnv(name, batch_size=[3], seed=2, goals=goals)
     env.reset()
     policy = ENV_POLICY_MAP[name]()
     for i, e in enumerate(env.envs):
@@ -196,11 +237,12 @@ def test_scripted_policies_succeed_through_the_adapter(name):
         assert succeeded, f"{name} variant {env._variant[i]}"
 
 
-def test_a_plan_to_the_goal_succeeds_and_holding_still_does_not():
+@pytest.mark.parametrize("goals", ["variants", "uniform"])
+def test_a_plan_to_the_goal_succeeds_and_holding_still_does_not(goals):
     """Through run_episodes (the path an MP's plan takes): a straight desired path from the start to
     the goal the observation gives (obs[36:39]), held from 2/3 of the episode, ends at the goal in
     most reach episodes; the start held throughout succeeds in none (reach's goals lie away from it)."""
-    env = MetaWorldEnv("reach-v3", batch_size=[8], seed=0)
+    env = MetaWorldEnv("reach-v3", batch_size=[8], seed=0, goals=goals)
     td = env.reset()
     start, goal = td["init_pos"], td["observation"][:, 36:39]
     s = (torch.linspace(0, 1, env.num_steps) * 1.5).clamp(max=1).view(1, -1, 1)
@@ -211,7 +253,7 @@ def test_a_plan_to_the_goal_succeeds_and_holding_still_does_not():
     assert ((out["observation"][:, -1, :3] - goal).norm(dim=-1) < 0.05).float().mean() >= 0.9
     env.set_seed(0)
     td = env.reset()
-    assert torch.equal(td["observation"][:, 36:39], goal)  # the same goal variants
+    assert torch.equal(td["observation"][:, 36:39], goal)  # the same goals: the draw is seeded
     held = env.run_episodes(td["init_pos"][:, None].repeat(1, env.num_steps, 1), torch.zeros_like(plan))
     assert not held["success"].any() and not held["success_any"].any()
     assert (held["episode_return"] < out["episode_return"]).all()
