@@ -84,6 +84,7 @@ task:
   variants_seed: 0
   success_at: last
   context: mask
+  goals: variants
 logger:
   csv:
     _target_: erl.run.metrics.MetricsLogger
