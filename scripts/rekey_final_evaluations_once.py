@@ -9,6 +9,10 @@ Only a stored file whose key holds ``code_sha256 == OLD`` is touched: its key ge
 new key's name, and ``rekeyed_from`` records OLD; its report and ``computed_with`` stay as they are.
 A key promises the code that computed its report, so use this only where the evaluations under OLD
 and NEW are the same (read the change between them first).
+
+While a sweep still runs from a worktree of the older code (scripts/background_sweeps.sh), re-key its
+results too (pass the worktree's docs/results as well, or again after each collect): else collect
+brings back its evaluations under OLD, beside this checkout's re-keyed copies, at every collect.
 """
 
 from __future__ import annotations
