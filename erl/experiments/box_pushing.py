@@ -48,7 +48,7 @@ import hydra
 import numpy as np
 import torch
 
-from erl.experiments.common import (CONF_DIR, REPO_ROOT, exact_copy, load_json, report, save_figure, save_json,
+from erl.experiments.common import (CONF_DIR, REPO_ROOT, load_json, report, save_figure, save_json,
                                     save_table, settings)
 from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 from erl.experiments.published import published_curves, published_value
@@ -458,9 +458,9 @@ def run(cfg, out_dir) -> dict:
                 paths.append(save_table(out_dir / "box_pushing_final_eval.csv", final))
                 results["final_evaluation"] = final
         else:  # what an earlier evaluation wrote, left as it is (the JSON's exact numbers where they are the CSV's)
-            _, final = stored_final_evaluation(out_dir, NAME)
+            _, final = stored_final_evaluation(out_dir, NAME, previous.get("final_evaluation"))
             if final:
-                results["final_evaluation"] = exact_copy(previous.get("final_evaluation"), final)
+                results["final_evaluation"] = final
     stored = out_dir / PROFILE_CSV
     if s.get("skip_train", False) and stored.exists() and s.get("profile_source", "auto") == "auto":
         profiles = load_profiles(stored)  # a redraw: profile_source=checkpoint computes them again

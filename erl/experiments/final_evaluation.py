@@ -4,6 +4,7 @@ than the training's periodic evaluation (:mod:`erl.evaluate`), summarised per mo
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 __all__ = ["final_evaluation", "differences", "wants_final_evaluation", "stored_final_evaluation", "FINAL_KEYS"]
 
@@ -33,16 +34,17 @@ def wants_final_evaluation(s: dict) -> bool:
     return flag
 
 
-def stored_final_evaluation(out_dir: str | Path, name: str) -> tuple[list[dict], list[dict]]:
+def stored_final_evaluation(out_dir: str | Path, name: str, exact: Any = None) -> tuple[list[dict], list[dict]]:
     """The ``(per-seed rows, per-mode rows)`` an earlier :func:`final_evaluation` left in
     ``<out_dir>/<name>_final_eval_seeds.csv`` and ``<name>_final_eval.csv`` (read, never rewritten);
-    ``[]`` for a file that is not there."""
-    from erl.experiments.common import load_table
+    ``[]`` for a file that is not there. ``exact``: the per-mode rows a report's JSON holds unrounded,
+    used in place of the CSV's where they are its rows (:func:`erl.experiments.common.exact_copy`)."""
+    from erl.experiments.common import exact_copy, load_table
 
     out_dir = Path(out_dir)
     paths = (out_dir / f"{name}_final_eval_seeds.csv", out_dir / f"{name}_final_eval.csv")
     per_seed, per_mode = (load_table(p) if p.exists() else [] for p in paths)
-    return per_seed, per_mode
+    return per_seed, (exact_copy(exact, per_mode) if per_mode and exact is not None else per_mode)
 
 
 def final_evaluation(runs: dict, s: dict, overrides: dict | None = None) -> tuple[list[dict], list[dict]]:

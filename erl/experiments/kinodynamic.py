@@ -29,7 +29,7 @@ from pathlib import Path
 import hydra
 
 from erl.experiments.box_pushing import launch_sweep, learning_curves, select_runs
-from erl.experiments.common import CONF_DIR, exact_copy, load_json, report, save_figure, save_json, save_table, settings
+from erl.experiments.common import CONF_DIR, load_json, report, save_figure, save_json, save_table, settings
 from erl.experiments.final_evaluation import final_evaluation, stored_final_evaluation, wants_final_evaluation
 
 __all__ = ["run", "sweep_command", "find_runs", "mode_curves", "summary_table", "sweep_modes", "curve_rows", "main"]
@@ -151,8 +151,7 @@ def run(cfg, out_dir) -> dict:
             paths.append(save_table(out_dir / "kinodynamic_final_eval_seeds.csv", per_seed))
             paths.append(save_table(out_dir / "kinodynamic_final_eval.csv", final))
     else:  # what an earlier evaluation wrote, left as it is (the JSON's exact numbers where they are the CSV's)
-        _, final = stored_final_evaluation(out_dir, NAME)
-        final = exact_copy(previous.get("final_evaluation"), final) if final else final
+        _, final = stored_final_evaluation(out_dir, NAME, previous.get("final_evaluation"))
     results.update(table=table, final_evaluation=final)
     paths.append(save_json(out_dir / "kinodynamic.json", results))
     results["paths"] = [str(p) for p in paths]

@@ -189,7 +189,7 @@ def run(cfg, out_dir) -> dict:
             rows, modes = final_evaluation(baselines, {**s, "final_eval_variants": {}}, overrides)
             per_seed, final = per_seed + rows, final + modes
     else:  # what an earlier evaluation wrote, baselines included, left as it is
-        per_seed, final = stored_final_evaluation(out_dir, NAME)
+        per_seed, final = stored_final_evaluation(out_dir, NAME, previous.get("final_evaluation"))
     paths.insert(0, plot(curves, out_dir / "replanning.png", s, final))
     differences_csv = out_dir / "replanning_final_eval_differences.csv"
     if evaluate and final:
@@ -202,7 +202,6 @@ def run(cfg, out_dir) -> dict:
     elif final:  # the JSON's exact numbers where they are the CSVs' (6 digits)
         results["final_differences"] = exact_copy(previous.get("final_differences"),
                                                   load_table(differences_csv) if differences_csv.exists() else [])
-        final = exact_copy(previous.get("final_evaluation"), final)
     continuity_csv = out_dir / "replanning_continuity.csv"
     if s.get("skip_train", False) and continuity_csv.exists():  # a redraw measures nothing
         gaps = previous.get("continuity", load_table(continuity_csv))
