@@ -27,7 +27,8 @@ results_dir: null               # default: the Hydra output dir
 overrides: []                   # every run's, before the task's own
 # Meta-World: the MP plans xyz + gripper over 5 s at 12.5 ms (400 steps; tasks/metaworld.py), success as
 # TCE counts it (info["success"] of the last step). Held-out goals: metaworld.MT1 draws its 50 goal
-# variants from `variants_seed`; training uses seed 0's, the final evaluation also another seed's 50.
+# variants from `variants_seed`; training uses seed 0's, the final evaluation also another seed's 50, and
+# fresh goals drawn at every reset (task.goals=uniform: the papers' envs' goals, see reach_uniform_goals).
 # Hopper jump: 250 steps of 8 ms (tasks/hopper_jump.py), its metric the largest torso height (m). The
 # hopper_jump arm runs the sparse reward TCE and TOP-ERL report (TCE_RL mprl/config/hopper_jump/tcp/entire/
 # shared.yaml and TOP_ERL's shared_hopper_top_erl.yaml: env_id fancy_ProDMP_TCE/HopperJumpSparse-v0);
@@ -39,35 +40,35 @@ tasks:
     mps: [bmp_metaworld, prodmp_metaworld_reference]
     metric: success_rate
     overrides: [task.env_name=reach-v3]
-    final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+    final_eval_variants: {held_out_goals: [task.variants_seed=1], fresh_goals: [task.goals=uniform]}
   push:
     task: metaworld
     num_steps: 400
     mps: [bmp_metaworld, prodmp_metaworld_reference]
     metric: success_rate
     overrides: [task.env_name=push-v3]
-    final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+    final_eval_variants: {held_out_goals: [task.variants_seed=1], fresh_goals: [task.goals=uniform]}
   pick_place:
     task: metaworld
     num_steps: 400
     mps: [bmp_metaworld, prodmp_metaworld_reference]
     metric: success_rate
     overrides: [task.env_name=pick-place-v3]
-    final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+    final_eval_variants: {held_out_goals: [task.variants_seed=1], fresh_goals: [task.goals=uniform]}
   door_open:
     task: metaworld
     num_steps: 400
     mps: [bmp_metaworld, prodmp_metaworld_reference]
     metric: success_rate
     overrides: [task.env_name=door-open-v3]
-    final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+    final_eval_variants: {held_out_goals: [task.variants_seed=1], fresh_goals: [task.goals=uniform]}
   button_press:
     task: metaworld
     num_steps: 400
     mps: [bmp_metaworld, prodmp_metaworld_reference]
     metric: success_rate
     overrides: [task.env_name=button-press-v3]
-    final_eval_variants: {held_out_goals: [task.variants_seed=1]}
+    final_eval_variants: {held_out_goals: [task.variants_seed=1], fresh_goals: [task.goals=uniform]}
   reach_uniform_goals:          # sensitivity: the goals as the papers' envs draw them, afresh every reset over the
     task: metaworld             # task's reset space (fancy_gym/meta/metaworld_adapter.py make_metaworld:
     num_steps: 400              # _freeze_rand_vec = False), where the issue's MT1 arms draw one of 50 variants;

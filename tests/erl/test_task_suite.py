@@ -320,3 +320,16 @@ def test_reverse_runs_the_tasks_and_each_sweeps_runs_in_the_opposite_order():
             {k: v for k, v in forward[name].items() if k not in ("seeds", "mps", "algos", "reverse")}
     with pytest.raises(ValueError, match="reverse must be true or false, got 'yes'"):
         task_suite.task_settings(load_config("task_suite", "short", sweep_root="/tmp/suite", reverse="yes"))
+
+
+def test_metaworld_checkpoints_are_evaluated_on_held_out_variants_and_on_fresh_goals():
+    """The five MT1 tasks: the final evaluation adds 50 other variants and fresh goals every reset (the
+    papers' envs'); the arm trained on fresh goals needs neither (every evaluation's goals are new)."""
+    tasks = _tasks("medium")
+    for name in ("reach", "push", "pick_place", "door_open", "button_press"):
+        assert tasks[name]["final_eval_variants"] == {"held_out_goals": ["task.variants_seed=1"],
+                                                      "fresh_goals": ["task.goals=uniform"]}
+    assert tasks["reach_uniform_goals"]["final_eval_variants"] == {}
+    assert "task.goals=uniform" in tasks["reach_uniform_goals"]["overrides"]
+    for variant in tasks["reach"]["final_eval_variants"].values():  # each composes to a task the schema knows
+        compose_train_config(["task=metaworld", *tasks["reach"]["overrides"], *variant])
