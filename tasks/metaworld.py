@@ -12,7 +12,10 @@ the task's reset space, as the papers' Meta-World envs do: fancy_gym's ``make_me
 ``_freeze_rand_vec = False`` and ``seeded_rand_vec = True``, so that each ``reset`` samples a new
 ``rand_vec`` from the env's own generator (with the task's own rejection of too-close positions).
 Here each episode's generator is seeded per reset from this task's seed, so that a batch's draw is
-reproducible and the same however it is sharded.
+reproducible and the same however it is sharded. The positions follow from a draw only through the
+task's reset (its rejection loop, its settling steps), so a shard finds the other shards' contexts
+(``batch_contexts``) by resetting one spare env to each of their draws: one reset more per episode of
+the other shards, against the 400 steps of an episode.
 
 The MP plans ``D = 4`` DoFs: the mocap (end-effector) position ``xyz`` in m and the gripper
 command. Tracking, per control step ``t``:
